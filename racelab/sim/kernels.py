@@ -72,14 +72,16 @@ def world_extent(rot: wp.mat33, half: wp.vec3) -> wp.vec3:
 @wp.func
 def rotor_speed_command(speed_sq: float, motor_max: float) -> float:
     """ω_des = sign(f)·√(|f|/k_eta) clamped to [0, motor_max], from speed_sq = f/k_eta; a negative force
-    clamps to 0 either way, so this is √(max(f/k_eta, 0)) capped at motor_max."""
+    clamps to 0 either way, so this is √(max(f/k_eta, 0)) capped at motor_max.
+    """
     return wp.min(wp.sqrt(wp.max(speed_sq, 0.0)), motor_max)
 
 
 @wp.func
 def resolve_contact(normal_axis: wp.vec3, friction: float, v: wp.vec3) -> wp.vec3:
     """Velocity after an inelastic contact with outward normal `normal_axis` (unit): the inward normal
-    component is removed and the tangential velocity loses μ·|Δv_n| (Coulomb impulse)."""
+    component is removed and the tangential velocity loses μ·|Δv_n| (Coulomb impulse).
+    """
     vn = wp.dot(v, normal_axis)
     if vn >= 0.0:
         return v
@@ -142,14 +144,14 @@ def step_policy(
     # (body bounding sphere plus the distance it can fly, with a margin for acceleration).
     radius = wp.length(half)
     reach = wp.length(v) * dt * float(veh.decimation) * 1.1 + radius + 0.1
-    near_mask = int(0)
+    near_mask = 0
     for f in range(frames.count):
         d0 = wp.transpose(frames.rot[f]) * (p - frames.pos[f])
         ring = wp.max(wp.abs(d0[1]), wp.abs(d0[2]))
         if wp.abs(d0[0]) < frames.half_depth + reach and ring < frames.outer + reach and ring > frames.inner - reach:
             near_mask = near_mask | (1 << f)
 
-    touched = int(0)
+    touched = 0
     rot = wp.quat_to_matrix(q)  # body → world, kept in step with q
     for _sub in range(veh.decimation):
         # Rate PID at the physics rate: α = Kp·e + Ki·∫e − Kd·dω/dt (derivative of the measured rate).
@@ -203,7 +205,7 @@ def step_policy(
         # separated along the bar's axes (gate frame). The first overlapping bar is resolved along its
         # axis of least penetration, toward the side the body came from, so fast bodies never tunnel.
         if near_mask != 0:
-            hit = int(0)
+            hit = 0
             for f in range(frames.count):
                 if hit == 0 and (near_mask & (1 << f)) != 0:
                     rg = frames.rot[f]
@@ -225,7 +227,7 @@ def step_policy(
                             d = p_loc - c
                             o = wp.vec3(hb[0] - wp.abs(d[0]), hb[1] - wp.abs(d[1]), hb[2] - wp.abs(d[2]))
                             if hit == 0 and o[0] > 0.0 and o[1] > 0.0 and o[2] > 0.0:
-                                axis = int(0)
+                                axis = 0
                                 if o[1] < o[axis]:
                                     axis = 1
                                 if o[2] < o[axis]:

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 import warp as wp
 
-wp.config.quiet = True  # no banner or per-module build messages on every start
+wp.config.log_level = wp.LOG_WARNING  # no banner or per-module build messages on stdout
 
 from racelab.sim import kernels  # noqa: E402
 from racelab.sim.params import EnvParams, VehicleParams  # noqa: E402

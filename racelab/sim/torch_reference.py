@@ -56,7 +56,8 @@ def _resolve(normal: torch.Tensor, v: torch.Tensor, friction: float) -> torch.Te
 
 class TorchQuadSim:
     """Eager-torch twin of `QuadSim` with the same state tensors (pos, quat, lin_vel, ang_vel,
-    motor_speeds, contact, contact_count) and `step(actions)`."""
+    motor_speeds, contact, contact_count) and `step(actions)`.
+    """
 
     def __init__(
         self,

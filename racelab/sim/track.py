@@ -134,7 +134,8 @@ def _distinct_frames(pos: np.ndarray, yaw: np.ndarray) -> np.ndarray:
 
 def track_search_path() -> list[Path]:
     """Folders searched for a track given by name: $RACELAB_TRACKS (os.pathsep-separated), then
-    `./experiments/tracks`, then the repository's `experiments/tracks`."""
+    `./experiments/tracks`, then the repository's `experiments/tracks`.
+    """
     extra = [Path(p) for p in os.environ.get("RACELAB_TRACKS", "").split(os.pathsep) if p]
     return [*extra, Path.cwd() / "experiments" / "tracks", _REPO_TRACKS]
 
