@@ -144,14 +144,14 @@ def step_policy(
     # (body bounding sphere plus the distance it can fly, with a margin for acceleration).
     radius = wp.length(half)
     reach = wp.length(v) * dt * float(veh.decimation) * 1.1 + radius + 0.1
-    near_mask = 0
+    near_mask = int(0)
     for f in range(frames.count):
         d0 = wp.transpose(frames.rot[f]) * (p - frames.pos[f])
         ring = wp.max(wp.abs(d0[1]), wp.abs(d0[2]))
         if wp.abs(d0[0]) < frames.half_depth + reach and ring < frames.outer + reach and ring > frames.inner - reach:
             near_mask = near_mask | (1 << f)
 
-    touched = 0
+    touched = int(0)
     rot = wp.quat_to_matrix(q)  # body → world, kept in step with q
     for _sub in range(veh.decimation):
         # Rate PID at the physics rate: α = Kp·e + Ki·∫e − Kd·dω/dt (derivative of the measured rate).
@@ -205,7 +205,7 @@ def step_policy(
         # separated along the bar's axes (gate frame). The first overlapping bar is resolved along its
         # axis of least penetration, toward the side the body came from, so fast bodies never tunnel.
         if near_mask != 0:
-            hit = 0
+            hit = int(0)
             for f in range(frames.count):
                 if hit == 0 and (near_mask & (1 << f)) != 0:
                     rg = frames.rot[f]
@@ -227,7 +227,7 @@ def step_policy(
                             d = p_loc - c
                             o = wp.vec3(hb[0] - wp.abs(d[0]), hb[1] - wp.abs(d[1]), hb[2] - wp.abs(d[2]))
                             if hit == 0 and o[0] > 0.0 and o[1] > 0.0 and o[2] > 0.0:
-                                axis = 0
+                                axis = int(0)
                                 if o[1] < o[axis]:
                                     axis = 1
                                 if o[2] < o[axis]:
