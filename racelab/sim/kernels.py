@@ -9,10 +9,30 @@ Quaternions are stored (w, x, y, z) in memory and converted to Warp's (x, y, z, 
 
 from __future__ import annotations
 
+import hashlib
+import platform
+from pathlib import Path
+
 import warp as wp
 
+
+def host_cpu_flags() -> str:
+    """CPU compiler flags: `-march=native` on x86-64 (AVX for the 8-lane kernel), plus a define that names
+    this CPU. Warp keys its kernel cache by the module's options, so the define keeps a binary built for
+    one CPU from being loaded on another (a home folder shared by different cluster nodes).
+    """
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return ""
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+        ident = "\n".join(sorted({ln for ln in lines if ln.startswith(("model name", "flags"))}))
+    except OSError:
+        ident = platform.processor()
+    return f"-march=native -DRACELAB_HOST_CPU_{hashlib.sha1(ident.encode()).hexdigest()[:12]}"
+
+
 # Forward-only kernels (no adjoints to compile); fast-math lets the compiler fuse and reorder float ops.
-wp.set_module_options({"enable_backward": False, "fast_math": True})
+wp.set_module_options({"enable_backward": False, "fast_math": True, "cpu_compiler_flags": host_cpu_flags()})
 
 
 @wp.struct
@@ -93,6 +113,71 @@ def resolve_contact(normal_axis: wp.vec3, friction: float, v: wp.vec3) -> wp.vec
     return v_t
 
 
+@wp.func(inline=True)
+def near_frames(veh: Vehicle, frames: Frames, p: wp.vec3, v: wp.vec3) -> int:
+    """Broad phase, once per policy step: a bit mask of the frames whose solid ring the body could reach
+    within the step (body bounding sphere plus the distance it can fly, with a margin for acceleration).
+    """
+    reach = wp.length(v) * veh.sim_dt * float(veh.decimation) * 1.1 + wp.length(veh.half_extents) + 0.1
+    mask = int(0)
+    for f in range(frames.count):
+        d0 = wp.transpose(frames.rot[f]) * (p - frames.pos[f])
+        ring = wp.max(wp.abs(d0[1]), wp.abs(d0[2]))
+        if wp.abs(d0[0]) < frames.half_depth + reach and ring < frames.outer + reach and ring > frames.inner - reach:
+            mask = mask | (1 << f)
+    return mask
+
+
+@wp.func(inline=True)
+def collide_frames(
+    veh: Vehicle, frames: Frames, near_mask: int, p_start: wp.vec3, p: wp.vec3, v: wp.vec3, rot: wp.mat33
+):
+    """Narrow phase against the bars of the frames in `near_mask`; returns (p, v, hit).
+
+    The body box against each bar as boxes separated along the bar's axes (gate frame). The first
+    overlapping bar is resolved along its axis of least penetration, toward the side the body was on at the
+    start of the substep (`p_start`), so fast bodies never tunnel.
+    """
+    radius = wp.length(veh.half_extents)
+    hit = int(0)
+    for f in range(frames.count):
+        if hit == 0 and (near_mask & (1 << f)) != 0:
+            rg = frames.rot[f]
+            rg_t = wp.transpose(rg)
+            p_loc = rg_t * (p - frames.pos[f])
+            ring = wp.max(wp.abs(p_loc[1]), wp.abs(p_loc[2]))
+            # Exact early out: the bounding sphere misses the ring (in front, behind, outside it, or well
+            # inside the opening).
+            if (
+                wp.abs(p_loc[0]) < frames.half_depth + radius
+                and ring < frames.outer + radius
+                and ring > frames.inner - radius
+            ):
+                p_old = rg_t * (p_start - frames.pos[f])
+                ext = world_extent(rg_t * rot, veh.half_extents)
+                for k in range(4):
+                    c = frames.bar_center[k]
+                    hb = frames.bar_half[k] + ext
+                    d = p_loc - c
+                    o = wp.vec3(hb[0] - wp.abs(d[0]), hb[1] - wp.abs(d[1]), hb[2] - wp.abs(d[2]))
+                    if hit == 0 and o[0] > 0.0 and o[1] > 0.0 and o[2] > 0.0:
+                        axis = int(0)
+                        if o[1] < o[axis]:
+                            axis = 1
+                        if o[2] < o[axis]:
+                            axis = 2
+                        side = wp.sign(p_old[axis] - c[axis])
+                        if p_old[axis] == c[axis]:
+                            side = wp.sign(d[axis])
+                        n_loc = wp.vec3(0.0)
+                        n_loc[axis] = side
+                        p_loc[axis] = c[axis] + side * hb[axis]
+                        p = frames.pos[f] + rg * p_loc
+                        v = rg * resolve_contact(n_loc, veh.friction, rg_t * v)
+                        hit = 1
+    return p, v, hit
+
+
 @wp.kernel
 def step_policy(
     veh: Vehicle,
@@ -140,16 +225,7 @@ def step_policy(
     gravity = wp.vec3(0.0, 0.0, -veh.gravity)
     half = veh.half_extents
 
-    # Broad phase, once per policy step: frames whose solid ring the body could reach within this step
-    # (body bounding sphere plus the distance it can fly, with a margin for acceleration).
-    radius = wp.length(half)
-    reach = wp.length(v) * dt * float(veh.decimation) * 1.1 + radius + 0.1
-    near_mask = int(0)
-    for f in range(frames.count):
-        d0 = wp.transpose(frames.rot[f]) * (p - frames.pos[f])
-        ring = wp.max(wp.abs(d0[1]), wp.abs(d0[2]))
-        if wp.abs(d0[0]) < frames.half_depth + reach and ring < frames.outer + reach and ring > frames.inner - reach:
-            near_mask = near_mask | (1 << f)
+    near_mask = near_frames(veh, frames, p, v)
 
     touched = int(0)
     rot = wp.quat_to_matrix(q)  # body → world, kept in step with q
@@ -201,48 +277,9 @@ def step_policy(
         q = q * (1.0 / wp.length(q))
         rot = wp.quat_to_matrix(q)
 
-        # Narrow phase against the bars of nearby frames: the body box against each bar as boxes
-        # separated along the bar's axes (gate frame). The first overlapping bar is resolved along its
-        # axis of least penetration, toward the side the body came from, so fast bodies never tunnel.
         if near_mask != 0:
-            hit = int(0)
-            for f in range(frames.count):
-                if hit == 0 and (near_mask & (1 << f)) != 0:
-                    rg = frames.rot[f]
-                    rg_t = wp.transpose(rg)
-                    p_loc = rg_t * (p - frames.pos[f])
-                    ring = wp.max(wp.abs(p_loc[1]), wp.abs(p_loc[2]))
-                    # Exact early out: the bounding sphere misses the ring (in front, behind, outside it, or
-                    # well inside the opening).
-                    if (
-                        wp.abs(p_loc[0]) < frames.half_depth + radius
-                        and ring < frames.outer + radius
-                        and ring > frames.inner - radius
-                    ):
-                        p_old = rg_t * (p_start - frames.pos[f])
-                        ext = world_extent(rg_t * rot, half)
-                        for b in range(4):
-                            c = frames.bar_center[b]
-                            hb = frames.bar_half[b] + ext
-                            d = p_loc - c
-                            o = wp.vec3(hb[0] - wp.abs(d[0]), hb[1] - wp.abs(d[1]), hb[2] - wp.abs(d[2]))
-                            if hit == 0 and o[0] > 0.0 and o[1] > 0.0 and o[2] > 0.0:
-                                axis = int(0)
-                                if o[1] < o[axis]:
-                                    axis = 1
-                                if o[2] < o[axis]:
-                                    axis = 2
-                                side = wp.sign(p_old[axis] - c[axis])
-                                if p_old[axis] == c[axis]:
-                                    side = wp.sign(d[axis])
-                                n_loc = wp.vec3(0.0)
-                                n_loc[axis] = side
-                                p_loc[axis] = c[axis] + side * hb[axis]
-                                p = frames.pos[f] + rg * p_loc
-                                v = rg * resolve_contact(n_loc, veh.friction, rg_t * v)
-                                hit = 1
-            if hit != 0:
-                touched = 1
+            p, v, hit = collide_frames(veh, frames, near_mask, p_start, p, v, rot)
+            touched = touched | hit
 
         # Ground plane z = 0: the lowest point of the box stays at or above it.
         ext_z = wp.abs(rot[2, 0]) * half[0] + wp.abs(rot[2, 1]) * half[1] + wp.abs(rot[2, 2]) * half[2]
@@ -263,3 +300,365 @@ def step_policy(
     prev_rate[tid] = w_prev
     contact[tid] = touched
     contact_count[tid] = contact_count[tid] + touched
+
+
+# ---------------------------------------------------------------------------------------------------------
+# CPU variant: eight environments per thread, each scalar of the model held in an 8-lane vector.
+#
+# Warp's CPU backend runs threads one after another and does not vectorise across them; one drone's
+# substep is ~500 scalar instructions. Holding eight drones side by side in `Lanes` vectors lets the
+# compiler use SIMD for the same arithmetic. Branchy parts (collisions) fall back to per-lane scalar code,
+# shared with the kernel above. The math is the same as `step_policy`, operation for operation; the tests
+# compare both kernels and the eager-torch twin.
+# ---------------------------------------------------------------------------------------------------------
+
+LANES = wp.constant(8)
+Lanes = wp.types.vector(length=8, dtype=wp.float32)
+LaneInts = wp.types.vector(length=8, dtype=wp.int32)
+
+
+@wp.func(inline=True)
+def lanes_sqrt(a: Lanes) -> Lanes:
+    """Lane-wise √."""
+    r = Lanes()
+    for i in range(8):
+        r[i] = wp.sqrt(a[i])
+    return r
+
+
+@wp.func(inline=True)
+def lanes_clamp(a: Lanes, lo: float, hi: float) -> Lanes:
+    """Lane-wise clamp to [lo, hi]."""
+    r = Lanes()
+    for i in range(8):
+        r[i] = wp.clamp(a[i], lo, hi)
+    return r
+
+
+@wp.func(inline=True)
+def lanes_rotor_command(speed_sq: Lanes, motor_max: float) -> Lanes:
+    """Lane-wise `rotor_speed_command`."""
+    r = Lanes()
+    for i in range(8):
+        r[i] = wp.min(wp.sqrt(wp.max(speed_sq[i], 0.0)), motor_max)
+    return r
+
+
+@wp.func(inline=True)
+def lanes_abs(a: Lanes) -> Lanes:
+    """Lane-wise |a|."""
+    r = Lanes()
+    for i in range(8):
+        r[i] = wp.abs(a[i])
+    return r
+
+
+@wp.kernel
+def step_policy_lanes(
+    veh: Vehicle,
+    frames: Frames,
+    num_envs: int,
+    actions: wp.array(dtype=wp.vec4),
+    thrust_to_weight: wp.array(dtype=float),
+    drag_coef: wp.array(dtype=wp.vec3),
+    kp: wp.array(dtype=wp.vec3),
+    ki: wp.array(dtype=wp.vec3),
+    kd: wp.array(dtype=wp.vec3),
+    pos: wp.array(dtype=wp.vec3),
+    quat: wp.array2d(dtype=float),
+    lin_vel: wp.array(dtype=wp.vec3),
+    ang_vel: wp.array(dtype=wp.vec3),
+    motor_speeds: wp.array(dtype=wp.vec4),
+    rate_integral: wp.array(dtype=wp.vec3),
+    prev_rate: wp.array(dtype=wp.vec3),
+    contact: wp.array(dtype=wp.int32),
+    contact_count: wp.array(dtype=wp.int32),
+):
+    """Advance environments 8·tid … 8·tid+7 by one policy step; lanes past `num_envs` repeat the last
+    environment and are not stored.
+    """
+    tid = wp.tid()
+    base = tid * 8
+
+    # Gather: structure of arrays over the eight lanes.
+    px = Lanes()
+    py = Lanes()
+    pz = Lanes()
+    qw = Lanes()
+    qx = Lanes()
+    qy = Lanes()
+    qz = Lanes()
+    vx = Lanes()
+    vy = Lanes()
+    vz = Lanes()
+    wx = Lanes()
+    wy = Lanes()
+    wz = Lanes()
+    m0 = Lanes()
+    m1 = Lanes()
+    m2 = Lanes()
+    m3 = Lanes()
+    ix = Lanes()
+    iy = Lanes()
+    iz = Lanes()
+    ox = Lanes()  # previous measured rate
+    oy = Lanes()
+    oz = Lanes()
+    rdx = Lanes()  # rate targets
+    rdy = Lanes()
+    rdz = Lanes()
+    thrust_cmd = Lanes()
+    kdx = Lanes()  # drag coefficients
+    kdy = Lanes()
+    kdz = Lanes()
+    kpx = Lanes()
+    kpy = Lanes()
+    kpz = Lanes()
+    kix = Lanes()
+    kiy = Lanes()
+    kiz = Lanes()
+    gdx = Lanes()  # derivative gains
+    gdy = Lanes()
+    gdz = Lanes()
+    near = LaneInts()
+    touched = LaneInts()
+    for i in range(8):
+        e = wp.min(base + i, num_envs - 1)
+        p = pos[e]
+        px[i] = p[0]
+        py[i] = p[1]
+        pz[i] = p[2]
+        qw[i] = quat[e, 0]
+        qx[i] = quat[e, 1]
+        qy[i] = quat[e, 2]
+        qz[i] = quat[e, 3]
+        v = lin_vel[e]
+        vx[i] = v[0]
+        vy[i] = v[1]
+        vz[i] = v[2]
+        w = ang_vel[e]
+        wx[i] = w[0]
+        wy[i] = w[1]
+        wz[i] = w[2]
+        m = motor_speeds[e]
+        m0[i] = m[0]
+        m1[i] = m[1]
+        m2[i] = m[2]
+        m3[i] = m[3]
+        g = rate_integral[e]
+        ix[i] = g[0]
+        iy[i] = g[1]
+        iz[i] = g[2]
+        o = prev_rate[e]
+        ox[i] = o[0]
+        oy[i] = o[1]
+        oz[i] = o[2]
+        # Action a ∈ [−1, 1]⁴ (REFERENCE §2).
+        a = actions[e]
+        rdx[i] = wp.clamp(a[1], -1.0, 1.0) * veh.max_rate[0]
+        rdy[i] = wp.clamp(a[2], -1.0, 1.0) * veh.max_rate[1]
+        rdz[i] = wp.clamp(a[3], -1.0, 1.0) * veh.max_rate[2]
+        thrust_cmd[i] = (wp.clamp(a[0], -1.0, 1.0) + 1.0) * 0.5 * veh.mass * veh.gravity * thrust_to_weight[e]
+        c = drag_coef[e]
+        kdx[i] = c[0]
+        kdy[i] = c[1]
+        kdz[i] = c[2]
+        c = kp[e]
+        kpx[i] = c[0]
+        kpy[i] = c[1]
+        kpz[i] = c[2]
+        c = ki[e]
+        kix[i] = c[0]
+        kiy[i] = c[1]
+        kiz[i] = c[2]
+        c = kd[e]
+        gdx[i] = c[0]
+        gdy[i] = c[1]
+        gdz[i] = c[2]
+        near[i] = near_frames(veh, frames, p, v)
+        touched[i] = 0
+    any_near = int(0)
+    for i in range(8):
+        any_near = any_near | near[i]
+
+    dt = veh.sim_dt
+    inv_dt = 1.0 / dt
+    lim = veh.integral_limit
+    jx = veh.inertia[0]
+    jy = veh.inertia[1]
+    jz = veh.inertia[2]
+    mix = veh.speed_sq_mixer
+    tqx = veh.torque_x
+    tqy = veh.torque_y
+    tqz = veh.torque_z
+    half = veh.half_extents
+
+    # Rotation matrix of q (body → world), kept in step with q.
+    r00 = Lanes(1.0) - 2.0 * (wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz))
+    r01 = 2.0 * (wp.cw_mul(qx, qy) - wp.cw_mul(qw, qz))
+    r02 = 2.0 * (wp.cw_mul(qx, qz) + wp.cw_mul(qw, qy))
+    r10 = 2.0 * (wp.cw_mul(qx, qy) + wp.cw_mul(qw, qz))
+    r11 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qz, qz))
+    r12 = 2.0 * (wp.cw_mul(qy, qz) - wp.cw_mul(qw, qx))
+    r20 = 2.0 * (wp.cw_mul(qx, qz) - wp.cw_mul(qw, qy))
+    r21 = 2.0 * (wp.cw_mul(qy, qz) + wp.cw_mul(qw, qx))
+    r22 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy))
+
+    for _sub in range(veh.decimation):
+        # Rate PID: α = Kp·e + Ki·∫e − Kd·dω/dt.
+        ex = rdx - wx
+        ey = rdy - wy
+        ez = rdz - wz
+        ix = lanes_clamp(ix + ex * dt, -lim[0], lim[0])
+        iy = lanes_clamp(iy + ey * dt, -lim[1], lim[1])
+        iz = lanes_clamp(iz + ez * dt, -lim[2], lim[2])
+        mx = jx * (wp.cw_mul(kpx, ex) + wp.cw_mul(kix, ix) - wp.cw_mul(gdx, (wx - ox) * inv_dt))
+        my = jy * (wp.cw_mul(kpy, ey) + wp.cw_mul(kiy, iy) - wp.cw_mul(gdy, (wy - oy) * inv_dt))
+        mz = jz * (wp.cw_mul(kpz, ez) + wp.cw_mul(kiz, iz) - wp.cw_mul(gdz, (wz - oz) * inv_dt))
+        ox = wx
+        oy = wy
+        oz = wz
+
+        # Mixer (A⁻¹/k_eta) → rotor speed commands → first-order motor lag.
+        c0 = lanes_rotor_command(
+            mix[0, 0] * thrust_cmd + mix[0, 1] * mx + mix[0, 2] * my + mix[0, 3] * mz, veh.motor_max
+        )
+        c1 = lanes_rotor_command(
+            mix[1, 0] * thrust_cmd + mix[1, 1] * mx + mix[1, 2] * my + mix[1, 3] * mz, veh.motor_max
+        )
+        c2 = lanes_rotor_command(
+            mix[2, 0] * thrust_cmd + mix[2, 1] * mx + mix[2, 2] * my + mix[2, 3] * mz, veh.motor_max
+        )
+        c3 = lanes_rotor_command(
+            mix[3, 0] * thrust_cmd + mix[3, 1] * mx + mix[3, 2] * my + mix[3, 3] * mz, veh.motor_max
+        )
+        m0 = m0 + (c0 - m0) * veh.dt_over_tau
+        m1 = m1 + (c1 - m1) * veh.dt_over_tau
+        m2 = m2 + (c2 - m2) * veh.dt_over_tau
+        m3 = m3 + (c3 - m3) * veh.dt_over_tau
+
+        # Rotor forces f_i = k_eta·ω_i², thrust and torques through the rows of A.
+        f0 = veh.k_eta * wp.cw_mul(m0, m0)
+        f1 = veh.k_eta * wp.cw_mul(m1, m1)
+        f2 = veh.k_eta * wp.cw_mul(m2, m2)
+        f3 = veh.k_eta * wp.cw_mul(m3, m3)
+        thrust = f0 + f1 + f2 + f3
+        tx = tqx[0] * f0 + tqx[1] * f1 + tqx[2] * f2 + tqx[3] * f3
+        ty = tqy[0] * f0 + tqy[1] * f1 + tqy[2] * f2 + tqy[3] * f3
+        tz = tqz[0] * f0 + tqz[1] * f1 + tqz[2] * f2 + tqz[3] * f3
+
+        # Body-frame drag −(Σω)·K⊙(Rᵀv), then world acceleration R·F/m + g.
+        vbx = wp.cw_mul(r00, vx) + wp.cw_mul(r10, vy) + wp.cw_mul(r20, vz)
+        vby = wp.cw_mul(r01, vx) + wp.cw_mul(r11, vy) + wp.cw_mul(r21, vz)
+        vbz = wp.cw_mul(r02, vx) + wp.cw_mul(r12, vy) + wp.cw_mul(r22, vz)
+        msum = m0 + m1 + m2 + m3
+        fbx = -wp.cw_mul(msum, wp.cw_mul(kdx, vbx))
+        fby = -wp.cw_mul(msum, wp.cw_mul(kdy, vby))
+        fbz = thrust - wp.cw_mul(msum, wp.cw_mul(kdz, vbz))
+        ax = (wp.cw_mul(r00, fbx) + wp.cw_mul(r01, fby) + wp.cw_mul(r02, fbz)) * veh.inv_mass
+        ay = (wp.cw_mul(r10, fbx) + wp.cw_mul(r11, fby) + wp.cw_mul(r12, fbz)) * veh.inv_mass
+        az = (wp.cw_mul(r20, fbx) + wp.cw_mul(r21, fby) + wp.cw_mul(r22, fbz)) * veh.inv_mass - Lanes(veh.gravity)
+
+        # J·ω̇ = τ − ω × (J·ω).
+        hx = jx * wx
+        hy = jy * wy
+        hz = jz * wz
+        wdx = (tx - (wp.cw_mul(wy, hz) - wp.cw_mul(wz, hy))) * veh.inv_inertia[0]
+        wdy = (ty - (wp.cw_mul(wz, hx) - wp.cw_mul(wx, hz))) * veh.inv_inertia[1]
+        wdz = (tz - (wp.cw_mul(wx, hy) - wp.cw_mul(wy, hx))) * veh.inv_inertia[2]
+
+        # Semi-implicit Euler.
+        sx = px
+        sy = py
+        sz = pz
+        vx = vx + ax * dt
+        vy = vy + ay * dt
+        vz = vz + az * dt
+        px = px + vx * dt
+        py = py + vy * dt
+        pz = pz + vz * dt
+        wx = wx + wdx * dt
+        wy = wy + wdy * dt
+        wz = wz + wdz * dt
+
+        # q ← normalise(q + dt/2 · q ⊗ (0, ω)).
+        h = 0.5 * dt
+        dqw = -(wp.cw_mul(qx, wx) + wp.cw_mul(qy, wy) + wp.cw_mul(qz, wz))
+        dqx = wp.cw_mul(qw, wx) + wp.cw_mul(qy, wz) - wp.cw_mul(qz, wy)
+        dqy = wp.cw_mul(qw, wy) + wp.cw_mul(qz, wx) - wp.cw_mul(qx, wz)
+        dqz = wp.cw_mul(qw, wz) + wp.cw_mul(qx, wy) - wp.cw_mul(qy, wx)
+        qw = qw + h * dqw
+        qx = qx + h * dqx
+        qy = qy + h * dqy
+        qz = qz + h * dqz
+        norm_sq = wp.cw_mul(qw, qw) + wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz)
+        n = wp.cw_div(Lanes(1.0), lanes_sqrt(norm_sq))
+        qw = wp.cw_mul(qw, n)
+        qx = wp.cw_mul(qx, n)
+        qy = wp.cw_mul(qy, n)
+        qz = wp.cw_mul(qz, n)
+        r00 = Lanes(1.0) - 2.0 * (wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz))
+        r01 = 2.0 * (wp.cw_mul(qx, qy) - wp.cw_mul(qw, qz))
+        r02 = 2.0 * (wp.cw_mul(qx, qz) + wp.cw_mul(qw, qy))
+        r10 = 2.0 * (wp.cw_mul(qx, qy) + wp.cw_mul(qw, qz))
+        r11 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qz, qz))
+        r12 = 2.0 * (wp.cw_mul(qy, qz) - wp.cw_mul(qw, qx))
+        r20 = 2.0 * (wp.cw_mul(qx, qz) - wp.cw_mul(qw, qy))
+        r21 = 2.0 * (wp.cw_mul(qy, qz) + wp.cw_mul(qw, qx))
+        r22 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy))
+
+        # Gate frames, per lane (rare: only lanes whose broad phase found a frame within reach).
+        if any_near != 0:
+            for i in range(8):
+                if near[i] != 0:
+                    rot = wp.mat33(r00[i], r01[i], r02[i], r10[i], r11[i], r12[i], r20[i], r21[i], r22[i])
+                    p_new, v_new, hit = collide_frames(
+                        veh,
+                        frames,
+                        near[i],
+                        wp.vec3(sx[i], sy[i], sz[i]),
+                        wp.vec3(px[i], py[i], pz[i]),
+                        wp.vec3(vx[i], vy[i], vz[i]),
+                        rot,
+                    )
+                    if hit != 0:
+                        px[i] = p_new[0]
+                        py[i] = p_new[1]
+                        pz[i] = p_new[2]
+                        vx[i] = v_new[0]
+                        vy[i] = v_new[1]
+                        vz[i] = v_new[2]
+                        touched[i] = 1
+
+        # Ground plane: lowest point of the box at or above z = 0.
+        ext_z = lanes_abs(r20) * half[0] + lanes_abs(r21) * half[1] + lanes_abs(r22) * half[2]
+        # Branch-free (lanes on the ground are common): `resolve_contact` with the normal +z written out.
+        for i in range(8):
+            below = pz[i] < ext_z[i]
+            into = below and vz[i] < 0.0
+            speed_t = wp.sqrt(vx[i] * vx[i] + vy[i] * vy[i])
+            scale = wp.where(
+                speed_t > 1.0e-9, wp.max(speed_t + veh.friction * vz[i], 0.0) / wp.max(speed_t, 1.0e-9), 1.0
+            )
+            vx[i] = wp.where(into, vx[i] * scale, vx[i])
+            vy[i] = wp.where(into, vy[i] * scale, vy[i])
+            vz[i] = wp.where(into, 0.0, vz[i])
+            pz[i] = wp.where(below, ext_z[i], pz[i])
+            touched[i] = touched[i] | wp.where(below, 1, 0)
+
+    # Scatter.
+    for i in range(8):
+        e = base + i
+        if e < num_envs:
+            pos[e] = wp.vec3(px[i], py[i], pz[i])
+            quat[e, 0] = qw[i]
+            quat[e, 1] = qx[i]
+            quat[e, 2] = qy[i]
+            quat[e, 3] = qz[i]
+            lin_vel[e] = wp.vec3(vx[i], vy[i], vz[i])
+            ang_vel[e] = wp.vec3(wx[i], wy[i], wz[i])
+            motor_speeds[e] = wp.vec4(m0[i], m1[i], m2[i], m3[i])
+            rate_integral[e] = wp.vec3(ix[i], iy[i], iz[i])
+            prev_rate[e] = wp.vec3(ox[i], oy[i], oz[i])
+            contact[e] = touched[i]
+            contact_count[e] = contact_count[e] + touched[i]

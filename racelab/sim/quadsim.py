@@ -1,5 +1,9 @@
 """`QuadSim`: N Crazyflie quadrotors on one device, stepped by one fused Warp kernel per policy step.
 
+On CUDA the kernel runs one environment per thread (replayed as a captured CUDA graph); on the CPU an
+8-lane variant runs eight environments per thread so that the compiler can use SIMD. Both compute the same
+model operation for operation.
+
 Model (REFERENCE §1–2), per physics substep (dt = 0.002 s, 10 per policy step):
 
 1. rate PID on the body rates: e = ω_des − ω; ∫e += e·dt (clamped); α = Kp·e + Ki·∫e − Kd·dω/dt, where
@@ -124,6 +128,7 @@ class QuadSim:
         params: VehicleParams | None = None,
         env_params: EnvParams | None = None,
         use_cuda_graph: bool = True,
+        cpu_lanes: bool = True,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1 (got {num_envs})")
@@ -166,6 +171,9 @@ class QuadSim:
         self.gate_corners = torch.as_tensor(self.track.corners, dtype=torch.float32, device=self.device)
         self._step_inputs = self._bind_step()
         self._use_graph = use_cuda_graph and self.device.type == "cuda"
+        # On the CPU the 8-lane kernel is the fast one; the one-environment-per-thread kernel (the CUDA
+        # kernel) stays available on the CPU for tests that compare the two.
+        self._lanes = cpu_lanes and self.device.type == "cpu"
         self._graph = None
 
     # ------------------------------------------------------------------ construction helpers
@@ -271,7 +279,7 @@ class QuadSim:
             raise ValueError(f"actions must have shape ({self.num_envs}, 4), got {tuple(actions.shape)}")
         self._actions.copy_(actions)
         if not self._use_graph:
-            wp.launch(kernels.step_policy, dim=self.num_envs, inputs=self._step_inputs, device=self.wp_device)
+            self._launch()
             return
         # Warp works on its own stream; order it after torch's pending work (the action copy) and make
         # torch wait for the step before it reads the state.
@@ -280,12 +288,18 @@ class QuadSim:
         warp_stream.wait_stream(torch_stream)
         if self._graph is None:
             with wp.ScopedCapture(device=self.wp_device, stream=warp_stream) as capture:
-                wp.launch(
-                    kernels.step_policy, dim=self.num_envs, inputs=self._step_inputs, device=self.wp_device
-                )
+                self._launch()
             self._graph = capture.graph
         wp.capture_launch(self._graph, stream=warp_stream)
         torch_stream.wait_stream(warp_stream)
+
+    def _launch(self) -> None:
+        if self._lanes:
+            # CPU: eight environments per thread in SIMD lanes (see kernels.step_policy_lanes).
+            args = [*self._step_inputs[:2], self.num_envs, *self._step_inputs[2:]]
+            wp.launch(kernels.step_policy_lanes, dim=(self.num_envs + 7) // 8, inputs=args, device=self.wp_device)
+        else:
+            wp.launch(kernels.step_policy, dim=self.num_envs, inputs=self._step_inputs, device=self.wp_device)
 
     def gate_frame_positions(self, gate_ids: torch.Tensor | int) -> torch.Tensor:
         """Each drone's position in the frame of gate `gate_ids[i]`: R_gᵀ (p − p_g).

@@ -70,3 +70,21 @@ def test_cuda_matches_cpu(device, graph):
     same = (cpu.contact_count == gpu.contact_count.cpu())
     assert torch.allclose(cpu.pos[same], gpu.pos.cpu()[same], atol=5e-3)
     assert torch.allclose(cpu.quat[same], gpu.quat.cpu()[same], atol=5e-3)
+
+
+@pytest.mark.parametrize("num_envs", [13, 64])
+def test_cpu_lane_kernel_matches_the_one_env_per_thread_kernel(num_envs):
+    """The CPU's 8-lane kernel against the kernel CUDA runs (here on the CPU), including a partial lane."""
+    state, actions = random_flights(num_envs, seed=21)
+    lanes = QuadSim(num_envs=num_envs)
+    plain = QuadSim(num_envs=num_envs, cpu_lanes=False)
+    lanes.set_state(**state)
+    plain.set_state(**state)
+    for a in actions:
+        lanes.step(a)
+        plain.step(a)
+    assert int(plain.contact_count.sum()) > 0
+    assert torch.equal(lanes.contact_count, plain.contact_count)
+    assert torch.allclose(lanes.pos, plain.pos, atol=2e-3)
+    assert torch.allclose(lanes.quat, plain.quat, atol=1e-3)
+    assert torch.allclose(lanes.motor_speeds, plain.motor_speeds, rtol=1e-3, atol=1.0)
