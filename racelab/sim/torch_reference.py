@@ -14,20 +14,8 @@ import torch
 
 from racelab.sim.params import EnvParams, VehicleParams
 from racelab.sim.quadsim import _FRICTION, frame_bars
+from racelab.sim.rotations import quat_to_matrix
 from racelab.sim.track import Track
-
-
-def quat_to_matrix(q: torch.Tensor) -> torch.Tensor:
-    """(w, x, y, z) quaternions → rotation matrices. Shape: (N, 4) → (N, 3, 3)."""
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(*q.shape[:-1], 3, 3)
 
 
 def quat_mul(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from racelab.sim import QuadSim, VehicleParams
-from racelab.sim.torch_reference import quat_to_matrix
+from racelab.sim.rotations import quat_to_matrix
 
 from .helpers import OPEN_AIR, action, hovering
 

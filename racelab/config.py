@@ -1,0 +1,265 @@
+"""Experiment configuration: YAML files validated by typed, documented pydantic models.
+
+`RaceConfig` is one experiment: the racing task (`env`), PPO (`ppo`) and the run (`train`). Defaults are
+the seed paper's final configuration (tables I, III, IV, V); `experiments/racing.yaml` writes it out.
+An unknown key or a bad value is an error naming the file, the key and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+
+class RewardConfig(_Model):
+    """Reward terms and weights (seed table I and section II). A weight of 0 switches a term off."""
+
+    w_gate: float = Field(55.0, description="Gate-pass bonus weight w_gate (sparse, eq. 4).")
+    w_prog: float = Field(15.0, description="Progress reward weight w_prog (dense, eqs. 2–3).")
+    w_time: float = Field(-0.08, description="Per-step time penalty weight w_time (r_time = 1).")
+    c_death: float = Field(-80.0, description="Death cost c_death: replaces the reward on a failure step.")
+    sigma_d: float = Field(3.0, gt=0, description="Distance scale σ_d [m] of the global progress G (eq. 2).")
+    progress: Literal["global", "projection"] = Field(
+        "global",
+        description="'global': G = n_passed + 1 − tanh(d/σ_d) (eq. 2); 'projection': advancement along the "
+        "segment between the previous and the target gate centre (the paper's first attempt, Song et al.).",
+    )
+    clip_tight_pair_progress: bool = Field(
+        True, description="Clip negative progress increments to 0 while the target is the second gate of a "
+        "tight same-direction pair (powerloop gates 2→3)."
+    )
+    w_speed: float = Field(0.0, description="Speed bonus tanh(|v|/speed_scale) weight (ablated; paper: off).")
+    speed_scale: float = Field(3.0, gt=0, description="Speed scale of the speed bonus [m/s].")
+    w_smooth: float = Field(
+        0.0, le=0, description="Action smoothness penalty weight on ‖a_t − a_{t−1}‖² (≤ 0; paper: off)."
+    )
+    w_crash: float = Field(
+        0.0, le=0, description="Crash penalty weight on a contact after termination.crash_warmup_steps (≤ 0; "
+        "paper: off)."
+    )
+    w_entry: float = Field(
+        0.0, ge=0, description="One-time entry half-plane bonus before a tight same-direction pair (paper: off)."
+    )
+    entry_threshold: float = Field(0.15, description="Gate-frame x [m] that counts as back on the approach side.")
+
+
+class TerminationConfig(_Model):
+    """Deaths and time-outs (REFERENCE §4)."""
+
+    z_max: float = Field(3.0, description="Death above this height [m].")
+    z_min: float = Field(0.1, description="Death below this height [m] once `z_min_after_s` has passed.")
+    z_min_after_s: float = Field(1.5, ge=0, description="Grace time for take-off [s].")
+    crash_warmup_steps: int = Field(100, ge=0, description="Contacts count only after this many policy steps.")
+    crash_threshold: int = Field(
+        100, ge=1, description="Death once the number of policy steps with a contact (after the warm-up) exceeds this."
+    )
+    wrong_way: bool = Field(False, description="Training only: death when a gate is passed the wrong way.")
+    episode_length_s: float = Field(30.0, gt=0, description="Time-out [s] (1500 policy steps).")
+
+
+class CurriculumStage(_Model):
+    """One stage of the reset curriculum (seed table III)."""
+
+    until: float = Field(gt=0, le=1, description="The stage holds while ρ < until (ρ = iteration / iterations).")
+    unlocked: int = Field(ge=1, description="Reset gates {0, …, unlocked − 1} are allowed.")
+    p0: float = Field(ge=0, le=1, description="Probability of a gate-0 (take-off) reset.")
+
+
+def _table_iii() -> list[CurriculumStage]:
+    return [
+        CurriculumStage(until=0.05, unlocked=1, p0=1.00),
+        CurriculumStage(until=0.12, unlocked=2, p0=0.55),
+        CurriculumStage(until=0.25, unlocked=4, p0=0.45),
+        CurriculumStage(until=0.50, unlocked=6, p0=0.40),
+        CurriculumStage(until=1.00, unlocked=7, p0=0.35),
+    ]
+
+
+class MidLoopConfig(_Model):
+    """Powerloop mid-loop reset branch (seed section IV)."""
+
+    enabled: bool = Field(True, description="Use the branch (only on tracks with a tight same-direction pair).")
+    start: float = Field(0.10, ge=0, le=1, description="The branch opens once ρ > start.")
+    full_at: float = Field(0.25, ge=0, le=1, description="Its share ramps linearly to `fraction` at this ρ.")
+    fraction: float = Field(0.30, ge=0, le=1, description="Largest share of resets given to the branch.")
+    theta_max_early: float = Field(2 * math.pi / 3, description="ϑ_max [rad] while ρ < theta_switch.")
+    theta_max: float = Field(math.pi, description="ϑ_max [rad] from theta_switch on.")
+    theta_switch: float = Field(0.25, ge=0, le=1, description="ρ at which ϑ_max grows.")
+    height_base: float = Field(0.8, description="z = height_base + height_span·α ± height_noise [m].")
+    height_span: float = Field(1.5, description="See height_base [m].")
+    height_noise: float = Field(0.15, ge=0, description="See height_base [m].")
+    speed: float = Field(2.0, ge=0, description="v_loop = speed·(1 − speed_drop·α) ± speed_noise [m/s].")
+    speed_drop: float = Field(0.7, ge=0, le=1, description="See speed.")
+    speed_noise: float = Field(0.3, ge=0, description="See speed [m/s].")
+
+
+class CurriculumConfig(_Model):
+    """Reset curriculum driven by the training progress ratio ρ (seed table III)."""
+
+    enabled: bool = Field(True, description="Off: every reset is a take-off reset at gate 0.")
+    stages: list[CurriculumStage] = Field(default_factory=_table_iii, description="Stages in order of ρ.")
+    midloop: MidLoopConfig = Field(default_factory=MidLoopConfig, description="Mid-loop reset branch.")
+
+    @model_validator(mode="after")
+    def _stages_cover_rho(self) -> CurriculumConfig:
+        ends = [s.until for s in self.stages]
+        if not ends or ends != sorted(ends) or ends[-1] != 1.0:
+            raise ValueError("curriculum.stages: 'until' must increase and the last stage must end at 1.0")
+        return self
+
+
+class ResetConfig(_Model):
+    """Placement of gate resets (seed section IV) and of race starts (REFERENCE §5)."""
+
+    distance: tuple[float, float] = Field((0.5, 3.0), description="Distance behind the gate along its normal [m].")
+    lateral: float = Field(1.0, ge=0, description="Lateral offset U(−lateral, lateral) [m].")
+    height_noise: float = Field(0.3, ge=0, description="Height noise U(±) around the gate centre [m].")
+    attitude_noise: tuple[float, float, float] = Field(
+        (0.1, 0.1, 0.2), description="Roll, pitch, yaw noise U(±) around facing the gate [rad]."
+    )
+    speed: tuple[float, float] = Field((1.5, 4.0), description="Mid-track resets: speed along −n [m/s].")
+    start_height: float = Field(0.05, gt=0, description="Race start height (on the ground) [m].")
+
+
+class RangeFactor(_Model):
+    """A multiplicative range U(low, high) applied to a nominal value."""
+
+    low: float = Field(gt=0)
+    high: float = Field(gt=0)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> RangeFactor:
+        if self.low > self.high:
+            raise ValueError(f"low ({self.low}) must not exceed high ({self.high})")
+        return self
+
+
+def _rf(lo: float, hi: float) -> Any:
+    return Field(default_factory=lambda: RangeFactor(low=lo, high=hi))
+
+
+class RandomizationConfig(_Model):
+    """Per-environment domain randomisation (seed table IV); factors multiply the nominal values."""
+
+    enabled: bool = Field(True, description="Randomise at construction (training); evaluations set it per protocol.")
+    thrust_to_weight: RangeFactor = _rf(0.95, 1.05)
+    drag_xy: RangeFactor = _rf(0.5, 2.0)
+    drag_z: RangeFactor = _rf(0.5, 2.0)
+    kp_roll_pitch: RangeFactor = _rf(0.85, 1.15)
+    ki_roll_pitch: RangeFactor = _rf(0.85, 1.15)
+    kd_roll_pitch: RangeFactor = _rf(0.7, 1.3)
+    kp_yaw: RangeFactor = _rf(0.85, 1.15)
+    ki_yaw: RangeFactor = _rf(0.85, 1.15)
+
+
+class EnvConfig(_Model):
+    """The racing task."""
+
+    track: str = Field("powerloop", description="Track name (experiments/tracks) or YAML path.")
+    num_envs: int = Field(4096, ge=1, description="Parallel environments.")
+    privileged_critic: bool = Field(True, description="Critic also sees body rates and world position (42-D).")
+    reward: RewardConfig = Field(default_factory=RewardConfig)
+    termination: TerminationConfig = Field(default_factory=TerminationConfig)
+    curriculum: CurriculumConfig = Field(default_factory=CurriculumConfig)
+    resets: ResetConfig = Field(default_factory=ResetConfig)
+    randomization: RandomizationConfig = Field(default_factory=RandomizationConfig)
+
+
+class PPOConfig(_Model):
+    """PPO and network hyper-parameters (seed table V), in rsl-rl-lib 5.x terms."""
+
+    learning_rate: float = Field(3e-4, gt=0)
+    schedule: Literal["adaptive", "fixed"] = "adaptive"
+    desired_kl: float = Field(0.01, gt=0)
+    clip_param: float = Field(0.2, gt=0)
+    gamma: float = Field(0.99, gt=0, le=1)
+    lam: float = Field(0.95, gt=0, le=1)
+    entropy_coef: float = Field(0.0, ge=0)
+    max_grad_norm: float = Field(1.0, gt=0)
+    value_loss_coef: float = Field(1.0, gt=0)
+    num_learning_epochs: int = Field(5, ge=1)
+    num_mini_batches: int = Field(4, ge=1)
+    num_steps_per_env: int = Field(24, ge=1, description="Rollout length per iteration.")
+    actor_hidden_dims: list[int] = Field(default_factory=lambda: [128, 128])
+    critic_hidden_dims: list[int] = Field(default_factory=lambda: [512, 256, 128, 128])
+    activation: str = "elu"
+    init_noise_std: float = Field(1.0, gt=0)
+    obs_normalization: bool = Field(True, description="Running mean/std normaliser on observations.")
+
+
+class TrainConfig(_Model):
+    """The run."""
+
+    iterations: int = Field(1500, ge=1, description="PPO iterations K (ρ = k / K drives the curriculum).")
+    seed: int = Field(0, description="Seeds torch, numpy, Python and the environment's generator.")
+    device: str = Field("cpu", description="cpu or cuda[:N].")
+    save_interval: int = Field(100, ge=1, description="Checkpoint every this many iterations.")
+
+
+class RaceConfig(_Model):
+    """One experiment."""
+
+    name: str = Field("racing", description="Experiment name.")
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    ppo: PPOConfig = Field(default_factory=PPOConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+
+
+class ConfigError(ValueError):
+    """A configuration file or override is invalid."""
+
+
+def _format_errors(exc: ValidationError) -> str:
+    parts = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err["loc"])
+        msg = err["msg"]
+        if err["type"] == "extra_forbidden":
+            msg = "unknown key"
+        elif err["type"] == "literal_error":
+            msg = f"{msg} (got {err.get('input')!r})"
+        parts.append(f"{loc}: {msg}")
+    return "; ".join(parts)
+
+
+def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RaceConfig:
+    """Load an experiment YAML; `overrides` maps dotted keys ("env.num_envs") to values."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {path} does not exist")
+    try:
+        raw = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    for key, value in (overrides or {}).items():
+        apply_override(raw, key, value)
+    try:
+        return RaceConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: {_format_errors(exc)}") from exc
+
+
+def apply_override(raw: dict, dotted: str, value: Any) -> None:
+    """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way)."""
+    node = raw
+    keys = dotted.split(".")
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"override {dotted!r}: {k!r} is not a mapping")
+    node[keys[-1]] = value
+
+
+def dump_config(cfg: RaceConfig, path: str | Path) -> None:
+    """Write the fully resolved configuration as YAML."""
+    Path(path).write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
