@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import typer
 
@@ -54,6 +55,84 @@ def bench_sim(
             f"{r.baseline_substeps_per_s:14.4g} substeps/s"
         )
         typer.echo(f"speed-up        {r.speedup:.1f}×")
+
+
+def _overrides(device: str | None, envs: int | None, iterations: int | None, seed: int | None) -> dict:
+    out: dict = {}
+    if device is not None:
+        out["train.device"] = device
+    if envs is not None:
+        out["env.num_envs"] = envs
+    if iterations is not None:
+        out["train.iterations"] = iterations
+    if seed is not None:
+        out["train.seed"] = seed
+    return out
+
+
+def _fail(message: str) -> None:
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(2)
+
+
+@app.command()
+def train(
+    config: Path = typer.Option(Path("experiments/racing.yaml"), help="Experiment YAML."),
+    device: str = typer.Option(None, help="cpu or cuda[:N] (default: the config's train.device)."),
+    envs: int = typer.Option(None, min=1, help="Number of environments (env.num_envs)."),
+    iterations: int = typer.Option(None, min=1, help="PPO iterations (train.iterations)."),
+    seed: int = typer.Option(None, help="Seed (train.seed)."),
+    run_dir: Path = typer.Option(None, help="Run directory (default runs/<name>-s<seed>)."),
+    resume: Path = typer.Option(None, help="Resume the run in this directory from its last checkpoint."),
+) -> None:
+    """Train a racing policy with rsl-rl-lib's PPO; checkpoints, metrics and TensorBoard logs in the run dir."""
+    from racelab.config import ConfigError, load_config
+    from racelab.train.trainer import train as run_training
+
+    overrides = _overrides(device, envs, iterations, seed)
+    try:
+        if resume is not None:
+            cfg = load_config(resume / "config.yaml", overrides)
+            target = resume
+        else:
+            cfg = load_config(config, overrides)
+            target = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
+        summary = run_training(cfg, target, resume=resume is not None)
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
+        _fail(str(exc))
+    typer.echo(
+        f"done: {summary['iterations']} iterations in {summary['wall_s']:.1f} s "
+        f"({summary['steps_per_s']:.0f} env steps/s on {summary['device_name']}); run in {target}"
+    )
+
+
+@app.command("eval")
+def eval_policy(
+    path: Path = typer.Argument(..., help="Run directory, policy folder or policy .pt file."),
+    protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
+    envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
+    seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
+    device: str = typer.Option("cpu", help="cpu or cuda[:N]."),
+    trajectories: Path = typer.Option(
+        None, help="Write flown positions per step (.npz); default PATH/eval-<protocol>.npz."
+    ),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
+) -> None:
+    """Fly a policy by a named lap-time protocol and print its times."""
+    from racelab.config import ConfigError
+    from racelab.train.evaluate import PROTOCOLS, evaluate, format_table
+
+    if protocol not in PROTOCOLS:
+        raise typer.BadParameter(f"{protocol!r}: choose one of {', '.join(PROTOCOLS)}", param_hint="--protocol")
+    if trajectories is None:
+        folder = path if path.is_dir() else path.parent
+        trajectories = folder / f"eval-{protocol}.npz"
+    try:
+        result = evaluate(path, protocol=protocol, num_envs=envs, seed=seed, device=device,
+                          trajectory_path=trajectories)
+    except (ConfigError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
 
 
 def main() -> None:

@@ -46,7 +46,8 @@ class StepTransition:
 
 def reward_progress(t: StepTransition, *, clip_tight_pair: bool) -> torch.Tensor:
     """r_prog = clamp(G(t) − G(t−1), −1, 1) (eq. 3); 0 on a gate-pass step (no double counting with the
-    gate bonus); negative increments clipped to 0 while flying the tight same-direction pair."""
+    gate bonus); negative increments clipped to 0 while flying the tight same-direction pair.
+    """
     r = t.progress_delta.clamp(-1.0, 1.0)
     if clip_tight_pair:
         r = torch.where(t.tight_pair, r.clamp(min=0.0), r)
@@ -80,13 +81,15 @@ def reward_crash(t: StepTransition) -> torch.Tensor:
 
 def reward_entry(t: StepTransition) -> torch.Tensor:
     """Ablated entry half-plane bonus: 1 once per lap when the drone is back on the approach side
-    (x_g > threshold) of the second gate of a tight same-direction pair."""
+    (x_g > threshold) of the second gate of a tight same-direction pair.
+    """
     return t.entry.float()
 
 
 def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: float = 3.0) -> list[int]:
     """Indices j of gates whose predecessor j−1 faces the same way and stands within `max_distance`
-    (powerloop: gate 3 after gate 2). Flying such a pair forces the drone away from the second gate."""
+    (powerloop: gate 3 after gate 2). Flying such a pair forces the drone away from the second gate.
+    """
     n = len(positions)
     out = []
     for j in range(n):
@@ -267,7 +270,8 @@ class RacingEnv(VecEnv):
     def _gate_starts(self, gates: torch.Tensor):
         """Seed section IV: 0.5–3.0 m behind gate g along its normal, lateral ±1 m, facing the gate with
         attitude noise. Gate 0 starts are race starts (on the ground, REFERENCE §5); later gates start in
-        the air at the gate's height ± 0.3 m with v0 ~ U(1.5, 4) m/s along −n and motors at hover."""
+        the air at the gate's height ± 0.3 m with v0 ~ U(1.5, 4) m/s along −n and motors at hover.
+        """
         rc = self.cfg.resets
         n = len(gates)
         normal = self.gate_normals[gates]
@@ -293,7 +297,8 @@ class RacingEnv(VecEnv):
         (α = 0) to the apex (α = 1); z = 0.8 + 1.5α ± 0.15 m, loop pitch ϑ = α·ϑ_max, speed
         v = 2(1 − 0.7α) ± 0.3 m/s along the loop. The loop lies in the plane of the pair's normal n and
         the vertical: leaving the first gate along −n, climbing, over the top along +n (upside down), down
-        on the approach side of the second gate. Laterally it drifts from the first gate to the second."""
+        on the approach side of the second gate. Laterally it drifts from the first gate to the second.
+        """
         m = self.cfg.curriculum.midloop
         j = self.loop_pair
         i = (j - 1) % self.num_gates
@@ -323,7 +328,8 @@ class RacingEnv(VecEnv):
 
     def _progress_measure(self, env_ids, target: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
         """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or the projection-based measure n_passed + s with
-        s ∈ [0, 1] the advancement along the segment from the previous gate to the target."""
+        s ∈ [0, 1] the advancement along the segment from the previous gate to the target.
+        """
         pos = self.sim.pos[env_ids]
         r = self.cfg.reward
         if r.progress == "global":
@@ -361,8 +367,8 @@ class RacingEnv(VecEnv):
             actions: Shape: (num_envs, 4), clamped to [−1, 1].
 
         Returns:
-            Observations, rewards (num_envs,), dones (num_envs,), extras with "time_outs" (num_envs,) and
-            "log" (scalars of the episodes that ended).
+            Observations, rewards (num_envs,), dones (num_envs,), extras with "time_outs" (num_envs,),
+            "gate_passed" (num_envs,) and "log" (scalars of the episodes that ended).
         """
         actions = actions.clamp(-1.0, 1.0)
         sim, cfg = self.sim, self.cfg
@@ -431,7 +437,8 @@ class RacingEnv(VecEnv):
         self.prev_actions = actions
 
         dones = died | time_out
-        extras = {"time_outs": time_out, "log": {}}
+        # "gate_passed": the crossing test fired this step (before any reset), for lap timing.
+        extras = {"time_outs": time_out, "gate_passed": passed, "log": {}}
         done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
         if len(done_ids) > 0:
             extras["log"] = self._episode_log(done_ids, died)

@@ -1,0 +1,1 @@
+"""Training (rsl_rl OnPolicyRunner), checkpoints, evaluation and lap timing."""

@@ -1,0 +1,230 @@
+"""Lap-time evaluation by named protocols (REFERENCE §6).
+
+- ``flying``: three flying laps, the seed's protocol: nominal dynamics, race start (one environment,
+  seed 42, as the course grader), time from the first pass of gate 0 to the pass of gate 0 that completes
+  lap 3 (3·N gate passes later).
+- ``race``: the same runs, timed from t = 0 at the race start to the 3·N-th gate pass.
+- ``robust``: many environments (default 1000), each with table-IV dynamics and its own race start;
+  success = three flying laps without death inside the 30 s episode; mean, median and best times.
+
+Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 fired).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+
+from racelab.config import RaceConfig, load_config
+from racelab.tasks import RacingEnv
+
+Protocol = Literal["flying", "race", "robust"]
+PROTOCOLS: tuple[str, ...] = ("flying", "race", "robust")
+DEFAULT_ENVS = {"flying": 1, "race": 1, "robust": 1000}
+DEFAULT_SEED = 42
+
+
+class LapTimer:
+    """Per-environment gate-pass bookkeeping of the first episode of every environment.
+
+    Feed it once per policy step (after `env.step`) with which environments passed a gate and which
+    episodes ended; later episodes (after the auto-reset) are ignored.
+    """
+
+    def __init__(self, num_envs: int, num_gates: int, dt: float, device: torch.device | str = "cpu") -> None:
+        self.num_gates = num_gates
+        self.dt = dt
+        self.laps_passes = 3 * num_gates  # gate passes in three laps
+        # Steps (1-based) of the first 3N+1 passes; −1 where not (yet) passed.
+        self.pass_steps = torch.full((num_envs, self.laps_passes + 1), -1, dtype=torch.long, device=device)
+        self.count = torch.zeros(num_envs, dtype=torch.long, device=device)
+        self.active = torch.ones(num_envs, dtype=torch.bool, device=device)
+        self.died = torch.zeros(num_envs, dtype=torch.bool, device=device)
+        self.end_step = torch.full((num_envs,), -1, dtype=torch.long, device=device)
+        self.step_index = 0
+
+    def update(self, passed: torch.Tensor, died: torch.Tensor, done: torch.Tensor) -> None:
+        """Record one step. Shapes: (num_envs,) bool each."""
+        self.step_index += 1
+        rec = passed & self.active & (self.count <= self.laps_passes)
+        idx = self.count.clamp(max=self.laps_passes)
+        rows = rec.nonzero(as_tuple=False).squeeze(-1)
+        self.pass_steps[rows, idx[rows]] = self.step_index
+        self.count += rec.long()
+        ended = done & self.active
+        self.died |= died & ended
+        self.end_step = torch.where(ended, self.step_index, self.end_step)
+        self.active &= ~done
+
+    def flying_times(self) -> torch.Tensor:
+        """Three flying laps per env [s]: pass 3N+1 − pass 1; NaN where not completed."""
+        done = self.pass_steps[:, self.laps_passes] >= 0
+        t = (self.pass_steps[:, self.laps_passes] - self.pass_steps[:, 0]).float() * self.dt
+        return torch.where(done, t, torch.nan)
+
+    def race_times(self) -> torch.Tensor:
+        """Race from the start per env [s]: the step of pass 3N; NaN where not completed."""
+        done = self.pass_steps[:, self.laps_passes - 1] >= 0
+        return torch.where(done, self.pass_steps[:, self.laps_passes - 1].float() * self.dt, torch.nan)
+
+
+@dataclass
+class EvalResult:
+    """What `platform eval --json` prints."""
+
+    protocol: str
+    three_lap_time_s: float | None  # flying: that run's time; robust: mean over successes
+    success_rate: float
+    gates_passed_mean: float
+    num_envs: int
+    seed: int
+    race_time_s: float | None = None
+    three_lap_time_median_s: float | None = None
+    three_lap_time_best_s: float | None = None
+    death_rate: float = 0.0
+    randomized_dynamics: bool = False
+    policy: str = ""
+    device: str = "cpu"
+    steps: int = 0
+    trajectories: str | None = None
+    per_env_three_lap_s: list[float | None] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        """Plain dict for JSON."""
+        return asdict(self)
+
+
+def _finite(values: torch.Tensor) -> list[float]:
+    return [float(v) for v in values.tolist() if v == v]
+
+
+class _Policy:
+    """A TorchScript actor (observation normaliser included): 36-D policy observation → 4 actions."""
+
+    def __init__(self, path: Path, device: torch.device) -> None:
+        self.module = torch.jit.load(str(path), map_location=device)
+        self.module.eval()
+
+    def __call__(self, obs) -> torch.Tensor:
+        with torch.inference_mode():
+            return self.module(obs["policy"])
+
+
+def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
+    """PATH is a run directory / policy folder (policy.pt + config.yaml) or a policy file (config.yaml beside
+    it, else the defaults).
+    """
+    path = Path(path)
+    if path.is_dir():
+        policy = path / "policy.pt"
+        config = path / "config.yaml"
+    else:
+        policy, config = path, path.parent / "config.yaml"
+    if not policy.is_file():
+        raise FileNotFoundError(f"no policy at {policy} (expected a run directory with policy.pt or a .pt file)")
+    cfg = load_config(config) if config.is_file() else RaceConfig()
+    return policy, cfg
+
+
+def evaluate(
+    path: str | Path,
+    *,
+    protocol: Protocol = "flying",
+    num_envs: int | None = None,
+    seed: int = DEFAULT_SEED,
+    device: str = "cpu",
+    record_envs: int = 16,
+    trajectory_path: str | Path | None = None,
+) -> EvalResult:
+    """Fly the policy at `path` by `protocol` and time its laps."""
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
+    policy_path, cfg = resolve_policy(path)
+    n = num_envs or DEFAULT_ENVS[protocol]
+    env_cfg = cfg.env.model_copy(deep=True)
+    env_cfg.num_envs = n
+    env_cfg.randomization.enabled = protocol == "robust"
+    env_cfg.termination.wrong_way = False  # a training aid, not part of the race rules
+    torch.manual_seed(seed)
+    if device == "cpu":
+        torch.set_flush_denormal(True)
+    env = RacingEnv(env_cfg, device=device, seed=seed, race_starts_only=True)
+    policy = _Policy(policy_path, env.device)
+    timer = LapTimer(n, env.num_gates, env.dt, env.device)
+    k = min(record_envs, n)
+    traj = [env.sim.pos[:k].cpu().clone()]
+    obs = env.get_observations()
+    for _ in range(env.max_episode_length):
+        obs, _, dones, extras = env.step(policy(obs))
+        timer.update(extras["gate_passed"], dones & ~extras["time_outs"], dones)
+        traj.append(torch.where(timer.active[:k, None], env.sim.pos[:k], torch.nan).cpu())
+        if not bool(timer.active.any()):
+            break
+
+    flying = timer.flying_times()
+    race = timer.race_times()
+    ok = ~torch.isnan(flying) & ~timer.died
+    times = _finite(torch.where(ok, flying, torch.nan))
+    result = EvalResult(
+        protocol=protocol,
+        three_lap_time_s=(statistics.mean(times) if protocol == "robust" else times[0]) if times else None,
+        success_rate=float(ok.float().mean()),
+        gates_passed_mean=float(timer.count.float().mean()),
+        num_envs=n,
+        seed=seed,
+        race_time_s=(statistics.mean(r) if (r := _finite(race)) else None),
+        three_lap_time_median_s=statistics.median(times) if times else None,
+        three_lap_time_best_s=min(times) if times else None,
+        death_rate=float(timer.died.float().mean()),
+        randomized_dynamics=env_cfg.randomization.enabled,
+        policy=str(policy_path),
+        device=str(env.device),
+        steps=timer.step_index,
+        per_env_three_lap_s=[None if v != v else float(v) for v in flying.tolist()][:100],
+    )
+    if trajectory_path is not None:
+        np.savez_compressed(
+            trajectory_path,
+            positions=torch.stack(traj).numpy(),  # (steps + 1, k, 3), NaN after the first episode ended
+            gate_positions=env.gate_pos.cpu().numpy(),
+            gate_corners=env.gate_corners.cpu().numpy(),
+            pass_steps=timer.pass_steps[:k].cpu().numpy(),
+            dt=env.dt,
+        )
+        result.trajectories = str(trajectory_path)
+    return result
+
+
+def format_table(r: EvalResult) -> str:
+    """A short human-readable table."""
+
+    def s(v: float | None) -> str:
+        return "—" if v is None else f"{v:.2f} s"
+
+    rows = [
+        ("protocol", r.protocol + (" (randomised dynamics)" if r.randomized_dynamics else " (nominal dynamics)")),
+        ("environments", str(r.num_envs)),
+        ("three flying laps", s(r.three_lap_time_s) + (" mean" if r.protocol == "robust" else "")),
+    ]
+    if r.protocol == "robust":
+        rows += [("  median / best", f"{s(r.three_lap_time_median_s)} / {s(r.three_lap_time_best_s)}")]
+    rows += [
+        ("race from the start", s(r.race_time_s)),
+        ("success rate", f"{100 * r.success_rate:.1f} %"),
+        ("gates passed (mean)", f"{r.gates_passed_mean:.2f}"),
+        ("death rate", f"{100 * r.death_rate:.1f} %"),
+        ("policy", r.policy),
+    ]
+    width = max(len(a) for a, _ in rows)
+    return "\n".join(f"{a:<{width}}  {b}" for a, b in rows)
+
+
+def write_result(r: EvalResult, path: str | Path) -> None:
+    """Write the result as JSON."""
+    Path(path).write_text(json.dumps(r.to_dict(), indent=2))

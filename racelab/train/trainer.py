@@ -1,0 +1,236 @@
+"""Training with rsl-rl-lib's OnPolicyRunner: seeding, the run directory, progress, checkpoints, resume.
+
+A run directory holds:
+    config.yaml      the fully resolved configuration
+    model_<k>.pt     rsl-rl checkpoints (actor, critic, optimiser, iteration k)
+    events.out.*     TensorBoard logs (rsl-rl's logger)
+    metrics.csv      one row per iteration: throughput, losses, episode statistics, curriculum
+    policy.pt        the final actor with its observation normaliser, TorchScript (36-D obs → 4 actions)
+    train.json       summary: iterations, wall time, env steps, steps/s, device
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import random
+import re
+import statistics
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from racelab.config import RaceConfig, dump_config
+from racelab.tasks import RacingEnv
+
+
+def seed_everything(seed: int) -> None:
+    """Python, numpy and torch (CPU and CUDA). Warp kernels here draw no random numbers."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    if torch.cuda.is_available():
+        torch.cuda.manual_seed_all(seed)
+
+
+def runner_config(cfg: RaceConfig) -> dict[str, Any]:
+    """The rsl-rl-lib 5.x runner dictionary for `cfg` (a fresh dict: the runner edits it in place)."""
+    p = cfg.ppo
+    critic_groups = ["policy", "privileged"] if cfg.env.privileged_critic else ["policy"]
+    return {
+        "num_steps_per_env": p.num_steps_per_env,
+        "save_interval": cfg.train.save_interval,
+        "obs_groups": {"actor": ["policy"], "critic": critic_groups},
+        "actor": {
+            "class_name": "MLPModel",
+            "hidden_dims": list(p.actor_hidden_dims),
+            "activation": p.activation,
+            "obs_normalization": p.obs_normalization,
+            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_noise_std},
+        },
+        "critic": {
+            "class_name": "MLPModel",
+            "hidden_dims": list(p.critic_hidden_dims),
+            "activation": p.activation,
+            "obs_normalization": p.obs_normalization,
+        },
+        "algorithm": {
+            "class_name": "PPO",
+            "learning_rate": p.learning_rate,
+            "schedule": p.schedule,
+            "desired_kl": p.desired_kl,
+            "clip_param": p.clip_param,
+            "gamma": p.gamma,
+            "lam": p.lam,
+            "entropy_coef": p.entropy_coef,
+            "max_grad_norm": p.max_grad_norm,
+            "value_loss_coef": p.value_loss_coef,
+            "num_learning_epochs": p.num_learning_epochs,
+            "num_mini_batches": p.num_mini_batches,
+            "use_clipped_value_loss": True,
+        },
+        "logger": "tensorboard",
+        "run_name": cfg.name,
+        "check_for_nan": True,
+    }
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with the highest iteration in `run_dir`, if any."""
+    found = [
+        (int(m.group(1)), p) for p in run_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))
+    ]
+    return max(found)[1] if found else None
+
+
+class _ProgressLogger:
+    """Wraps rsl-rl's logger: keeps its TensorBoard scalars, replaces its per-iteration console block with one
+    line, and appends a row to metrics.csv.
+    """
+
+    def __init__(self, inner, run_dir: Path, total_iterations: int, env: RacingEnv) -> None:
+        self.inner = inner
+        self.csv_path = run_dir / "metrics.csv"
+        self.total = total_iterations
+        self.env = env
+        self.started = time.time()
+        self.first_it: int | None = None
+        self.env_steps = 0
+        self.fieldnames: list[str] | None = None
+        if self.csv_path.exists():
+            with self.csv_path.open() as f:
+                self.fieldnames = next(csv.reader(f), None)
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def log(self, *, it: int, collect_time: float, learn_time: float, loss_dict: dict, learning_rate: float,
+            action_std: torch.Tensor, **kwargs) -> None:
+        inner = self.inner
+        extras: dict[str, list[float]] = {}
+        for ep in inner.ep_extras:
+            for k, v in ep.items():
+                extras.setdefault(k, []).append(float(v.float().mean()) if isinstance(v, torch.Tensor) else float(v))
+        steps = inner.cfg["num_steps_per_env"] * inner.num_envs
+        self.env_steps += steps
+        row: dict[str, Any] = {
+            "iteration": it,
+            "wall_s": round(time.time() - self.started, 3),
+            "env_steps": self.env_steps,
+            "steps_per_s": round(steps / max(collect_time + learn_time, 1e-9), 1),
+            "collect_s": round(collect_time, 4),
+            "learn_s": round(learn_time, 4),
+            "mean_reward": statistics.mean(inner.rewbuffer) if inner.rewbuffer else "",
+            "mean_episode_length": statistics.mean(inner.lenbuffer) if inner.lenbuffer else "",
+            "learning_rate": learning_rate,
+            "action_std": float(action_std.detach().mean()),
+        }
+        row.update({f"Loss/{k}": float(v) for k, v in loss_dict.items()})
+        row.update({k: sum(v) / len(v) for k, v in extras.items()})
+        with contextlib.redirect_stdout(io.StringIO()):  # keep the scalars, drop the 40-line block
+            inner.log(it=it, collect_time=collect_time, learn_time=learn_time, loss_dict=loss_dict,
+                      learning_rate=learning_rate, action_std=action_std, **kwargs)
+        self._write_row(row)
+        if self.first_it is None:
+            self.first_it = it
+        done = it + 1 - self.first_it
+        remaining = self.total - it - 1
+        eta = (time.time() - self.started) / done * remaining
+        gates = row.get("Episode/gates_passed", float("nan"))
+        death = row.get("Episode/death_rate", float("nan"))
+        reward = row["mean_reward"] if row["mean_reward"] != "" else float("nan")
+        print(
+            f"it {it + 1:5d}/{self.total} | {row['steps_per_s']:9.0f} steps/s | reward {reward:8.2f} | "
+            f"gates/ep {gates:5.2f} | death {death:4.2f} | stage {int(row.get('Curriculum/stage', 0))} | "
+            f"ETA {int(eta) // 60}:{int(eta) % 60:02d}",
+            flush=True,
+        )
+
+    def _write_row(self, row: dict[str, Any]) -> None:
+        new_file = self.fieldnames is None
+        if new_file:
+            self.fieldnames = list(row)
+        for k in row:
+            if k not in self.fieldnames:  # a key that appeared later (e.g. a curriculum stage's first log)
+                self.fieldnames.append(k)
+                self._rewrite_header()
+        with self.csv_path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
+            if new_file:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def _rewrite_header(self) -> None:
+        if not self.csv_path.exists():
+            return
+        rows = list(csv.DictReader(self.csv_path.open()))
+        with self.csv_path.open("w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
+            writer.writeheader()
+            writer.writerows(rows)
+
+
+def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:
+    """Train `cfg` into `run_dir` (resuming from its latest checkpoint if `resume`); returns the summary."""
+    from rsl_rl.runners import OnPolicyRunner
+
+    run_dir = Path(run_dir)
+    checkpoint = latest_checkpoint(run_dir) if resume else None
+    if resume and checkpoint is None:
+        raise FileNotFoundError(f"--resume: no model_<k>.pt checkpoint in {run_dir}")
+    if not resume and latest_checkpoint(run_dir) is not None:
+        raise FileExistsError(f"{run_dir} already holds checkpoints; use --resume or another --run-dir")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, run_dir / "config.yaml")
+    seed_everything(cfg.train.seed)
+    device = cfg.train.device
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError("train.device is cuda but torch sees no CUDA device")
+    if device == "cpu":
+        torch.set_flush_denormal(True)
+
+    start_iteration = 0
+    if checkpoint is not None:
+        start_iteration = int(torch.load(checkpoint, map_location="cpu", weights_only=False)["iter"]) + 1
+    env = RacingEnv(
+        cfg.env,
+        device=device,
+        seed=cfg.train.seed + start_iteration,  # a resumed run draws fresh resets, reproducibly
+        total_iterations=cfg.train.iterations,
+        num_steps_per_env=cfg.ppo.num_steps_per_env,
+        start_iteration=start_iteration,
+    )
+    with contextlib.redirect_stdout(io.StringIO()):
+        runner = OnPolicyRunner(env, runner_config(cfg), log_dir=str(run_dir), device=device)
+    if checkpoint is not None:
+        runner.load(str(checkpoint), map_location=device)
+        runner.current_learning_iteration = start_iteration
+        print(f"resuming {run_dir} from {checkpoint.name} at iteration {start_iteration}", flush=True)
+    remaining = cfg.train.iterations - start_iteration
+    # rsl-rl stores the git diff of the repositories it is told about: ours, not rsl-rl's install folder.
+    runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
+    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, env)
+    started = time.time()
+    if remaining > 0:
+        runner.learn(num_learning_iterations=remaining)
+    wall = time.time() - started
+    runner.export_policy_to_jit(str(run_dir), "policy.pt")
+    summary = {
+        "name": cfg.name,
+        "iterations": cfg.train.iterations,
+        "start_iteration": start_iteration,
+        "wall_s": wall,
+        "env_steps": remaining * cfg.ppo.num_steps_per_env * cfg.env.num_envs,
+        "steps_per_s": remaining * cfg.ppo.num_steps_per_env * cfg.env.num_envs / max(wall, 1e-9),
+        "device": device,
+        "device_name": torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu",
+        "num_envs": cfg.env.num_envs,
+        "seed": cfg.train.seed,
+    }
+    (run_dir / "train.json").write_text(json.dumps(summary, indent=2))
+    return summary

@@ -1,0 +1,87 @@
+"""A CPU smoke training: runs, checkpoints, resumes, exports, and evaluates."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from racelab.config import ConfigError, RaceConfig, load_config
+from racelab.train.evaluate import evaluate
+from racelab.train.trainer import latest_checkpoint, train
+
+
+def tiny(iterations: int = 2) -> RaceConfig:
+    cfg = RaceConfig()
+    cfg.env.num_envs = 8
+    cfg.ppo.num_steps_per_env = 8
+    cfg.ppo.num_mini_batches = 2
+    cfg.train.iterations = iterations
+    cfg.train.save_interval = 1
+    return cfg
+
+
+def test_smoke_training_saves_reloads_and_resumes(tmp_path):
+    run = tmp_path / "run"
+    summary = train(tiny(2), run)
+    assert summary["iterations"] == 2 and summary["env_steps"] == 2 * 8 * 8
+    assert latest_checkpoint(run).name == "model_1.pt"
+    assert (run / "policy.pt").is_file() and (run / "config.yaml").is_file()
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1]
+    ckpt = torch.load(run / "model_1.pt", weights_only=False)
+    assert {"actor_state_dict", "critic_state_dict", "optimizer_state_dict", "iter"} <= set(ckpt)
+    # Resume to 4 iterations: continues from iteration 2, keeps the CSV.
+    summary = train(tiny(4), run, resume=True)
+    assert summary["start_iteration"] == 2
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
+    assert latest_checkpoint(run).name == "model_3.pt"
+    with pytest.raises(FileExistsError):
+        train(tiny(2), run)
+    # The exported policy flies (badly) under every protocol and reports by the named protocol.
+    policy = torch.jit.load(str(run / "policy.pt"))
+    assert policy(torch.zeros(3, 36)).shape == (3, 4)
+    for protocol, n in (("flying", 1), ("race", 1), ("robust", 4)):
+        r = evaluate(run, protocol=protocol, num_envs=n, trajectory_path=tmp_path / f"{protocol}.npz")
+        assert r.protocol == protocol and r.num_envs == n and 0.0 <= r.success_rate <= 1.0
+        assert (tmp_path / f"{protocol}.npz").is_file()
+
+
+def test_config_errors_name_the_file_and_the_key(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("env:\n  reward:\n    w_gaet: 1.0\n")
+    with pytest.raises(ConfigError, match=r"bad.yaml: env.reward.w_gaet: unknown key"):
+        load_config(f)
+    f.write_text("env:\n  reward:\n    progress: spiral\n")
+    with pytest.raises(ConfigError, match=r"env.reward.progress: .*'global' or 'projection'"):
+        load_config(f)
+    f.write_text("ppo:\n  gamma: 2\n")
+    with pytest.raises(ConfigError, match=r"ppo.gamma"):
+        load_config(f)
+
+
+def test_shipped_experiment_is_the_default_config():
+    assert load_config("experiments/racing.yaml") == RaceConfig()
+
+
+def test_cli_train_and_eval_end_to_end(tmp_path):
+    cfg = tmp_path / "tiny.yaml"
+    cfg.write_text("env:\n  num_envs: 8\nppo:\n  num_steps_per_env: 8\n  num_mini_batches: 2\n")
+    run = tmp_path / "run"
+    cmd = [sys.executable, "-m", "racelab.cli"]
+    out = subprocess.run([*cmd, "train", "--config", str(cfg), "--iterations", "2", "--run-dir", str(run)],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "it     2/2" in out.stdout and "done: 2 iterations" in out.stdout
+    out = subprocess.run([*cmd, "eval", str(run), "--json"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    for key in ("protocol", "three_lap_time_s", "success_rate", "gates_passed_mean", "num_envs"):
+        assert key in result
+    out = subprocess.run([*cmd, "eval", str(run), "--protocol", "sprint"], capture_output=True, text=True)
+    assert out.returncode != 0 and "sprint" in out.stderr
