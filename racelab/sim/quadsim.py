@@ -135,8 +135,11 @@ class QuadSim:
         _init_warp()
         self.num_envs = num_envs
         self.device = torch.device(device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise RuntimeError("device 'cuda' was requested but torch sees no CUDA device")
+        if self.device.type == "cuda":
+            if not torch.cuda.is_available():
+                raise RuntimeError("device 'cuda' was requested but torch sees no CUDA device")
+            if self.device.index is None:  # tensors report cuda:N; compare like with like
+                self.device = torch.device("cuda", torch.cuda.current_device())
         self.wp_device = _warp_device(self.device)
         self.vehicle = params or VehicleParams()
         self.track = track if isinstance(track, Track) else load_track(track)

@@ -417,10 +417,15 @@ class RacingEnv(VecEnv):
         z = sim.pos[:, 2]
         time_s = self.episode_length_buf.float() * self.dt
         finite = torch.isfinite(sim.pos).all(dim=1) & torch.isfinite(sim.lin_vel).all(dim=1)
-        died = (z > t.z_max) | ((z < t.z_min) & (time_s > t.z_min_after_s)) | (self.crash_count > t.crash_threshold)
-        died |= ~finite
+        causes = {
+            "too_high": z > t.z_max,
+            "too_low": (z < t.z_min) & (time_s > t.z_min_after_s),
+            "crashed": self.crash_count > t.crash_threshold,
+            "non_finite": ~finite,
+        }
         if t.wrong_way:
-            died |= wrong_way
+            causes["wrong_way"] = wrong_way
+        died = torch.stack(list(causes.values())).any(dim=0)
         time_out = (self.episode_length_buf >= self.max_episode_length) & ~died
 
         reward = torch.zeros(self.num_envs, device=self.device)
@@ -441,17 +446,21 @@ class RacingEnv(VecEnv):
         extras = {"time_outs": time_out, "gate_passed": passed, "log": {}}
         done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
         if len(done_ids) > 0:
-            extras["log"] = self._episode_log(done_ids, died)
+            extras["log"] = self._episode_log(done_ids, died, causes)
             self.reset_idx(done_ids)
         self._obs = self._compute_observations()
         return self._obs, reward, dones, extras
 
-    def _episode_log(self, done_ids: torch.Tensor, died: torch.Tensor) -> dict[str, torch.Tensor | float]:
+    def _episode_log(
+        self, done_ids: torch.Tensor, died: torch.Tensor, causes: dict[str, torch.Tensor]
+    ) -> dict[str, torch.Tensor | float]:
         log: dict[str, torch.Tensor | float] = {
             f"Episode_Reward/{k}": v[done_ids].mean() for k, v in self.episode_sums.items()
         }
         log["Episode/gates_passed"] = self.gates_passed[done_ids].float().mean()
         log["Episode/death_rate"] = died[done_ids].float().mean()
+        for cause, mask in causes.items():
+            log[f"Death/{cause}"] = mask[done_ids].float().mean()
         log["Episode/length_s"] = self.episode_length_buf[done_ids].float().mean() * self.dt
         stage, _, _ = self.curriculum_stage()
         log["Curriculum/rho"] = self.progress_ratio
