@@ -164,7 +164,8 @@ def evaluate(
         obs, _, dones, extras = env.step(policy(obs))
         timer.update(extras["gate_passed"], dones & ~extras["time_outs"], dones)
         traj.append(torch.where(timer.active[:k, None], env.sim.pos[:k], torch.nan).cpu())
-        if not bool(timer.active.any()):
+        # Done once every environment has ended its first episode or completed the three flying laps.
+        if not bool((timer.active & (timer.count <= timer.laps_passes)).any()):
             break
 
     flying = timer.flying_times()
