@@ -135,6 +135,92 @@ def eval_policy(
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
 
 
+runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
+app.add_typer(runs_app, name="runs")
+
+
+def _store(db: str | None):
+    from racelab.runs import RunStore
+
+    return RunStore(db)
+
+
+@runs_app.command("list")
+def runs_list(
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    status: str = typer.Option(None, help="queued | running | succeeded | failed | cancelled."),
+    study: str = typer.Option(None, help="Only runs of this study."),
+    limit: int = typer.Option(50, min=1, max=1000),
+) -> None:
+    """List runs, newest first."""
+    from racelab.runs import STATUSES
+
+    if status is not None and status not in STATUSES:
+        raise typer.BadParameter(f"{status!r}: choose one of {', '.join(STATUSES)}", param_hint="--status")
+    runs, total = _store(db).list(status=status, study=study, limit=limit)
+    typer.echo(f"{'id':>5}  {'status':9}  {'name':32}  {'study/trial':18}  {'3 laps':>8}  {'success':>7}  {'gates':>6}")
+    for r in runs:
+        st = f"{r.study}/{r.trial}" if r.study else "—"
+        t = f"{r.three_lap_time_s:.2f}" if r.three_lap_time_s is not None else "—"
+        sr = f"{100 * r.success_rate:.0f} %" if r.success_rate is not None else "—"
+        g = f"{r.gates_passed:.2f}" if r.gates_passed is not None else "—"
+        typer.echo(f"{r.id:5d}  {r.status:9}  {r.name[:32]:32}  {st[:18]:18}  {t:>8}  {sr:>7}  {g:>6}")
+    typer.echo(f"{len(runs)} of {total} runs")
+
+
+@runs_app.command("show")
+def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, help="Database URL.")) -> None:
+    """One run in full (JSON)."""
+    store = _store(db)
+    run = store.get(run_id)
+    if run is None:
+        _fail(f"no run {run_id} in {store.url}")
+    typer.echo(store.dumps(run))
+
+
+@app.command()
+def worker(
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    slots: int = typer.Option(1, min=1, help="Runs at a time."),
+    device: str = typer.Option(None, help="Only claim runs for this device (cpu, cuda)."),
+    until_idle: bool = typer.Option(False, help="Exit when no run is queued."),
+) -> None:
+    """Perform queued runs, each in its own process; heartbeats, cancellation, stale-run recovery."""
+    from racelab.runs import Worker
+
+    w = Worker(_store(db), slots=slots, device=device)
+    typer.echo(f"worker {w.name}: {slots} slot(s), database {w.store.url}, runs in {w.workspace}")
+    try:
+        w.serve(until_idle=until_idle)
+    except KeyboardInterrupt:
+        w.stop()
+        w.serve()
+
+
+@app.command()
+def search(
+    study: str = typer.Option(..., help="Study name (experiments/studies) or YAML path."),
+    trials: int = typer.Option(None, min=1, help="Number of finished trials to reach (default: the study's)."),
+    preset: str = typer.Option(None, help="Budget preset of the study (quick, full)."),
+    db: str = typer.Option(None, help="Database URL for runs and the Optuna study."),
+    device: str = typer.Option(None, help="Override train.device of every run."),
+    slots: int = typer.Option(1, min=1, help="Trials at a time (embedded worker slots)."),
+    no_worker: bool = typer.Option(False, help="Only queue runs; separate `platform worker`s perform them."),
+    output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
+) -> None:
+    """Run (or resume) an Optuna study over reward weights or curricula; writes the best config as YAML."""
+    from racelab.config import ConfigError
+    from racelab.search.runner import run_search
+    from racelab.search.study import load_study
+
+    try:
+        spec, _ = load_study(study)
+        run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
+                   embedded_worker=not no_worker, output=output)
+    except ConfigError as exc:
+        _fail(str(exc))
+
+
 def main() -> None:
     """Entry point for `python -m racelab.cli`."""
     app()

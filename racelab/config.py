@@ -250,14 +250,38 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ra
 
 
 def apply_override(raw: dict, dotted: str, value: Any) -> None:
-    """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way)."""
-    node = raw
+    """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way); a numeric part indexes a
+    list ("env.curriculum.stages.0.until"), which must then exist in `raw`.
+    """
+    node: Any = raw
     keys = dotted.split(".")
-    for k in keys[:-1]:
-        node = node.setdefault(k, {})
-        if not isinstance(node, dict):
-            raise ConfigError(f"override {dotted!r}: {k!r} is not a mapping")
-    node[keys[-1]] = value
+    for i, k in enumerate(keys):
+        last = i == len(keys) - 1
+        if isinstance(node, list):
+            if not k.isdigit() or int(k) >= len(node):
+                raise ConfigError(f"override {dotted!r}: {k!r} is not an index of a list of {len(node)}")
+            if last:
+                node[int(k)] = value
+            else:
+                node = node[int(k)]
+        elif isinstance(node, dict):
+            if last:
+                node[k] = value
+            else:
+                node = node.setdefault(k, {})
+        else:
+            raise ConfigError(f"override {dotted!r}: {keys[i - 1]!r} is not a mapping or a list")
+
+
+def resolve(overrides: dict[str, Any], base: RaceConfig | None = None) -> RaceConfig:
+    """`base` (default: the defaults) with dotted overrides applied, validated."""
+    raw = (base or RaceConfig()).model_dump(mode="json")
+    for key, value in overrides.items():
+        apply_override(raw, key, value)
+    try:
+        return RaceConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(_format_errors(exc)) from exc
 
 
 def dump_config(cfg: RaceConfig, path: str | Path) -> None:

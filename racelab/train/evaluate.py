@@ -79,7 +79,7 @@ class EvalResult:
     """What `platform eval --json` prints."""
 
     protocol: str
-    three_lap_time_s: float | None  # flying: that run's time; robust: mean over successes
+    three_lap_time_s: float | None  # mean over the environments that completed the laps (one: its time)
     success_rate: float
     gates_passed_mean: float
     num_envs: int
@@ -174,7 +174,7 @@ def evaluate(
     times = _finite(torch.where(ok, flying, torch.nan))
     result = EvalResult(
         protocol=protocol,
-        three_lap_time_s=(statistics.mean(times) if protocol == "robust" else times[0]) if times else None,
+        three_lap_time_s=statistics.mean(times) if times else None,
         success_rate=float(ok.float().mean()),
         gates_passed_mean=float(timer.count.float().mean()),
         num_envs=n,
@@ -211,9 +211,9 @@ def format_table(r: EvalResult) -> str:
     rows = [
         ("protocol", r.protocol + (" (randomised dynamics)" if r.randomized_dynamics else " (nominal dynamics)")),
         ("environments", str(r.num_envs)),
-        ("three flying laps", s(r.three_lap_time_s) + (" mean" if r.protocol == "robust" else "")),
+        ("three flying laps", s(r.three_lap_time_s) + (" mean" if r.num_envs > 1 else "")),
     ]
-    if r.protocol == "robust":
+    if r.num_envs > 1:
         rows += [("  median / best", f"{s(r.three_lap_time_median_s)} / {s(r.three_lap_time_best_s)}")]
     rows += [
         ("race from the start", s(r.race_time_s)),

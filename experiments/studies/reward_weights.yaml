@@ -1,0 +1,36 @@
+# Search over the seed's active reward weights (table I) and the progress distance scale σ_d (eq. 2).
+name: reward_weights
+description: Reward weights w_gate, w_prog, w_time, c_death and σ_d of the seed's reward (eqs. 1–4).
+base: experiments/racing.yaml
+space:
+  env.reward.w_gate: {low: 10.0, high: 120.0, log: true}
+  env.reward.w_prog: {low: 2.0, high: 40.0, log: true}
+  env.reward.w_time: {low: -0.3, high: -0.005}
+  env.reward.c_death: {low: -200.0, high: -10.0}
+  env.reward.sigma_d: {low: 1.0, high: 8.0, log: true}
+sampler: tpe
+pruner: median
+trials: 24
+seeds_per_trial: 2
+evaluation: {protocol: flying, num_envs: 16}
+presets:
+  # A laptop budget: 2 CPU cores, 4 trials in under 10 minutes. Short training, a curriculum squeezed to
+  # take-off and the first gates, no mid-loop resets, 16 race starts per evaluation.
+  quick:
+    trials: 4
+    seeds_per_trial: 1
+    evaluation: {protocol: flying, num_envs: 16}
+    overrides:
+      env.num_envs: 512
+      train.iterations: 120
+      train.save_interval: 40
+      train.device: cpu
+      env.curriculum.stages:
+        - {until: 0.4, unlocked: 1, p0: 1.0}
+        - {until: 1.0, unlocked: 3, p0: 0.6}
+      env.curriculum.midloop.enabled: false
+  # The seed's budget on a GPU: 4096 envs, 1500 iterations, robustness evaluation.
+  full:
+    evaluation: {protocol: robust, num_envs: 1000}
+    overrides:
+      train.device: cuda

@@ -1,0 +1,191 @@
+"""Local executor / worker: claims queued runs and performs each in its own process.
+
+One `Worker` has `slots` concurrent child processes. Each loop: requeue or fail runs whose worker stopped
+sending heartbeats; claim queued runs into free slots; for each child, send a heartbeat (with the last
+training iteration as progress), honour cancellation (kill the child, mark cancelled), and on exit record
+succeeded (results from `result.json`) or failed (the traceback from `error.txt`, else the exit code or
+signal and the tail of the child's output). A crash or out-of-memory kill of a child never takes the
+worker down.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from racelab.runs.store import Run, RunStore, default_workspace
+
+
+@dataclass
+class _Child:
+    run: Run
+    run_dir: Path
+    proc: subprocess.Popen
+    log_path: Path
+    started: float = field(default_factory=time.time)
+
+
+def run_directory(workspace: Path, run: Run) -> Path:
+    """Where a run writes its files: <workspace>/<id>-<name>."""
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in run.name)[:80]
+    return workspace / f"{run.id:06d}-{safe}"
+
+
+def last_progress(run_dir: Path) -> dict | None:
+    """The last row of the run's metrics.csv (iteration and a few statistics), if any."""
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return None
+    try:
+        with path.open() as f:
+            rows = list(csv.DictReader(f))
+    except (OSError, csv.Error):
+        return None
+    if not rows:
+        return None
+    row = rows[-1]
+    keep = ("iteration", "wall_s", "env_steps", "steps_per_s", "mean_reward", "Episode/gates_passed")
+    return {k: (float(row[k]) if row.get(k) not in (None, "") else None) for k in keep if k in row}
+
+
+class Worker:
+    """Performs queued runs of one run store.
+
+    Args:
+        store: The run store.
+        slots: Runs at a time.
+        device: Only claim runs for this device ("cpu", "cuda", …); None claims any.
+        workspace: Folder of the run directories.
+        heartbeat_s: Seconds between heartbeats.
+        stale_s: A running run without a heartbeat for this long is requeued (its worker died).
+        name: Worker name in the store (default host:pid:random).
+    """
+
+    def __init__(
+        self,
+        store: RunStore,
+        *,
+        slots: int = 1,
+        device: str | None = None,
+        workspace: Path | None = None,
+        heartbeat_s: float = 2.0,
+        stale_s: float = 60.0,
+        name: str | None = None,
+    ) -> None:
+        if slots < 1:
+            raise ValueError("slots must be at least 1")
+        self.store = store
+        self.slots = slots
+        self.device = device
+        self.workspace = Path(workspace or default_workspace())
+        self.workspace.mkdir(parents=True, exist_ok=True)
+        self.heartbeat_s = heartbeat_s
+        self.stale_s = stale_s
+        self.name = name or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.children: dict[int, _Child] = {}
+        self._stop = False
+
+    def stop(self) -> None:
+        """Finish the current poll and return from `serve`; running children are stopped and requeued."""
+        self._stop = True
+
+    # ------------------------------------------------------------------ one run
+    def _start(self, run: Run) -> None:
+        run_dir = run_directory(self.workspace, run)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for stale in ("result.json", "error.txt"):
+            (run_dir / stale).unlink(missing_ok=True)
+        spec = {"id": run.id, "config": run.config, "seed": run.seed,
+                "evaluation": run.evaluation or {"protocol": "flying", "num_envs": 1}}
+        (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
+        self.store.set_run_dir(run.id, str(run_dir))
+        log_path = run_dir / "worker.log"
+        log = log_path.open("ab")
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "racelab.runs.child", str(run_dir)],
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own process group: a kill reaches its helpers too
+            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        )
+        log.close()
+        self.children[run.id] = _Child(run=run, run_dir=run_dir, proc=proc, log_path=log_path)
+        print(f"[worker {self.name}] run {run.id} ({run.name}) started, pid {proc.pid}, dir {run_dir}", flush=True)
+
+    def _kill(self, child: _Child) -> None:
+        try:
+            os.killpg(child.proc.pid, signal.SIGTERM)
+            child.proc.wait(timeout=10)
+        except (ProcessLookupError, subprocess.TimeoutExpired):
+            try:
+                os.killpg(child.proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+            child.proc.wait()
+
+    def _finish(self, child: _Child) -> None:
+        code = child.proc.returncode
+        result_path, error_path = child.run_dir / "result.json", child.run_dir / "error.txt"
+        if code == 0 and result_path.exists():
+            results = json.loads(result_path.read_text())
+            self.store.finish(child.run.id, self.name, status="succeeded", results=results)
+            print(f"[worker {self.name}] run {child.run.id} succeeded: "
+                  f"three laps {results.get('three_lap_time_s')}, gates {results.get('gates_passed_mean')}", flush=True)
+            return
+        if error_path.exists():
+            error = error_path.read_text()
+        else:
+            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+            tail = child.log_path.read_text(errors="replace")[-3000:] if child.log_path.exists() else ""
+            error = f"run process died ({how}); last output:\n{tail}"
+        self.store.finish(child.run.id, self.name, status="failed", error=error)
+        print(f"[worker {self.name}] run {child.run.id} failed: {error.strip().splitlines()[-1]}", flush=True)
+
+    # ------------------------------------------------------------------ the loop
+    def poll(self) -> None:
+        """One round: reap stale runs, watch children, fill free slots."""
+        self.store.reap_stale(timeout_s=self.stale_s)
+        for run_id, child in list(self.children.items()):
+            if child.proc.poll() is not None:
+                self._finish(child)
+                del self.children[run_id]
+                continue
+            if self.store.cancel_requested(run_id):
+                self._kill(child)
+                self.store.finish(run_id, self.name, status="cancelled", error="cancelled on request")
+                print(f"[worker {self.name}] run {run_id} cancelled", flush=True)
+                del self.children[run_id]
+                continue
+            if not self.store.heartbeat(run_id, self.name, last_progress(child.run_dir)):
+                # The store no longer has this run as ours (reaped as stale): stop doing the work twice.
+                self._kill(child)
+                del self.children[run_id]
+        while len(self.children) < self.slots and not self._stop:
+            run = self.store.claim_next(self.name, device=self.device)
+            if run is None:
+                break
+            self._start(run)
+
+    def serve(self, *, until_idle: bool = False, poll_s: float | None = None) -> None:
+        """Poll until `stop()` (or, with `until_idle`, until no run is queued or running here)."""
+        poll_s = self.heartbeat_s if poll_s is None else poll_s
+        try:
+            while not self._stop:
+                self.poll()
+                if until_idle and not self.children and not self.store.list(status="queued", limit=1)[1]:
+                    return
+                time.sleep(poll_s)
+        finally:
+            for run_id, child in list(self.children.items()):
+                self._kill(child)
+                self.store.requeue(run_id, self.name, "requeued: its worker stopped")
+            self.children.clear()

@@ -1,0 +1,186 @@
+"""`platform search`: an Optuna study whose trials are runs of the run store.
+
+The Optuna study lives in the same database as the runs (so `optuna-dashboard <db-url>` opens it). Each
+trial queues `seeds_per_trial` runs (study name and trial number recorded on them); a worker performs
+them (embedded here, or separate `platform worker` processes on the same database). Trials finish when
+their runs do; a trial whose training progress falls below the median of earlier trials at the same
+iteration is pruned (its runs cancelled). An interrupted search resumes: finished trials stay, trials that
+were in flight are told again from their runs, or marked failed when their runs are gone.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import optuna
+
+from racelab.config import resolve
+from racelab.runs import FINAL, RunStore, Worker
+from racelab.search.study import (
+    StudySpec,
+    apply_preset,
+    base_config,
+    intermediate_value,
+    objective_value,
+    params_from_optuna,
+    suggest,
+    write_best_config,
+)
+
+optuna.logging.set_verbosity(optuna.logging.WARNING)
+
+
+def optuna_storage(url: str) -> optuna.storages.RDBStorage:
+    """Optuna's storage on the run store's database (SQLite waits for locks instead of failing)."""
+    kwargs: dict[str, Any] = {}
+    if url.startswith("sqlite"):
+        kwargs["connect_args"] = {"timeout": 30}
+    return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
+
+
+def make_study(spec: StudySpec, url: str) -> optuna.Study:
+    """Create or load the Optuna study of `spec`."""
+    sampler = (optuna.samplers.TPESampler(seed=spec.sampler_seed, n_startup_trials=max(2, spec.trials // 4))
+               if spec.sampler == "tpe" else optuna.samplers.RandomSampler(seed=spec.sampler_seed))
+    pruner = (optuna.pruners.MedianPruner(n_startup_trials=spec.pruner_startup_trials)
+              if spec.pruner == "median" else optuna.pruners.NopPruner())
+    return optuna.create_study(study_name=spec.name, storage=optuna_storage(url), direction="minimize",
+                               sampler=sampler, pruner=pruner, load_if_exists=True)
+
+
+@dataclass
+class _Pending:
+    trial: optuna.trial.Trial
+    run_ids: list[int]
+    params: dict[str, Any]
+    reported: set[int] = field(default_factory=set)
+
+
+def _num(value: float | None, fmt: str) -> str:
+    return "—" if value is None else format(value, fmt)
+
+
+def _format_row(number: int, state: str, value: float | None, runs: list, params: dict[str, Any]) -> str:
+    gates = [r.gates_passed for r in runs if r.gates_passed is not None]
+    times = [r.three_lap_time_s for r in runs if r.three_lap_time_s is not None]
+    shown = ", ".join(
+        f"{k.split('.')[-1]}={v:.4g}" if isinstance(v, float) else f"{k.split('.')[-1]}={v}" for k, v in params.items()
+    )
+    mean_gates = sum(gates) / len(gates) if gates else None
+    return (
+        f"trial {number:3d} | {state:9s} | objective {_num(value, '.2f'):>8} | gates {_num(mean_gates, '.2f'):>5} | "
+        f"3 laps {_num(min(times) if times else None, '.2f'):>6} s | runs {','.join(str(r.id) for r in runs)} | {shown}"
+    )
+
+
+def run_search(
+    spec: StudySpec,
+    *,
+    store: RunStore,
+    preset: str | None = None,
+    trials: int | None = None,
+    device: str | None = None,
+    slots: int = 1,
+    workspace: Path | None = None,
+    embedded_worker: bool = True,
+    output: Path | None = None,
+    poll_s: float = 2.0,
+) -> dict[str, Any]:
+    """Run (or resume) the study until it has `trials` finished trials; returns the best trial."""
+    spec, preset_overrides = apply_preset(spec, preset)
+    if trials is not None:
+        spec.trials = trials
+    if device is not None:
+        preset_overrides["train.device"] = device
+    base = base_config(spec)
+    study = make_study(spec, store.url)
+    worker = Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}") if embedded_worker else None
+    pending: dict[int, _Pending] = {}
+
+    # Resume: trials left RUNNING by an interrupted search are re-attached to their runs, or failed.
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        runs, _ = store.list(study=spec.name, limit=1000)
+        ids = [r.id for r in runs if r.trial == t.number]
+        if ids:
+            trial = optuna.trial.Trial(study, t._trial_id)
+            pending[t.number] = _Pending(trial, ids, params_from_optuna(spec, t.params))
+            for rid in ids:  # runs that were running under the dead search's worker go back to the queue
+                run = store.get(rid)
+                if run and run.status == "running" and run.worker == (worker.name if worker else None):
+                    store.requeue(rid, run.worker, "requeued: the search resumed")
+        else:
+            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+    print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), preset {preset or 'none'}, "
+          f"database {store.url}", flush=True)
+
+    def finished() -> int:
+        done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
+        return len(study.get_trials(deepcopy=False, states=done))
+
+    try:
+        while finished() < spec.trials or pending:
+            while len(pending) < slots and finished() + len(pending) < spec.trials:
+                trial = study.ask()
+                params = suggest(trial, spec)
+                cfg = resolve({**params, **preset_overrides}, base)
+                cfg.name = f"{spec.name}-t{trial.number}"
+                ids = []
+                for k in range(spec.seeds_per_trial):
+                    run = store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), seed=k,
+                                           experiment=spec.base, study=spec.name, trial=trial.number,
+                                           device=cfg.train.device, evaluation=spec.evaluation.model_dump())
+                    ids.append(run.id)
+                pending[trial.number] = _Pending(trial, ids, params)
+            if worker is not None:
+                worker.poll()
+            for number, p in list(pending.items()):
+                runs = [store.get(i) for i in p.run_ids]
+                # Pruning on training progress (gates per episode), reported once per iteration seen.
+                its = [int(r.progress["iteration"]) for r in runs if (r.progress or {}).get("iteration") is not None]
+                gates = [r.progress.get("Episode/gates_passed") for r in runs if r.progress]
+                gates = [g for g in gates if g is not None]
+                if its and gates and min(its) not in p.reported and all(r.status == "running" for r in runs):
+                    step = min(its)
+                    p.trial.report(intermediate_value(sum(gates) / len(gates)), step)
+                    p.reported.add(step)
+                    if p.trial.should_prune():
+                        for r in runs:
+                            store.request_cancel(r.id)
+                        study.tell(p.trial, state=optuna.trial.TrialState.PRUNED)
+                        print(_format_row(number, "pruned", None, runs, p.params), flush=True)
+                        del pending[number]
+                        continue
+                if all(r.status in FINAL for r in runs):
+                    ok = [r for r in runs if r.status == "succeeded" and r.results]
+                    if len(ok) == len(runs):
+                        value = objective_value([r.results for r in ok])
+                        study.tell(p.trial, value)
+                        print(_format_row(number, "complete", value, runs, p.params), flush=True)
+                    else:
+                        study.tell(p.trial, state=optuna.trial.TrialState.FAIL)
+                        errs = [(r.error or "").strip().splitlines()[-1:] for r in runs if r.status != "succeeded"]
+                        print(_format_row(number, "failed", None, runs, p.params) + f" | {errs}", flush=True)
+                    del pending[number]
+            time.sleep(poll_s)
+    finally:
+        if worker is not None:
+            worker.stop()
+            worker.serve()  # hands unfinished runs back to the queue
+
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        print("no trial completed", flush=True)
+        return {"study": spec.name, "best": None}
+    best = study.best_trial
+    params = params_from_optuna(spec, best.params)
+    out = output or Path("experiments") / "generated" / f"{spec.name}_best.yaml"
+    write_best_config(spec, params, preset_overrides, out)
+    print(f"best: trial {best.number}, objective {best.value:.2f}", flush=True)
+    for k, v in params.items():
+        print(f"  {k} = {v}", flush=True)
+    print(f"best configuration written to {out}", flush=True)
+    return {"study": spec.name, "best": {"trial": best.number, "value": best.value, "params": params,
+                                         "config": str(out)}}

@@ -1,0 +1,206 @@
+"""Study definitions (YAML in `experiments/studies/`) and the Optuna search that runs them.
+
+A study file names the base experiment, the search space (dotted config keys → a float range, optionally
+log-scaled or switchable off, an integer range, or a list of choices), the sampler and pruner, the
+number of trials, seeds per trial, the evaluation, and budget presets (`quick`, `full`) that override any
+of these plus config keys.
+
+The objective (minimised) ranks any completed three laps above any partial progress:
+    completed (success rate s > 0):   mean three-lap time + 30 s · (1 − s)          (< 60)
+    otherwise:                         1000 − 10 · mean gates passed                  (≥ 780 on 7 gates)
+averaged over the trial's seeds. Intermediate values for pruning use the same partial-progress scale on
+the training episodes' gates per episode.
+"""
+
+from __future__ import annotations
+
+import os
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from racelab.config import ConfigError, RaceConfig, dump_config, load_config, resolve
+
+_REPO = Path(__file__).resolve().parents[2]
+
+
+class Param(BaseModel):
+    """One dimension of the search space."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    low: float | None = Field(None, description="Lower bound (float or int range).")
+    high: float | None = Field(None, description="Upper bound.")
+    log: bool = Field(False, description="Sample on a log scale (bounds of one sign, not 0).")
+    integer: bool = Field(False, description="Integer range.")
+    choices: list[Any] | None = Field(None, description="Categorical choices instead of a range.")
+    optional: bool = Field(False, description="First choose whether the term is on; off sets `off_value`.")
+    off_value: Any = Field(0.0, description="Value when an optional parameter is off.")
+
+    @model_validator(mode="after")
+    def _kind(self) -> Param:
+        if self.choices is not None:
+            if self.low is not None or self.high is not None or not self.choices:
+                raise ValueError("give either non-empty 'choices' or 'low' and 'high'")
+        elif self.low is None or self.high is None or self.low > self.high:
+            raise ValueError("a range needs 'low' ≤ 'high'")
+        elif self.log and (self.low * self.high <= 0):
+            raise ValueError("a log range needs bounds of one sign, not 0")
+        return self
+
+
+class Evaluation(BaseModel):
+    """How each run of the study is evaluated after training."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    protocol: Literal["flying", "race", "robust"] = "flying"
+    num_envs: int = Field(16, ge=1, description="Race starts (random, seed 42) flown per run.")
+
+
+class Preset(BaseModel):
+    """A budget: overrides of the study and of config keys."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    trials: int | None = Field(None, ge=1)
+    seeds_per_trial: int | None = Field(None, ge=1)
+    evaluation: Evaluation | None = None
+    overrides: dict[str, Any] = Field(default_factory=dict, description="Dotted config keys → values.")
+
+
+class StudySpec(BaseModel):
+    """A study file."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1)
+    description: str = ""
+    base: str = Field("experiments/racing.yaml", description="Base experiment YAML (relative to the repo).")
+    space: dict[str, Param] = Field(min_length=1)
+    sampler: Literal["tpe", "random"] = "tpe"
+    sampler_seed: int = 0
+    pruner: Literal["median", "none"] = "median"
+    pruner_startup_trials: int = Field(2, ge=0)
+    trials: int = Field(20, ge=1)
+    seeds_per_trial: int = Field(1, ge=1)
+    evaluation: Evaluation = Field(default_factory=Evaluation)
+    presets: dict[str, Preset] = Field(default_factory=dict)
+
+
+def study_search_path() -> list[Path]:
+    """Folders with study files: $RACELAB_STUDIES, ./experiments/studies, the repository's."""
+    extra = [Path(p) for p in os.environ.get("RACELAB_STUDIES", "").split(os.pathsep) if p]
+    return [*extra, Path.cwd() / "experiments" / "studies", _REPO / "experiments" / "studies"]
+
+
+def available_studies() -> list[str]:
+    """Names of the study files found."""
+    return sorted({p.stem for d in study_search_path() if d.is_dir() for p in d.glob("*.yaml")})
+
+
+def load_study(name_or_path: str) -> tuple[StudySpec, Path]:
+    """A study by name or path; errors name the file and the key."""
+    path = Path(name_or_path)
+    if not path.is_file():
+        for folder in study_search_path():
+            if (folder / f"{name_or_path}.yaml").is_file():
+                path = folder / f"{name_or_path}.yaml"
+                break
+        else:
+            raise ConfigError(f"unknown study {name_or_path!r}; available: {', '.join(available_studies()) or 'none'}")
+    try:
+        raw = yaml.safe_load(path.read_text())
+        spec = StudySpec.model_validate(raw)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    except ValidationError as exc:
+        msg = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+        raise ConfigError(f"{path}: {msg}") from exc
+    return spec, path
+
+
+def apply_preset(spec: StudySpec, preset: str | None) -> tuple[StudySpec, dict[str, Any]]:
+    """The study with the preset's settings, and the preset's config overrides."""
+    if preset is None:
+        return spec, {}
+    if preset not in spec.presets:
+        raise ConfigError(f"study {spec.name!r} has no preset {preset!r}; presets: {', '.join(spec.presets) or 'none'}")
+    p = spec.presets[preset]
+    updated = spec.model_copy(deep=True)
+    if p.trials is not None:
+        updated.trials = p.trials
+    if p.seeds_per_trial is not None:
+        updated.seeds_per_trial = p.seeds_per_trial
+    if p.evaluation is not None:
+        updated.evaluation = p.evaluation
+    return updated, dict(p.overrides)
+
+
+def base_config(spec: StudySpec) -> RaceConfig:
+    """The study's base experiment."""
+    path = Path(spec.base)
+    if not path.is_absolute() and not path.exists():
+        path = _REPO / spec.base
+    return load_config(path)
+
+
+def suggest(trial, spec: StudySpec) -> dict[str, Any]:
+    """Draw one point of the search space through an Optuna trial; returns dotted key → value."""
+    params: dict[str, Any] = {}
+    for key, p in spec.space.items():
+        if p.optional and not trial.suggest_categorical(f"{key}:on", [True, False]):
+            params[key] = p.off_value
+            continue
+        if p.choices is not None:
+            params[key] = trial.suggest_categorical(key, p.choices)
+        elif p.integer:
+            params[key] = trial.suggest_int(key, int(p.low), int(p.high), log=p.log)
+        else:
+            params[key] = trial.suggest_float(key, p.low, p.high, log=p.log)
+    return params
+
+
+def params_from_optuna(spec: StudySpec, optuna_params: dict[str, Any]) -> dict[str, Any]:
+    """Optuna's stored params (with the ":on" switches) → dotted config keys → values."""
+    out = {}
+    for key, p in spec.space.items():
+        if p.optional and not optuna_params.get(f"{key}:on", True):
+            out[key] = p.off_value
+        elif key in optuna_params:
+            out[key] = optuna_params[key]
+    return out
+
+
+def objective_value(results: list[dict]) -> float:
+    """The study objective from the runs' evaluation results (see the module docstring)."""
+    values = []
+    for r in results:
+        s = float(r.get("success_rate") or 0.0)
+        t = r.get("three_lap_time_s")
+        if s > 0 and t is not None:
+            values.append(float(t) + 30.0 * (1.0 - s))
+        else:
+            values.append(1000.0 - 10.0 * float(r.get("gates_passed_mean") or 0.0))
+    return statistics.mean(values)
+
+
+def intermediate_value(gates_per_episode: float) -> float:
+    """The partial-progress scale of the objective, for pruning on training progress."""
+    return 1000.0 - 10.0 * gates_per_episode
+
+
+def write_best_config(spec: StudySpec, params: dict[str, Any], preset_overrides: dict[str, Any], out: Path) -> Path:
+    """The base experiment with the best parameters (not the preset's budget) as a new experiment YAML."""
+    cfg = resolve(params, base_config(spec))
+    cfg.name = f"{spec.name}-best"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out)
+    header = (f"# Best configuration of study {spec.name!r}, written {time.strftime('%Y-%m-%d %H:%M:%S')}.\n"
+              f"# Searched parameters: {params}\n")
+    out.write_text(header + out.read_text())
+    return out

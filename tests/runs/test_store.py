@@ -1,0 +1,146 @@
+"""Run store state transitions, concurrent claims, stale workers, and a killed run process."""
+
+from __future__ import annotations
+
+import datetime as dt
+import multiprocessing as mp
+import os
+import signal
+import time
+
+import pytest
+from sqlalchemy import update
+
+from racelab.config import RaceConfig
+from racelab.runs import RunStore, Worker
+from racelab.runs.store import RunRow
+
+
+def tiny_config(iterations: int = 1) -> dict:
+    cfg = RaceConfig()
+    cfg.env.num_envs = 4
+    cfg.ppo.num_steps_per_env = 4
+    cfg.ppo.num_mini_batches = 1
+    cfg.train.iterations = iterations
+    return cfg.model_dump(mode="json")
+
+
+@pytest.fixture()
+def store(tmp_path):
+    return RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
+
+
+def test_state_transitions(store):
+    run = store.create_run(name="a", config={"x": 1}, seed=3)
+    assert run.status == "queued" and run.seed == 3
+    claimed = store.claim_next("w1")
+    assert claimed.id == run.id and claimed.status == "running" and claimed.worker == "w1" and claimed.attempts == 1
+    assert store.claim_next("w2") is None
+    assert store.heartbeat(run.id, "w1", {"iteration": 5})
+    assert not store.heartbeat(run.id, "w2")  # not w2's run
+    assert not store.finish(run.id, "w2", status="succeeded")
+    assert store.finish(run.id, "w1", status="succeeded",
+                        results={"three_lap_time_s": 19.5, "success_rate": 1.0, "gates_passed_mean": 22})
+    done = store.get(run.id)
+    assert done.status == "succeeded" and done.three_lap_time_s == 19.5 and done.gates_passed == 22
+    assert done.finished_at >= done.started_at >= done.created_at
+    with pytest.raises(ValueError):
+        store.finish(run.id, "w1", status="running")
+    page, total = store.list(status="succeeded")
+    assert total == 1 and page[0].id == run.id
+    with pytest.raises(ValueError, match="status must be one of"):
+        store.list(status="bogus")
+
+
+def test_cancel_queued_and_running(store):
+    a = store.create_run(name="a", config={}, seed=0)
+    b = store.create_run(name="b", config={}, seed=0)
+    assert store.request_cancel(a.id).status == "cancelled"
+    assert store.claim_next("w").id == b.id
+    flagged = store.request_cancel(b.id)
+    assert flagged.status == "running" and flagged.cancel_requested and store.cancel_requested(b.id)
+    assert store.request_cancel(999) is None
+
+
+def test_stale_runs_are_requeued_then_failed(store):
+    run = store.create_run(name="a", config={}, seed=0)
+    store.claim_next("dead-worker")
+    old = dt.datetime.now(dt.timezone.utc) - dt.timedelta(minutes=10)
+    with store.session() as s:
+        s.execute(update(RunRow).where(RunRow.id == run.id).values(heartbeat_at=old))
+    assert store.reap_stale(timeout_s=60, max_attempts=2) == [run.id]
+    assert store.get(run.id).status == "queued"
+    store.claim_next("dead-again")
+    with store.session() as s:
+        s.execute(update(RunRow).where(RunRow.id == run.id).values(heartbeat_at=old))
+    store.reap_stale(timeout_s=60, max_attempts=2)
+    failed = store.get(run.id)
+    assert failed.status == "failed" and "heartbeats" in failed.error
+
+
+def _claim_all(url: str, name: str, out) -> None:
+    s = RunStore(url)
+    got = []
+    while (run := s.claim_next(name)) is not None:
+        got.append(run.id)
+    out.put(got)
+
+
+def test_concurrent_writers_claim_each_run_once(tmp_path):
+    url = f"sqlite:///{tmp_path / 'runs.db'}"
+    store = RunStore(url)
+    ids = {store.create_run(name=f"r{i}", config={}, seed=i).id for i in range(40)}
+    q = mp.get_context("spawn").Queue()
+    procs = [mp.get_context("spawn").Process(target=_claim_all, args=(url, f"w{k}", q)) for k in range(4)]
+    for p in procs:
+        p.start()
+    claimed = [q.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    flat = [i for part in claimed for i in part]
+    assert sorted(flat) == sorted(ids)  # every run once, none twice
+
+
+def test_worker_performs_a_run_and_records_results(tmp_path, store):
+    run = store.create_run(name="tiny", config=tiny_config(), seed=0, evaluation={"protocol": "flying", "num_envs": 1})
+    w = Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2)
+    w.serve(until_idle=True, poll_s=0.2)
+    done = store.get(run.id)
+    assert done.status == "succeeded", done.error
+    assert done.results["protocol"] == "flying" and done.success_rate is not None
+    assert (tmp_path / "ws").glob("*/policy.pt")
+
+
+def test_a_killed_run_process_fails_the_run_not_the_worker(tmp_path, store):
+    run = store.create_run(name="victim", config=tiny_config(iterations=400), seed=0)
+    ok = store.create_run(name="next", config=tiny_config(), seed=0)
+    w = Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2)
+    w.poll()
+    child = w.children[run.id]
+    time.sleep(3)
+    os.killpg(child.proc.pid, signal.SIGKILL)  # as the kernel's OOM killer would
+    w.serve(until_idle=True, poll_s=0.2)
+    victim = store.get(run.id)
+    assert victim.status == "failed" and "signal 9" in victim.error
+    assert store.get(ok.id).status == "succeeded"
+
+
+def test_a_crashing_run_keeps_its_traceback(tmp_path, store):
+    bad = tiny_config()
+    bad["env"]["track"] = "no-such-track"
+    run = store.create_run(name="crash", config=bad, seed=0)
+    Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2).serve(until_idle=True, poll_s=0.2)
+    failed = store.get(run.id)
+    assert failed.status == "failed" and "Traceback" in failed.error and "no-such-track" in failed.error
+
+
+def test_cancelling_a_running_run_stops_its_process(tmp_path, store):
+    run = store.create_run(name="long", config=tiny_config(iterations=400), seed=0)
+    w = Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2)
+    w.poll()
+    pid = w.children[run.id].proc.pid
+    store.request_cancel(run.id)
+    w.poll()
+    assert store.get(run.id).status == "cancelled"
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)

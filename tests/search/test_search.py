@@ -1,0 +1,79 @@
+"""Studies: spec validation, the objective's ranking, and a tiny CPU search that completes and resumes."""
+
+from __future__ import annotations
+
+import optuna
+import pytest
+import yaml
+
+from racelab.config import ConfigError, load_config
+from racelab.runs import RunStore
+from racelab.search.runner import run_search
+from racelab.search.study import available_studies, load_study, objective_value
+
+TINY = {
+    "env.num_envs": 4,
+    "ppo.num_steps_per_env": 4,
+    "ppo.num_mini_batches": 1,
+    "train.iterations": 2,
+    "train.save_interval": 1,
+}
+
+
+def test_shipped_studies_load_and_their_presets_resolve():
+    assert {"reward_weights", "curriculum", "reward_terms"} <= set(available_studies())
+    for name in ("reward_weights", "curriculum", "reward_terms"):
+        spec, _ = load_study(name)
+        assert "quick" in spec.presets and "full" in spec.presets
+
+
+def test_objective_ranks_any_completed_laps_above_partial_progress():
+    completed_slow = objective_value([{"success_rate": 0.1, "three_lap_time_s": 29.9, "gates_passed_mean": 5}])
+    partial_best = objective_value([{"success_rate": 0.0, "three_lap_time_s": None, "gates_passed_mean": 21.9}])
+    partial_worse = objective_value([{"success_rate": 0.0, "three_lap_time_s": None, "gates_passed_mean": 3}])
+    fast = objective_value([{"success_rate": 1.0, "three_lap_time_s": 15.0, "gates_passed_mean": 22}])
+    assert fast < completed_slow < partial_best < partial_worse
+    assert objective_value([{"success_rate": 0, "gates_passed_mean": 2}, {"success_rate": 0, "gates_passed_mean": 4}]) \
+        == pytest.approx(1000 - 30)
+
+
+def test_bad_study_file_names_the_key(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text(yaml.safe_dump({"name": "s", "space": {"env.reward.w_gate": {"low": 5, "high": 1}}}))
+    with pytest.raises(ConfigError, match="s.yaml: space.env.reward.w_gate"):
+        load_study(str(f))
+    with pytest.raises(ConfigError, match="unknown study 'nope'"):
+        load_study("nope")
+
+
+def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
+    study_file = tmp_path / "tiny.yaml"
+    study_file.write_text(yaml.safe_dump({
+        "name": "tiny",
+        "base": "experiments/racing.yaml",
+        "space": {"env.reward.w_gate": {"low": 10.0, "high": 100.0}, "env.reward.w_speed": {
+            "low": 0.1, "high": 1.0, "optional": True}},
+        "sampler": "random",
+        "trials": 2,
+        "evaluation": {"protocol": "flying", "num_envs": 2},
+        "presets": {"quick": {"overrides": TINY}},
+    }))
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    store = RunStore(url)
+    spec, _ = load_study(str(study_file))
+    best_yaml = tmp_path / "best.yaml"
+    out = run_search(spec, store=store, preset="quick", workspace=tmp_path / "ws", output=best_yaml, poll_s=0.2)
+    assert out["best"] is not None
+    runs, total = store.list(study="tiny")
+    assert total == 2 and all(r.status == "succeeded" for r in runs)
+    # Resume to three trials: the two finished ones stay, one more runs.
+    spec, _ = load_study(str(study_file))
+    run_search(spec, store=store, preset="quick", trials=3, workspace=tmp_path / "ws", output=best_yaml, poll_s=0.2)
+    study = optuna.load_study(study_name="tiny", storage=url)
+    states = [t.state for t in study.trials]
+    assert len(states) == 3 and all(s == optuna.trial.TrialState.COMPLETE for s in states)
+    assert store.list(study="tiny")[1] == 3
+    # The best configuration is a loadable experiment with the searched value and the base's budget.
+    best = load_config(best_yaml)
+    assert best.env.reward.w_gate == pytest.approx(study.best_trial.params["env.reward.w_gate"])
+    assert best.train.iterations == 1500 and best.env.num_envs == 4096
