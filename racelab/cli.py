@@ -184,11 +184,13 @@ def worker(
     slots: int = typer.Option(1, min=1, help="Runs at a time."),
     device: str = typer.Option(None, help="Only claim runs for this device (cpu, cuda)."),
     until_idle: bool = typer.Option(False, help="Exit when no run is queued."),
+    heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
+    stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
 ) -> None:
     """Perform queued runs, each in its own process; heartbeats, cancellation, stale-run recovery."""
     from racelab.runs import Worker
 
-    w = Worker(_store(db), slots=slots, device=device)
+    w = Worker(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s)
     typer.echo(f"worker {w.name}: {slots} slot(s), database {w.store.url}, runs in {w.workspace}")
     try:
         w.serve(until_idle=until_idle)
@@ -219,6 +221,40 @@ def search(
                    embedded_worker=not no_worker, output=output)
     except ConfigError as exc:
         _fail(str(exc))
+
+
+_LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
+
+
+@app.command()
+def serve(
+    host: str = typer.Option("127.0.0.1", help="Interface to bind."),
+    port: int = typer.Option(8000, min=1, max=65535),
+    workers_embedded: int = typer.Option(1, min=0, help="Slots of the worker inside the server (0: none)."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+) -> None:
+    """Serve the REST API (OpenAPI at /openapi.json, docs at /docs) with an embedded worker."""
+    import os
+    import secrets
+
+    import uvicorn
+
+    from racelab.api import Settings, create_app
+
+    settings = Settings() if db is None else Settings(db_url=db)
+    if not settings.token:
+        if host not in _LOCAL_HOSTS:
+            _fail(f"refusing to bind {host}: set RACELAB_API_TOKEN to serve beyond localhost")
+        # Local use without a configured token: a fresh one per start, printed and kept in the workspace.
+        settings.token = secrets.token_urlsafe(24)
+        settings.workspace.mkdir(parents=True, exist_ok=True)
+        token_file = settings.workspace / "api-token"
+        token_file.write_text(settings.token + "\n")
+        os.chmod(token_file, 0o600)
+        typer.echo(f"no RACELAB_API_TOKEN set: this server's token is in {token_file}")
+    typer.echo(f"racelab API on http://{host}:{port} (docs /docs), database {settings.db_url}, "
+               f"{workers_embedded} embedded worker slot(s)")
+    uvicorn.run(create_app(settings, embedded_workers=workers_embedded), host=host, port=port, log_level="warning")
 
 
 def main() -> None:

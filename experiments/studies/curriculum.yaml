@@ -23,9 +23,9 @@ presets:
     seeds_per_trial: 1
     evaluation: {protocol: flying, num_envs: 16}
     overrides:
-      env.num_envs: 512
-      train.iterations: 120
-      train.save_interval: 40
+      env.num_envs: 384
+      train.iterations: 150
+      train.save_interval: 50
       train.device: cpu
   full:
     evaluation: {protocol: robust, num_envs: 1000}

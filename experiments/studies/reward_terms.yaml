@@ -21,13 +21,12 @@ presets:
     seeds_per_trial: 1
     evaluation: {protocol: flying, num_envs: 16}
     overrides:
-      env.num_envs: 512
-      train.iterations: 120
-      train.save_interval: 40
+      env.num_envs: 384
+      train.iterations: 150
+      train.save_interval: 50
       train.device: cpu
       env.curriculum.stages:
-        - {until: 0.4, unlocked: 1, p0: 1.0}
-        - {until: 1.0, unlocked: 3, p0: 0.6}
+        - {until: 1.0, unlocked: 1, p0: 1.0}
       env.curriculum.midloop.enabled: false
   full:
     evaluation: {protocol: robust, num_envs: 1000}

@@ -14,20 +14,19 @@ trials: 24
 seeds_per_trial: 2
 evaluation: {protocol: flying, num_envs: 16}
 presets:
-  # A laptop budget: 2 CPU cores, 4 trials in under 10 minutes. Short training, a curriculum squeezed to
-  # take-off and the first gates, no mid-loop resets, 16 race starts per evaluation.
+  # A laptop budget: 2 CPU cores, 4 trials in under 10 minutes. Short training on take-off starts only
+  # (the first curriculum stage: lift off and pass gate 0), no mid-loop resets, 16 race starts per evaluation.
   quick:
     trials: 4
     seeds_per_trial: 1
     evaluation: {protocol: flying, num_envs: 16}
     overrides:
-      env.num_envs: 512
-      train.iterations: 120
-      train.save_interval: 40
+      env.num_envs: 384
+      train.iterations: 150
+      train.save_interval: 50
       train.device: cpu
       env.curriculum.stages:
-        - {until: 0.4, unlocked: 1, p0: 1.0}
-        - {until: 1.0, unlocked: 3, p0: 0.6}
+        - {until: 1.0, unlocked: 1, p0: 1.0}
       env.curriculum.midloop.enabled: false
   # The seed's budget on a GPU: 4096 envs, 1500 iterations, robustness evaluation.
   full:

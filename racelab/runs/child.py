@@ -8,7 +8,10 @@ out-of-memory kill here leaves the parent (the worker) to record the failure.
 from __future__ import annotations
 
 import json
+import os
 import sys
+import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -37,9 +40,25 @@ def perform(run_dir: Path) -> dict:
     return out
 
 
+def _exit_with_parent() -> None:
+    """The child runs in its own session (so that a cancel can kill its process group); if its worker
+    dies, nobody would record its result and a requeued attempt would share its directory: stop too.
+    """
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(3)
+
+    threading.Thread(target=watch, daemon=True, name="parent-watch").start()
+
+
 def main(argv: list[str]) -> int:
     """Entry point; exit code 0 on success."""
     run_dir = Path(argv[0])
+    _exit_with_parent()
     try:
         results = perform(run_dir)
     except Exception:  # the parent reads error.txt into the run's error field

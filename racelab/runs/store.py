@@ -190,6 +190,10 @@ class RunStore:
         evaluation: dict | None = None,
     ) -> Run:
         """Queue a new run. `evaluation`: {"protocol": …, "num_envs": …} made after training (default flying)."""
+        if not git_commit:
+            from racelab.provenance import git_commit as current_commit
+
+            git_commit = current_commit()
         with self.session() as s:
             row = RunRow(name=name, config=config, seed=seed, experiment=experiment, study=study, trial=trial,
                          device=device, git_commit=git_commit, status="queued", created_at=utcnow(),

@@ -41,11 +41,14 @@ def optuna_storage(url: str) -> optuna.storages.RDBStorage:
     return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
 
 
-def make_study(spec: StudySpec, url: str) -> optuna.Study:
-    """Create or load the Optuna study of `spec`."""
+def make_study(spec: StudySpec, url: str, iterations: int | None = None) -> optuna.Study:
+    """Create or load the Optuna study of `spec` (`iterations`: the runs' training length, for the pruner's
+    warm-up).
+    """
     sampler = (optuna.samplers.TPESampler(seed=spec.sampler_seed, n_startup_trials=max(2, spec.trials // 4))
                if spec.sampler == "tpe" else optuna.samplers.RandomSampler(seed=spec.sampler_seed))
-    pruner = (optuna.pruners.MedianPruner(n_startup_trials=spec.pruner_startup_trials)
+    warmup = int(spec.pruner_warmup * iterations) if iterations else 0
+    pruner = (optuna.pruners.MedianPruner(n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=warmup)
               if spec.pruner == "median" else optuna.pruners.NopPruner())
     return optuna.create_study(study_name=spec.name, storage=optuna_storage(url), direction="minimize",
                                sampler=sampler, pruner=pruner, load_if_exists=True)
@@ -76,6 +79,80 @@ def _format_row(number: int, state: str, value: float | None, runs: list, params
     )
 
 
+def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str, Any], store: RunStore) -> _Pending:
+    """Ask Optuna for a trial and queue its runs (one per seed)."""
+    trial = study.ask()
+    params = suggest(trial, spec)
+    cfg = resolve({**params, **overrides}, base)
+    cfg.name = f"{spec.name}-t{trial.number}"
+    ids = []
+    for k in range(spec.seeds_per_trial):
+        run = store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), seed=k,
+                               experiment=spec.base, study=spec.name, trial=trial.number,
+                               device=cfg.train.device, evaluation=spec.evaluation.model_dump())
+        ids.append(run.id)
+    return _Pending(trial, ids, params)
+
+
+def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[int, _Pending]:
+    """Trials Optuna still has running, attached to their runs (an interrupted search, or the API's)."""
+    out = {}
+    runs, _ = store.list(study=spec.name, limit=100000)
+    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        ids = [r.id for r in runs if r.trial == t.number]
+        out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), ids, params_from_optuna(spec, t.params))
+    return out
+
+
+def _tell(study: optuna.Study, trial, **kwargs) -> bool:
+    try:
+        study.tell(trial, **kwargs)
+        return True
+    except (RuntimeError, ValueError):  # already told by another process (the API's reconciler, a search)
+        return False
+
+
+def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore) -> str | None:
+    """Report progress, prune, or tell the result of one trial; returns its final state or None."""
+    if not p.run_ids:
+        _tell(study, p.trial, state=optuna.trial.TrialState.FAIL)
+        return "failed"
+    runs = [store.get(i) for i in p.run_ids]
+    # Pruning on training progress (gates per episode), reported once per iteration seen.
+    its = [int(r.progress["iteration"]) for r in runs if (r.progress or {}).get("iteration") is not None]
+    gates = [r.progress.get("Episode/gates_passed") for r in runs if r.progress]
+    gates = [g for g in gates if g is not None]
+    if its and gates and min(its) not in p.reported and all(r.status == "running" for r in runs):
+        step = min(its)
+        p.trial.report(intermediate_value(sum(gates) / len(gates)), step)
+        p.reported.add(step)
+        if p.trial.should_prune():
+            for r in runs:
+                store.request_cancel(r.id)
+            if _tell(study, p.trial, state=optuna.trial.TrialState.PRUNED):
+                print(_format_row(number, "pruned", None, runs, p.params), flush=True)
+            return "pruned"
+    if not all(r.status in FINAL for r in runs):
+        return None
+    ok = [r for r in runs if r.status == "succeeded" and r.results]
+    if len(ok) == len(runs):
+        value = objective_value([r.results for r in ok])
+        if _tell(study, p.trial, values=value):
+            print(_format_row(number, "complete", value, runs, p.params), flush=True)
+        return "complete"
+    errs = [(r.error or "").strip().splitlines()[-1:] for r in runs if r.status != "succeeded"]
+    if _tell(study, p.trial, state=optuna.trial.TrialState.FAIL):
+        print(_format_row(number, "failed", None, runs, p.params) + f" | {errs}", flush=True)
+    return "failed"
+
+
+def reconcile(store: RunStore, spec: StudySpec) -> None:
+    """Settle every open trial of a study from its runs (used by the API server)."""
+    study = make_study(spec, store.url)
+    for number, p in open_trials(study, spec, store).items():
+        settle_trial(study, number, p, store)
+
+
 def run_search(
     spec: StudySpec,
     *,
@@ -96,23 +173,16 @@ def run_search(
     if device is not None:
         preset_overrides["train.device"] = device
     base = base_config(spec)
-    study = make_study(spec, store.url)
+    study = make_study(spec, store.url, resolve(preset_overrides, base).train.iterations)
     worker = Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}") if embedded_worker else None
-    pending: dict[int, _Pending] = {}
 
-    # Resume: trials left RUNNING by an interrupted search are re-attached to their runs, or failed.
-    for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        runs, _ = store.list(study=spec.name, limit=1000)
-        ids = [r.id for r in runs if r.trial == t.number]
-        if ids:
-            trial = optuna.trial.Trial(study, t._trial_id)
-            pending[t.number] = _Pending(trial, ids, params_from_optuna(spec, t.params))
-            for rid in ids:  # runs that were running under the dead search's worker go back to the queue
-                run = store.get(rid)
-                if run and run.status == "running" and run.worker == (worker.name if worker else None):
-                    store.requeue(rid, run.worker, "requeued: the search resumed")
-        else:
-            study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+    # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
+    pending = open_trials(study, spec, store)
+    for p in pending.values():
+        for rid in p.run_ids:  # runs still marked running by the dead search's worker go back to the queue
+            run = store.get(rid)
+            if run and run.status == "running" and worker is not None and run.worker == worker.name:
+                store.requeue(rid, run.worker, "requeued: the search resumed")
     print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), preset {preset or 'none'}, "
           f"database {store.url}", flush=True)
 
@@ -123,46 +193,12 @@ def run_search(
     try:
         while finished() < spec.trials or pending:
             while len(pending) < slots and finished() + len(pending) < spec.trials:
-                trial = study.ask()
-                params = suggest(trial, spec)
-                cfg = resolve({**params, **preset_overrides}, base)
-                cfg.name = f"{spec.name}-t{trial.number}"
-                ids = []
-                for k in range(spec.seeds_per_trial):
-                    run = store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), seed=k,
-                                           experiment=spec.base, study=spec.name, trial=trial.number,
-                                           device=cfg.train.device, evaluation=spec.evaluation.model_dump())
-                    ids.append(run.id)
-                pending[trial.number] = _Pending(trial, ids, params)
+                p = queue_trial(study, spec, base, preset_overrides, store)
+                pending[p.trial.number] = p
             if worker is not None:
                 worker.poll()
             for number, p in list(pending.items()):
-                runs = [store.get(i) for i in p.run_ids]
-                # Pruning on training progress (gates per episode), reported once per iteration seen.
-                its = [int(r.progress["iteration"]) for r in runs if (r.progress or {}).get("iteration") is not None]
-                gates = [r.progress.get("Episode/gates_passed") for r in runs if r.progress]
-                gates = [g for g in gates if g is not None]
-                if its and gates and min(its) not in p.reported and all(r.status == "running" for r in runs):
-                    step = min(its)
-                    p.trial.report(intermediate_value(sum(gates) / len(gates)), step)
-                    p.reported.add(step)
-                    if p.trial.should_prune():
-                        for r in runs:
-                            store.request_cancel(r.id)
-                        study.tell(p.trial, state=optuna.trial.TrialState.PRUNED)
-                        print(_format_row(number, "pruned", None, runs, p.params), flush=True)
-                        del pending[number]
-                        continue
-                if all(r.status in FINAL for r in runs):
-                    ok = [r for r in runs if r.status == "succeeded" and r.results]
-                    if len(ok) == len(runs):
-                        value = objective_value([r.results for r in ok])
-                        study.tell(p.trial, value)
-                        print(_format_row(number, "complete", value, runs, p.params), flush=True)
-                    else:
-                        study.tell(p.trial, state=optuna.trial.TrialState.FAIL)
-                        errs = [(r.error or "").strip().splitlines()[-1:] for r in runs if r.status != "succeeded"]
-                        print(_format_row(number, "failed", None, runs, p.params) + f" | {errs}", flush=True)
+                if settle_trial(study, number, p, store) is not None:
                     del pending[number]
             time.sleep(poll_s)
     finally:

@@ -85,7 +85,10 @@ class StudySpec(BaseModel):
     sampler: Literal["tpe", "random"] = "tpe"
     sampler_seed: int = 0
     pruner: Literal["median", "none"] = "median"
-    pruner_startup_trials: int = Field(2, ge=0)
+    pruner_startup_trials: int = Field(2, ge=0, description="Trials that finish before any is pruned.")
+    pruner_warmup: float = Field(
+        0.25, ge=0, le=1, description="No pruning before this fraction of train.iterations (early curves are noise)."
+    )
     trials: int = Field(20, ge=1)
     seeds_per_trial: int = Field(1, ge=1)
     evaluation: Evaluation = Field(default_factory=Evaluation)

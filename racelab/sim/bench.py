@@ -8,7 +8,6 @@ seed), so both do the same work, including the collision tests near gate frames.
 from __future__ import annotations
 
 import platform as _stdlib_platform
-import subprocess
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from pathlib import Path
 import torch
 import warp as wp
 
+from racelab.provenance import git_commit
 from racelab.sim.quadsim import QuadSim
 from racelab.sim.torch_reference import TorchQuadSim
 
@@ -43,24 +43,6 @@ class SimBenchResult:
     def to_dict(self) -> dict:
         """Plain dict for JSON."""
         return asdict(self)
-
-
-def git_commit() -> str:
-    """Short commit of the working tree (with '+dirty' when it has changes), or 'unknown'."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        sha = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
-        ).stdout.strip()
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        return sha + ("+dirty" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def cpu_name() -> str:

@@ -1,0 +1,94 @@
+"""The FastAPI app: routes, the embedded worker and the study reconciler."""
+
+from __future__ import annotations
+
+import threading
+import time
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from racelab import __version__
+from racelab.api.deps import StoreDep
+from racelab.api.models import Health
+from racelab.api.routes import reports, runs, studies
+from racelab.api.settings import Settings
+from racelab.runs import RunStore, Worker
+
+
+class Background:
+    """One thread: the embedded worker's polls and, every few seconds, telling Optuna the results of
+    trials whose runs have finished (trials queued through the API have no search loop of their own).
+    """
+
+    def __init__(self, store: RunStore, settings: Settings, slots: int, poll_s: float = 1.0) -> None:
+        self.store = store
+        self.worker = Worker(store, slots=slots, workspace=settings.workspace) if slots > 0 else None
+        self.poll_s = poll_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, daemon=True, name="racelab-background")
+
+    def start(self) -> None:
+        """Start the thread."""
+        self._thread.start()
+
+    def stop(self) -> None:
+        """Stop the thread and requeue the embedded worker's unfinished runs."""
+        self._stop.set()
+        self._thread.join(timeout=30)
+        if self.worker is not None:
+            self.worker.stop()
+            self.worker.serve()  # hands unfinished runs back to the queue
+
+    def _loop(self) -> None:
+        from racelab.search.runner import reconcile
+        from racelab.search.study import available_studies, load_study
+
+        last_reconcile = 0.0
+        while not self._stop.is_set():
+            try:
+                if self.worker is not None:
+                    self.worker.poll()
+                if time.time() - last_reconcile > 3.0:
+                    last_reconcile = time.time()
+                    studies_with_runs = {r.study for r in self.store.list(limit=500)[0] if r.study}
+                    for name in studies_with_runs & set(available_studies()):
+                        reconcile(self.store, load_study(name)[0])
+            except Exception as exc:  # keep serving; the error is in the log
+                print(f"[background] {type(exc).__name__}: {exc}", flush=True)
+            self._stop.wait(self.poll_s)
+
+
+def create_app(settings: Settings | None = None, *, embedded_workers: int = 1) -> FastAPI:
+    """Build the app. `embedded_workers`: slots of the worker inside the server (0: none)."""
+    settings = settings or Settings()
+    store = RunStore(settings.db_url)
+    background = Background(store, settings, embedded_workers)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI):
+        background.start()
+        yield
+        background.stop()
+
+    app = FastAPI(
+        title="racelab",
+        version=__version__,
+        description="Queue drone-racing training runs, follow them, read results, studies and reports. "
+        "Requests that change state need `Authorization: Bearer <RACELAB_API_TOKEN>`.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.store = store
+    app.include_router(runs.router)
+    app.include_router(studies.router)
+    app.include_router(reports.router)
+
+    @app.get("/healthz", response_model=Health, tags=["health"])
+    def healthz(store: StoreDep) -> Health:
+        """Liveness: the database answers."""
+        store.list(limit=1)
+        return Health(status="ok", database=store.engine.dialect.name, embedded_workers=embedded_workers,
+                      version=__version__)
+
+    return app

@@ -1,0 +1,139 @@
+"""Request and response models, one family per resource (RunCreate / RunPublic / RunsPublic, …)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+Scalar = float | int | bool | str
+
+
+class EvaluationIn(BaseModel):
+    """Evaluation after training."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    protocol: Literal["flying", "race", "robust"] = "flying"
+    num_envs: int = Field(1, ge=1, le=1000)
+
+
+class RunCreate(BaseModel):
+    """Queue a run: an experiment of experiments/, validated overrides and a seed."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    experiment: str = Field("racing", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="experiments/<name>.yaml")
+    overrides: dict[str, Scalar] = Field(
+        default_factory=dict, max_length=64,
+        description='Dotted config keys to values, e.g. {"env.reward.w_gate": 40, "train.iterations": 200}.',
+    )
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    name: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,80}$")
+    evaluation: EvaluationIn = Field(default_factory=EvaluationIn)
+
+
+class RunPublic(BaseModel):
+    """A run as the API shows it."""
+
+    id: int
+    name: str
+    experiment: str
+    study: str | None
+    trial: int | None
+    seed: int
+    status: str
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    heartbeat_at: dt.datetime | None
+    worker: str | None
+    device: str
+    git_commit: str
+    host: str
+    error: str | None
+    three_lap_time_s: float | None
+    success_rate: float | None
+    gates_passed: float | None
+    results: dict[str, Any] | None
+    progress: dict[str, Any] | None
+    config: dict[str, Any]
+
+
+class RunsPublic(BaseModel):
+    """A page of runs."""
+
+    data: list[RunPublic]
+    count: int = Field(description="Runs matching the filter (all pages).")
+    limit: int
+    offset: int
+
+
+class MetricsPublic(BaseModel):
+    """A run's training curve: one row per iteration of metrics.csv (numbers; empty cells are null)."""
+
+    run_id: int
+    columns: list[str]
+    rows: list[dict[str, float | None]]
+
+
+class TrialPublic(BaseModel):
+    """One trial of a study."""
+
+    number: int
+    state: str
+    value: float | None
+    params: dict[str, Any]
+    run_ids: list[int]
+
+
+class StudyPublic(BaseModel):
+    """A study: its definition, its trials and the best one."""
+
+    name: str
+    description: str
+    space: dict[str, Any]
+    trials: list[TrialPublic]
+    best: TrialPublic | None
+
+
+class StudySummary(BaseModel):
+    """A study in the list."""
+
+    name: str
+    description: str
+    trials: int
+    best_value: float | None
+
+
+class StudiesPublic(BaseModel):
+    """All studies."""
+
+    data: list[StudySummary]
+    count: int
+
+
+class TrialsCreate(BaseModel):
+    """Queue more trials of a study."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    n: int = Field(1, ge=1, le=50, description="Trials to queue.")
+    preset: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,32}$", description="Budget preset of the study.")
+
+
+class TrialsQueued(BaseModel):
+    """What POST /studies/{name}/trials queued."""
+
+    study: str
+    trials: list[TrialPublic]
+
+
+class Health(BaseModel):
+    """Liveness and what the server runs on."""
+
+    status: Literal["ok"]
+    database: str
+    embedded_workers: int
+    version: str

@@ -1,0 +1,88 @@
+"""/studies: the search studies, their trials and best results; queue more trials."""
+
+from __future__ import annotations
+
+import optuna
+from fastapi import APIRouter, HTTPException, Path, status
+
+from racelab.api.deps import StoreDep, TokenDep
+from racelab.api.models import StudiesPublic, StudyPublic, StudySummary, TrialPublic, TrialsCreate, TrialsQueued
+from racelab.config import ConfigError, resolve
+from racelab.search.runner import make_study, optuna_storage, queue_trial
+from racelab.search.study import apply_preset, available_studies, base_config, load_study, params_from_optuna
+
+router = APIRouter(prefix="/studies", tags=["studies"])
+NamePath = Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def _spec(name: str):
+    if name not in available_studies():
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND,
+                            detail=f"no study {name!r}; studies: {', '.join(available_studies())}")
+    return load_study(name)[0]
+
+
+def _optuna(store, name: str) -> optuna.Study | None:
+    try:
+        return optuna.load_study(study_name=name, storage=optuna_storage(store.url))
+    except KeyError:
+        return None
+
+
+def _trials(store, spec, study: optuna.Study | None) -> list[TrialPublic]:
+    if study is None:
+        return []
+    runs, _ = store.list(study=spec.name, limit=100000)
+    out = []
+    for t in study.get_trials(deepcopy=False):
+        out.append(TrialPublic(number=t.number, state=t.state.name.lower(), value=t.value,
+                               params=params_from_optuna(spec, t.params),
+                               run_ids=sorted(r.id for r in runs if r.trial == t.number)))
+    return out
+
+
+@router.get("", response_model=StudiesPublic)
+def list_studies(store: StoreDep) -> StudiesPublic:
+    """The study files and how far each has got."""
+    data = []
+    for name in available_studies():
+        spec, _ = load_study(name)
+        study = _optuna(store, name)
+        complete = [t for t in study.get_trials(deepcopy=False) if t.value is not None] if study else []
+        data.append(StudySummary(name=name, description=spec.description,
+                                 trials=len(study.get_trials(deepcopy=False)) if study else 0,
+                                 best_value=min((t.value for t in complete), default=None)))
+    return StudiesPublic(data=data, count=len(data))
+
+
+@router.get("/{name}", response_model=StudyPublic)
+def read_study(store: StoreDep, name: str = NamePath) -> StudyPublic:
+    """Trials (with their runs) and the best trial."""
+    spec = _spec(name)
+    trials = _trials(store, spec, _optuna(store, name))
+    done = [t for t in trials if t.state == "complete" and t.value is not None]
+    best = min(done, key=lambda t: t.value) if done else None
+    return StudyPublic(name=spec.name, description=spec.description,
+                       space={k: v.model_dump(exclude_defaults=True) for k, v in spec.space.items()},
+                       trials=trials, best=best)
+
+
+@router.post("/{name}/trials", status_code=status.HTTP_201_CREATED, response_model=TrialsQueued)
+def queue_trials(body: TrialsCreate, store: StoreDep, _: TokenDep, name: str = NamePath) -> TrialsQueued:
+    """Ask the study for `n` more trials and queue their runs; workers perform them, the server tells
+    Optuna the results as they finish.
+    """
+    spec = _spec(name)
+    try:
+        spec, overrides = apply_preset(spec, body.preset)
+        base = base_config(spec)
+    except ConfigError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            detail=[{"loc": ["body", "preset"], "msg": str(exc), "type": "value_error"}]) from None
+    study = make_study(spec, store.url, resolve(overrides, base).train.iterations)
+    queued = []
+    for _i in range(body.n):
+        p = queue_trial(study, spec, base, overrides, store)
+        queued.append(TrialPublic(number=p.trial.number, state="running", value=None, params=p.params,
+                                  run_ids=p.run_ids))
+    return TrialsQueued(study=spec.name, trials=queued)
