@@ -183,7 +183,7 @@ def worker(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
     slots: int = typer.Option(1, min=1, help="Runs at a time."),
     device: str = typer.Option(None, help="Only claim runs for this device (cpu, cuda)."),
-    until_idle: bool = typer.Option(False, help="Exit when no run is queued."),
+    until_idle: bool = typer.Option(False, help="Exit once no run is queued or running."),
     heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
     stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
 ) -> None:

@@ -175,13 +175,17 @@ class Worker:
                 break
             self._start(run)
 
+    def _store_idle(self) -> bool:
+        """No run queued, and none running anywhere (a running one may yet be requeued from a dead worker)."""
+        return not self.store.list(status="queued", limit=1)[1] and not self.store.list(status="running", limit=1)[1]
+
     def serve(self, *, until_idle: bool = False, poll_s: float | None = None) -> None:
-        """Poll until `stop()` (or, with `until_idle`, until no run is queued or running here)."""
+        """Poll until `stop()` (or, with `until_idle`, until the store has no queued or running run)."""
         poll_s = self.heartbeat_s if poll_s is None else poll_s
         try:
             while not self._stop:
                 self.poll()
-                if until_idle and not self.children and not self.store.list(status="queued", limit=1)[1]:
+                if until_idle and not self.children and self._store_idle():
                     return
                 time.sleep(poll_s)
         finally:

@@ -164,8 +164,10 @@ def test_non_local_bind_without_a_token_is_refused(tmp_path):
 
 def test_schemathesis_finds_no_server_errors(tmp_path):
     schemathesis = pytest.importorskip("schemathesis")
-    from hypothesis import HealthCheck, settings
+    import torch
+    from hypothesis import HealthCheck, given, settings
 
+    torch.set_flush_denormal(False)  # hypothesis refuses to run with flush-to-zero (set for the simulator tests)
     s = start_server(tmp_path, embedded=0)
     try:
         schema = schemathesis.openapi.from_url(f"{s.url}/openapi.json")
@@ -178,11 +180,9 @@ def test_schemathesis_finds_no_server_errors(tmp_path):
                 errors.append((case.method, case.formatted_path, response.status_code, response.text[:300]))
 
         for op in schema.get_all_operations():
-            strategy = op.ok().as_strategy()
-            from hypothesis import given
-
-            given(strategy)(check)()
+            given(op.ok().as_strategy())(check)()
         assert errors == []
     finally:
+        torch.set_flush_denormal(True)
         s.proc.terminate()
         s.proc.wait(timeout=30)

@@ -6,9 +6,10 @@ import csv
 import math
 import re
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import Path as PathParam
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
@@ -19,6 +20,8 @@ from racelab.sim.track import available_tracks
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 _DEVICE = re.compile(r"^(cpu|cuda(:\d{1,2})?)$")
+#: Run ids are 64-bit database integers; larger numbers are a 422, not a database overflow.
+RunId = Annotated[int, PathParam(ge=1, le=2**62, description="Run id.")]
 
 
 def to_public(run: Run) -> RunPublic:
@@ -98,13 +101,13 @@ def _get(store, run_id: int) -> Run:
 
 
 @router.get("/{run_id}", response_model=RunPublic)
-def read_run(run_id: int, store: StoreDep) -> RunPublic:
+def read_run(run_id: RunId, store: StoreDep) -> RunPublic:
     """Status, timestamps, results and error of one run."""
     return to_public(_get(store, run_id))
 
 
 @router.get("/{run_id}/metrics", response_model=MetricsPublic)
-def read_metrics(run_id: int, store: StoreDep) -> MetricsPublic:
+def read_metrics(run_id: RunId, store: StoreDep) -> MetricsPublic:
     """The training curve (metrics.csv of the run directory); empty while the run is queued."""
     run = _get(store, run_id)
     path = Path(run.run_dir) / "metrics.csv" if run.run_dir else None
@@ -127,7 +130,7 @@ def read_metrics(run_id: int, store: StoreDep) -> MetricsPublic:
 
 
 @router.post("/{run_id}/cancel", response_model=RunPublic)
-def cancel_run(run_id: int, store: StoreDep, _: TokenDep) -> RunPublic:
+def cancel_run(run_id: RunId, store: StoreDep, _: TokenDep) -> RunPublic:
     """Cancel: a queued run at once, a running one as soon as its worker sees the request."""
     _get(store, run_id)
     return to_public(store.request_cancel(run_id))
