@@ -25,9 +25,21 @@ def tiny_config(iterations: int = 1) -> dict:
     return cfg.model_dump(mode="json")
 
 
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request, tmp_path):
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'runs.db'}"
+    url = request.getfixturevalue("postgres_url")
+    from sqlalchemy import create_engine, text
+
+    with create_engine(url).begin() as conn:  # a clean table for each test
+        conn.execute(text("DROP TABLE IF EXISTS racelab_runs"))
+    return url
+
+
 @pytest.fixture()
-def store(tmp_path):
-    return RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
+def store(db_url):
+    return RunStore(db_url)
 
 
 def test_state_transitions(store):
@@ -86,8 +98,8 @@ def _claim_all(url: str, name: str, out) -> None:
     out.put(got)
 
 
-def test_concurrent_writers_claim_each_run_once(tmp_path):
-    url = f"sqlite:///{tmp_path / 'runs.db'}"
+def test_concurrent_writers_claim_each_run_once(db_url):
+    url = db_url
     store = RunStore(url)
     ids = {store.create_run(name=f"r{i}", config={}, seed=i).id for i in range(40)}
     q = mp.get_context("spawn").Queue()
