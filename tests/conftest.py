@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import pytest
 import torch
 
@@ -11,9 +13,8 @@ def cuda_devices() -> list[str]:
     return ["cuda"] if torch.cuda.is_available() else []
 
 
-def _pg_bin() -> "Path | None":
+def _pg_bin() -> Path | None:
     import glob
-    from pathlib import Path
 
     found = sorted(glob.glob("/usr/lib/postgresql/*/bin/initdb"))
     return Path(found[-1]).parent if found else None
@@ -38,7 +39,6 @@ def postgres_url():
     except ImportError:
         pytest.skip("psycopg not installed")
     import tempfile
-    from pathlib import Path
 
     data = Path(tempfile.mkdtemp(prefix="racelab-pg-"))  # not under pytest's root-only folder: postgres reads it
     as_user: list[str] = []
