@@ -223,6 +223,50 @@ def search(
         _fail(str(exc))
 
 
+report_app = typer.Typer(help="HTML reports (reports/).", no_args_is_help=True)
+app.add_typer(report_app, name="report")
+
+
+@report_app.command("ablations")
+def report_ablations(
+    preset: str = typer.Option("quick", help="Budget: quick (2 CPU cores) or full (the seed's, on a GPU)."),
+    seeds: int = typer.Option(1, min=1, help="Seeds per variant."),
+    db: str = typer.Option(None, help="Database URL."),
+    device: str = typer.Option(None, help="Override train.device."),
+    slots: int = typer.Option(1, min=1, help="Runs at a time."),
+    out: Path = typer.Option(Path("reports/ablations.html"), help="Output file."),
+) -> None:
+    """Run (or reuse) the baseline and the paper's ablations, then render reports/ablations.html."""
+    from racelab.config import ConfigError
+    from racelab.report.ablations import ablation_runs
+    from racelab.report.build import build_ablation_report
+
+    store = _store(db)
+    try:
+        runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
+    except ConfigError as exc:
+        _fail(str(exc))
+    path = build_ablation_report(store, runs, budget=f"preset {preset}", out=out, evaluation=evaluation)
+    typer.echo(f"report written to {path}")
+
+
+@report_app.command("study")
+def report_study(
+    name: str = typer.Argument(..., help="Study name."),
+    db: str = typer.Option(None, help="Database URL."),
+    out: Path = typer.Option(None, help="Output file (default reports/study-<name>.html)."),
+) -> None:
+    """Render a study: optimisation history, parameter importances, best parameters, links to the runs."""
+    from racelab.config import ConfigError
+    from racelab.report.build import build_study_report
+
+    try:
+        path = build_study_report(_store(db), name, out or Path("reports") / f"study-{name}.html")
+    except (ConfigError, FileNotFoundError) as exc:
+        _fail(str(exc))
+    typer.echo(f"report written to {path}")
+
+
 _LOCAL_HOSTS = {"127.0.0.1", "localhost", "::1"}
 
 

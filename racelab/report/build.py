@@ -1,0 +1,244 @@
+"""Builders of the HTML reports (jinja2, self-contained: plots inline, no network).
+
+Every number in a report comes from runs in the run store; each table row names its runs with their
+seed, device and commit.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import statistics
+from pathlib import Path
+from typing import Any
+
+import jinja2
+
+from racelab import __version__
+from racelab.provenance import git_commit
+from racelab.report import plots
+from racelab.runs import Run, RunStore
+
+_ENV = jinja2.Environment(
+    loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
+    autoescape=jinja2.select_autoescape(["html", "j2"]),
+    undefined=jinja2.StrictUndefined,
+)
+
+#: The ablations of the seed paper (section II) and what it says of each (sections II and V).
+ABLATIONS: list[dict[str, Any]] = [
+    {"name": "baseline", "change": "the paper's final reward (table I)", "overrides": {}, "claim": None},
+    {
+        "name": "speed bonus",
+        "change": "w_speed = 1.0 (tanh(|v|/3))",
+        "overrides": {"env.reward.w_speed": 1.0},
+        "claim": "the speed bonus encouraged unproductive fast flight",
+    },
+    {
+        "name": "smoothness",
+        "change": "w_smooth = −0.1 (‖a_t − a_{t−1}‖²)",
+        "overrides": {"env.reward.w_smooth": -0.1},
+        "claim": "the smoothness penalty reduced the aggressive motions needed for the powerloop",
+    },
+    {
+        "name": "crash penalty",
+        "change": "w_crash = −1.0 per contact after 100 steps",
+        "overrides": {"env.reward.w_crash": -1.0},
+        "claim": "the crash penalty made the policy too conservative near gate edges",
+    },
+    {
+        "name": "entry half-plane",
+        "change": "w_entry = 20 (one-time, x_g > 0.15 m before gate 3)",
+        "overrides": {"env.reward.w_entry": 20.0},
+        "claim": "mid-loop resets were more effective than the entry bonus",
+    },
+    {
+        "name": "projection progress",
+        "change": "progress along the gate-to-gate segment (Song et al.)",
+        "overrides": {"env.reward.progress": "projection"},
+        "claim": "projection-based progress did not produce successful powerloop traversals",
+    },
+]
+
+
+def _fmt(v: float | None, spec: str = ".2f") -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def _run_link(run: Run, out_dir: Path) -> str:
+    if not run.run_dir:
+        return "#"
+    return os.path.relpath(run.run_dir, out_dir.resolve())
+
+
+def _run_refs(runs: list[Run], out_dir: Path) -> list[dict[str, Any]]:
+    return [
+        {
+            "id": r.id,
+            "seed": r.seed,
+            "device": r.device,
+            "git_commit": r.git_commit or "unknown",
+            "link": _run_link(r, out_dir),
+        }
+        for r in runs
+    ]
+
+
+def _common(title: str, store: RunStore) -> dict[str, Any]:
+    return {
+        "title": title,
+        "generated": dt.datetime.now().strftime("%Y-%m-%d %H:%M"),
+        "version": __version__,
+        "commit": git_commit(),
+        "db": store.url,
+    }
+
+
+def build_study_report(store: RunStore, name: str, out: Path) -> Path:
+    """`reports/study-<name>.html`: optimisation history, importances, best parameters, runs."""
+    import optuna
+
+    from racelab.search.runner import optuna_storage
+    from racelab.search.study import load_study, params_from_optuna
+
+    spec, _ = load_study(name)
+    try:
+        study = optuna.load_study(study_name=name, storage=optuna_storage(store.url))
+    except KeyError:
+        raise FileNotFoundError(f"study {name!r} has no trials in {store.url}; run `platform search` first") from None
+    runs, _ = store.list(study=name, limit=100000)
+    trials, values = [], []
+    for t in study.get_trials(deepcopy=False):
+        mine = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.seed)
+        gates = [r.gates_passed for r in mine if r.gates_passed is not None]
+        times = [r.three_lap_time_s for r in mine if r.three_lap_time_s is not None]
+        succ = [r.success_rate for r in mine if r.success_rate is not None]
+        trials.append(
+            {
+                "number": t.number,
+                "state": t.state.name.lower(),
+                "value_s": _fmt(t.value),
+                "gates": _fmt(statistics.mean(gates) if gates else None),
+                "time": _fmt(min(times) if times else None),
+                "success": _fmt(100 * statistics.mean(succ) if succ else None, ".0f") + (" %" if succ else ""),
+                "runs": _run_refs(mine, out.parent),
+                "params": {
+                    k: (f"{v:.4g}" if isinstance(v, float) else v)
+                    for k, v in params_from_optuna(spec, t.params).items()
+                },
+            }
+        )
+        if t.value is not None:
+            values.append((t.number, t.value))
+    importance_png, note = None, "Needs at least two completed trials with different parameters."
+    complete = [t for t in study.get_trials(deepcopy=False) if t.state == optuna.trial.TrialState.COMPLETE]
+    if len(complete) >= 2:
+        try:
+            importance_png = plots.importances(optuna.importance.get_param_importances(study))
+        except (RuntimeError, ValueError) as exc:
+            note = f"Not computable yet: {exc}"
+    best = None
+    if complete:
+        b = study.best_trial
+        best = {
+            "number": b.number,
+            "value": b.value,
+            "params": params_from_optuna(spec, b.params),
+            "run_ids": sorted(r.id for r in runs if r.trial == b.number),
+        }
+    html = _ENV.get_template("study.html.j2").render(
+        **_common(f"Study {name}", store),
+        description=spec.description,
+        best=best,
+        trials=trials,
+        history_png=plots.history(values),
+        importance_png=importance_png,
+        importance_note=note,
+        param_names=list(spec.space),
+        evaluation=spec.evaluation.model_dump(),
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(html)
+    return out
+
+
+def _compare(variant: dict[str, Any], base: dict[str, Any]) -> str | None:
+    """One sentence per ablation: the paper's claim against what these runs measured."""
+    if variant["claim"] is None:
+        return None
+
+    def score(v):  # completed laps first, then gates
+        return (v["success_raw"] or 0.0, v["gates_raw"] or 0.0, -(v["time_raw"] or 1e9))
+
+    worse = score(variant) < score(base)
+    measured = (
+        f"success {variant['success']} vs {base['success']} for the baseline, gates per episode "
+        f"{variant['gates']} vs {base['gates']}, best three laps {variant['time_best']} vs {base['time_best']} s"
+    )
+    verdict = (
+        "consistent with the claim (it did worse than the baseline)"
+        if worse
+        else "not borne out here (it did at least as well as the baseline)"
+    )
+    return f"{variant['name']}: the paper says {variant['claim']}. Measured: {measured} — {verdict}."
+
+
+def build_ablation_report(
+    store: RunStore, runs_by_variant: dict[str, list[Run]], *, budget: str, out: Path, evaluation: dict[str, Any]
+) -> Path:
+    """`reports/ablations.html` from finished runs of each variant."""
+    rows, curves_gates = [], {}
+    best_run, best_key = None, None
+    for spec in ABLATIONS:
+        runs = [r for r in runs_by_variant.get(spec["name"], []) if r.status == "succeeded"]
+        times = [r.three_lap_time_s for r in runs if r.three_lap_time_s is not None]
+        succ = [r.success_rate for r in runs if r.success_rate is not None]
+        gates = []
+        for r in runs:
+            cols = plots.read_metrics(r.run_dir)
+            tail = [g for g in cols.get("Episode/gates_passed", [])[-20:] if g == g]
+            if tail:
+                gates.append(statistics.mean(tail))
+            key = ((r.success_rate or 0.0), (r.gates_passed or 0.0), -(r.three_lap_time_s or 1e9))
+            if best_key is None or key > best_key:
+                best_run, best_key = r, key
+        curves_gates[spec["name"]] = [plots.read_metrics(r.run_dir) for r in runs]
+        rows.append(
+            {
+                "name": spec["name"],
+                "change": spec["change"],
+                "claim": spec["claim"],
+                "time_mean": _fmt(statistics.mean(times) if times else None),
+                "time_best": _fmt(min(times) if times else None),
+                "time_raw": min(times) if times else None,
+                "success": (_fmt(100 * statistics.mean(succ), ".0f") + " %") if succ else "—",
+                "success_raw": statistics.mean(succ) if succ else None,
+                "gates": _fmt(statistics.mean(gates) if gates else None),
+                "gates_raw": statistics.mean(gates) if gates else None,
+                "runs": _run_refs(runs, out.parent),
+            }
+        )
+    base = rows[0]
+    for row in rows:
+        row["sentence"] = _compare(row, base)
+    flight_png, caption = None, ""
+    if best_run is not None and (Path(best_run.run_dir) / "eval.npz").is_file():
+        flight_png = plots.flight_views(Path(best_run.run_dir) / "eval.npz")
+        caption = (
+            f"Run {best_run.id} ({best_run.name}, seed {best_run.seed}, {best_run.device}, commit "
+            f"{best_run.git_commit or 'unknown'}): the first recorded race starts of its evaluation."
+        )
+    html = _ENV.get_template("ablations.html.j2").render(
+        **_common("Reward ablations of the seed paper", store),
+        budget=budget,
+        seeds=max((len(v) for v in runs_by_variant.values()), default=0),
+        evaluation=evaluation,
+        variants=rows,
+        gates_png=plots.training_curves(curves_gates, "Episode/gates_passed", "gates per episode"),
+        reward_png=plots.training_curves(curves_gates, "mean_reward", "mean episode reward"),
+        flight_png=flight_png,
+        flight_caption=caption,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(html)
+    return out

@@ -1,0 +1,98 @@
+"""Plots for the reports, as inline PNG data URIs (the HTML stays self-contained)."""
+
+from __future__ import annotations
+
+import base64
+import csv
+import io
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def to_data_uri(fig) -> str:
+    """Render a figure as a PNG data URI and close it."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def read_metrics(run_dir: str | Path) -> dict[str, list[float]]:
+    """metrics.csv of a run as columns (last row per iteration wins)."""
+    path = Path(run_dir) / "metrics.csv"
+    if not path.is_file():
+        return {}
+    rows: dict[int, dict[str, str]] = {}
+    with path.open() as f:
+        for row in csv.DictReader(f):
+            rows[int(float(row["iteration"]))] = row
+    cols: dict[str, list[float]] = {}
+    for it in sorted(rows):
+        for k, v in rows[it].items():
+            cols.setdefault(k, []).append(float(v) if v not in ("", None) else float("nan"))
+    return cols
+
+
+def training_curves(curves: dict[str, list[dict[str, list[float]]]], key: str, ylabel: str) -> str:
+    """One line per run, coloured by variant."""
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    for i, (variant, runs) in enumerate(curves.items()):
+        for j, cols in enumerate(runs):
+            if key in cols:
+                ax.plot(
+                    cols["iteration"], cols[key], color=f"C{i}", lw=0.9, alpha=0.8, label=variant if j == 0 else None
+                )
+    ax.set_xlabel("PPO iteration")
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    return to_data_uri(fig)
+
+
+def flight_views(trajectory: str | Path) -> str:
+    """Top-down and side views of the recorded flights through the gates (eval .npz of a run)."""
+    data = np.load(trajectory)
+    pos, corners = data["positions"], data["gate_corners"]
+    fig, (top, side) = plt.subplots(1, 2, figsize=(10, 4))
+    for g, c in enumerate(corners):
+        ring = np.vstack([c, c[:1]])
+        top.plot(ring[:, 0], ring[:, 1], color="k", lw=2)
+        top.annotate(str(g), ring[0, :2], fontsize=8)
+        side.plot(ring[:, 0], ring[:, 2], color="k", lw=1)
+    for k in range(min(pos.shape[1], 4)):
+        top.plot(pos[:, k, 0], pos[:, k, 1], lw=0.8)
+        side.plot(pos[:, k, 0], pos[:, k, 2], lw=0.8)
+    top.set_title("top-down (x, y)")
+    side.set_title("side (x, z)")
+    for ax in (top, side):
+        ax.set_aspect("equal")
+        ax.grid(alpha=0.3)
+    return to_data_uri(fig)
+
+
+def history(values: list[tuple[int, float]]) -> str:
+    """Optimisation history: objective per trial and the running best."""
+    fig, ax = plt.subplots(figsize=(7, 3))
+    if values:
+        xs, ys = zip(*values, strict=True)
+        ax.scatter(xs, ys, s=14)
+        ax.plot(xs, np.minimum.accumulate(ys), color="C1", label="best so far")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("trial")
+    ax.set_ylabel("objective (lower is better)")
+    ax.grid(alpha=0.3)
+    return to_data_uri(fig)
+
+
+def importances(scores: dict[str, float]) -> str:
+    """Horizontal bars of parameter importances."""
+    fig, ax = plt.subplots(figsize=(7, 0.4 * max(3, len(scores)) + 0.6))
+    names = list(scores)
+    ax.barh(names, [scores[n] for n in names])
+    ax.set_xlabel("importance (fANOVA)")
+    return to_data_uri(fig)
