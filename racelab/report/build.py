@@ -203,6 +203,7 @@ def build_ablation_report(
             if best_key is None or key > best_key:
                 best_run, best_key = r, key
         curves_gates[spec["name"]] = [plots.read_metrics(r.run_dir) for r in runs]
+        eval_gates = [r.gates_passed for r in runs if r.gates_passed is not None]
         rows.append(
             {
                 "name": spec["name"],
@@ -215,6 +216,7 @@ def build_ablation_report(
                 "success_raw": statistics.mean(succ) if succ else None,
                 "gates": _fmt(statistics.mean(gates) if gates else None),
                 "gates_raw": statistics.mean(gates) if gates else None,
+                "eval_gates": _fmt(statistics.mean(eval_gates) if eval_gates else None),
                 "runs": _run_refs(runs, out.parent),
             }
         )
