@@ -19,7 +19,7 @@ import subprocess
 import sys
 import time
 import uuid
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 from racelab.runs.store import Run, RunStore, default_workspace
@@ -31,7 +31,6 @@ class _Child:
     run_dir: Path
     proc: subprocess.Popen
     log_path: Path
-    started: float = field(default_factory=time.time)
 
 
 def run_directory(workspace: Path, run: Run) -> Path:

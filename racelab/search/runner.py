@@ -213,7 +213,7 @@ def run_search(
     best = study.best_trial
     params = params_from_optuna(spec, best.params)
     out = output or Path("experiments") / "generated" / f"{spec.name}_best.yaml"
-    write_best_config(spec, params, preset_overrides, out)
+    write_best_config(spec, params, out)
     print(f"best: trial {best.number}, objective {best.value:.2f}", flush=True)
     for k, v in params.items():
         print(f"  {k} = {v}", flush=True)

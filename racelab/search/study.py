@@ -197,7 +197,7 @@ def intermediate_value(gates_per_episode: float) -> float:
     return 1000.0 - 10.0 * gates_per_episode
 
 
-def write_best_config(spec: StudySpec, params: dict[str, Any], preset_overrides: dict[str, Any], out: Path) -> Path:
+def write_best_config(spec: StudySpec, params: dict[str, Any], out: Path) -> Path:
     """The base experiment with the best parameters (not the preset's budget) as a new experiment YAML."""
     cfg = resolve(params, base_config(spec))
     cfg.name = f"{spec.name}-best"

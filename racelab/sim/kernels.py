@@ -312,7 +312,6 @@ def step_policy(
 # compare both kernels and the eager-torch twin.
 # ---------------------------------------------------------------------------------------------------------
 
-LANES = wp.constant(8)
 Lanes = wp.types.vector(length=8, dtype=wp.float32)
 LaneInts = wp.types.vector(length=8, dtype=wp.int32)
 

@@ -93,11 +93,10 @@ class _ProgressLogger:
     line, and appends a row to metrics.csv.
     """
 
-    def __init__(self, inner, run_dir: Path, total_iterations: int, env: RacingEnv) -> None:
+    def __init__(self, inner, run_dir: Path, total_iterations: int) -> None:
         self.inner = inner
         self.csv_path = run_dir / "metrics.csv"
         self.total = total_iterations
-        self.env = env
         self.started = time.time()
         self.first_it: int | None = None
         self.env_steps = 0
@@ -214,7 +213,7 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     remaining = cfg.train.iterations - start_iteration
     # rsl-rl stores the git diff of the repositories it is told about: ours, not rsl-rl's install folder.
     runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
-    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, env)
+    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations)
     started = time.time()
     if remaining > 0:
         runner.learn(num_learning_iterations=remaining)
