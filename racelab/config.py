@@ -49,6 +49,12 @@ class RewardConfig(_Model):
         0.0, ge=0, description="One-time entry half-plane bonus before a tight same-direction pair (paper: off)."
     )
     entry_threshold: float = Field(0.15, description="Gate-frame x [m] that counts as back on the approach side.")
+    code: str | None = Field(
+        None, max_length=20_000,
+        description="A reward program: Python source defining `reward_terms(s)` that returns named, already "
+        "weighted per-environment terms (racelab.tasks.reward_program). It replaces the built-in terms above; "
+        "c_death still overrides the reward on a failure step. Checked statically before it is loaded.",
+    )
 
 
 class TerminationConfig(_Model):

@@ -21,6 +21,7 @@ from tensordict import TensorDict
 from racelab.config import EnvConfig, RandomizationConfig
 from racelab.sim import QuadSim
 from racelab.sim.rotations import quat_from_euler_zyx, quat_from_matrix, quat_to_matrix
+from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
     from rsl_rl.env import VecEnv
@@ -42,6 +43,17 @@ class StepTransition:
     action_delta_sq: torch.Tensor  # ‖a_t − a_{t−1}‖²
     crash: torch.Tensor  # bool, contact after the warm-up
     entry: torch.Tensor  # bool, the one-time entry half-plane bonus fires
+    # Filled only for reward programs (racelab.tasks.reward_program), which may read any of these:
+    pos: torch.Tensor | None = None  # (N, 3) world position [m]
+    lin_vel: torch.Tensor | None = None  # (N, 3) world velocity [m/s]
+    ang_vel: torch.Tensor | None = None  # (N, 3) body rates [rad/s]
+    quat: torch.Tensor | None = None  # (N, 4) attitude (w, x, y, z), body → world
+    actions: torch.Tensor | None = None  # (N, 4) this step's actions in [−1, 1]
+    gate_pos: torch.Tensor | None = None  # (N, 3) centre of the target gate (after a pass: the new one)
+    gate_normal: torch.Tensor | None = None  # (N, 3) its normal (pointing toward the approach side)
+    next_gate_pos: torch.Tensor | None = None  # (N, 3) centre of the gate after the target
+    gate_local: torch.Tensor | None = None  # (N, 3) position in the target gate's frame [m]
+    dt: float = 0.02  # policy step [s]
 
 
 def reward_progress(t: StepTransition, *, clip_tight_pair: bool) -> torch.Tensor:
@@ -195,8 +207,17 @@ class RacingEnv(VecEnv):
             "entry": (r.w_entry, reward_entry),
         }
         self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
-        self.episode_sums = {k: torch.zeros(n, device=dev) for k in [*self.terms, "death"]}
+        self.reward_program = load_reward_program(r.code) if r.code else None
+        self.episode_sums = {k: torch.zeros(n, device=dev) for k in self.terms}
         self.reset_idx(torch.arange(n, device=dev))
+        if self.reward_program is not None:  # numeric check on the start states; it also names the terms
+            probe = self._transition(torch.zeros(n, dtype=torch.bool, device=dev), torch.zeros(n, device=dev),
+                                     torch.zeros(n, dtype=torch.bool, device=dev),
+                                     torch.zeros(n, 4, device=dev), torch.zeros(n, dtype=torch.bool, device=dev),
+                                     torch.zeros(n, dtype=torch.bool, device=dev),
+                                     self._gate_frame(self.sim.pos, self.target))
+            self.episode_sums = {k: torch.zeros(n, device=dev) for k in check_finite(self.reward_program, probe)}
+        self.episode_sums["death"] = torch.zeros(n, device=dev)
         self._obs = self._compute_observations()
 
     # ------------------------------------------------------------------ curriculum
@@ -402,15 +423,7 @@ class RacingEnv(VecEnv):
         crash = (sim.contact > 0) & warm
         self.crash_count += crash.long()
 
-        transition = StepTransition(
-            passed=passed,
-            progress_delta=delta,
-            tight_pair=tight,
-            speed=sim.lin_vel.norm(dim=1),
-            action_delta_sq=((actions - self.prev_actions) ** 2).sum(dim=1),
-            crash=crash,
-            entry=entry,
-        )
+        transition = self._transition(passed, delta, tight, actions, crash, entry, local_new)
 
         # Terminations (REFERENCE §4): deaths, then time-outs that are not deaths.
         t = cfg.termination
@@ -429,8 +442,8 @@ class RacingEnv(VecEnv):
         time_out = (self.episode_length_buf >= self.max_episode_length) & ~died
 
         reward = torch.zeros(self.num_envs, device=self.device)
-        for name, (weight, fn) in self.terms.items():
-            value = torch.where(died, 0.0, weight * fn(transition))
+        for name, value in self._reward_terms(transition).items():
+            value = torch.where(died, 0.0, value)
             self.episode_sums[name] += value
             reward += value
         death = torch.where(died, r.c_death, 0.0)
@@ -450,6 +463,35 @@ class RacingEnv(VecEnv):
             self.reset_idx(done_ids)
         self._obs = self._compute_observations()
         return self._obs, reward, dones, extras
+
+    def _transition(self, passed, delta, tight, actions, crash, entry, local) -> StepTransition:
+        sim = self.sim
+        t = StepTransition(
+            passed=passed,
+            progress_delta=delta,
+            tight_pair=tight,
+            speed=sim.lin_vel.norm(dim=1),
+            action_delta_sq=((actions - self.prev_actions) ** 2).sum(dim=1),
+            crash=crash,
+            entry=entry,
+            dt=self.dt,
+        )
+        if self.reward_program is not None:
+            t.pos, t.lin_vel, t.ang_vel, t.quat, t.actions = sim.pos, sim.lin_vel, sim.ang_vel, sim.quat, actions
+            t.gate_pos = self.gate_pos[self.target]
+            t.gate_normal = self.gate_normals[self.target]
+            t.next_gate_pos = self.gate_pos[(self.target + 1) % self.num_gates]
+            t.gate_local = local
+        return t
+
+    def _reward_terms(self, t: StepTransition) -> dict[str, torch.Tensor]:
+        """Weighted reward terms of a step: the reward program's, or the built-in terms of the config."""
+        if self.reward_program is not None:
+            terms = evaluate_program(self.reward_program, t)
+            if terms.keys() != self.episode_sums.keys() - {"death"}:
+                raise RuntimeError(f"reward program changed its term names to {sorted(terms)}")
+            return terms
+        return {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
 
     def _episode_log(
         self, done_ids: torch.Tensor, died: torch.Tensor, causes: dict[str, torch.Tensor]

@@ -52,6 +52,8 @@ def test_state_changes_need_the_token(server):
         ({"experiment": "nope"}, "experiment"),
         ({"experiment": "racing", "seed": -1}, "seed"),
         ({"experiment": "racing", "code": "import os"}, "code"),
+        ({"experiment": "racing", "overrides": {"env.reward.code": "def reward_terms(s):\n    return {}"}},
+         "reward programs cannot be submitted"),
     ],
 )
 def test_bad_input_is_a_4xx_naming_the_field(server, body, field):

@@ -44,6 +44,8 @@ def validated_config(body: RunCreate, settings) -> dict:
         known = sorted(p.stem for p in settings.experiments_dir.glob("*.yaml"))
         raise unprocessable(["experiment"], f"unknown experiment {body.experiment!r}; known: {', '.join(known)}")
     for key, value in body.overrides.items():
+        if key == "env.reward.code":  # the API never runs code it received
+            raise unprocessable(["overrides", key], "reward programs cannot be submitted through the API")
         if not re.fullmatch(r"[a-z_]+(\.[a-z0-9_]+){0,5}", key):
             raise unprocessable(["overrides", key], "keys are dotted config field names, e.g. env.reward.w_gate")
         if isinstance(value, float) and not math.isfinite(value):

@@ -1,0 +1,72 @@
+"""Reward programs plugged into the racing task: same rewards as the built-in terms, checks before training."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from racelab.config import EnvConfig
+from racelab.search.reward_check import RewardCodeError
+from racelab.tasks import RacingEnv
+
+BUILTIN_AS_PROGRAM = '''"""The seed's reward written as a program (table I weights)."""
+
+
+def reward_terms(s):
+    prog = torch.clamp(s.progress_delta, -1.0, 1.0)
+    prog = torch.where(s.tight_pair, prog.clamp(min=0.0), prog)
+    prog = torch.where(s.passed, torch.zeros_like(prog), prog)
+    return {"progress": 15.0 * prog, "gate": 55.0 * s.passed.float(), "time": -0.08 * torch.ones_like(s.speed)}
+'''
+
+
+def make_env(code: str | None, n: int = 8, seed: int = 3) -> RacingEnv:
+    cfg = EnvConfig(num_envs=n)
+    cfg.reward.code = code
+    return RacingEnv(cfg, total_iterations=100, seed=seed)
+
+
+def test_a_program_of_the_builtin_terms_gives_the_same_rewards():
+    builtin, program = make_env(None), make_env(BUILTIN_AS_PROGRAM)
+    torch.manual_seed(0)
+    for _ in range(60):
+        a = torch.rand(8, 4) * 2 - 1
+        _, r1, d1, e1 = builtin.step(a)
+        _, r2, d2, e2 = program.step(a)
+        torch.testing.assert_close(r1, r2)
+        assert torch.equal(d1, d2)
+    assert set(program.episode_sums) == {"progress", "gate", "time", "death"}
+
+
+def test_state_fields_reach_the_program():
+    code = ('def reward_terms(s):\n'
+            '    to_gate = s.gate_pos - s.pos\n'
+            '    align = (s.lin_vel * to_gate).sum(dim=1) / (to_gate.norm(dim=1) + 1e-6)\n'
+            '    up = 1.0 - 2.0 * (s.quat[:, 1] ** 2 + s.quat[:, 2] ** 2)\n'
+            '    return {"align": 0.1 * align, "upright": 0.01 * up + 0.0 * s.gate_local[:, 0] * s.dt,\n'
+            '            "nxt": 0.0 * s.next_gate_pos[:, 0] + 0.0 * s.gate_normal[:, 0] + 0.0 * s.ang_vel[:, 0]'
+            ' + 0.0 * s.actions[:, 0]}\n')
+    env = make_env(code)
+    _, reward, _, _ = env.step(torch.zeros(8, 4))
+    assert torch.isfinite(reward).all()
+    assert set(env.episode_sums) == {"align", "upright", "nxt", "death"}
+
+
+def test_a_non_finite_program_is_rejected_before_training():
+    code = 'def reward_terms(s):\n    return {"bad": torch.log(s.speed * 0.0 - 1.0)}\n'
+    with pytest.raises(RewardCodeError, match="'bad' is not finite"):
+        make_env(code)
+
+
+def test_a_hostile_program_is_rejected_with_its_line():
+    with pytest.raises(RewardCodeError, match="line 2: imports are not allowed"):
+        make_env('def reward_terms(s):\n    import os\n    return {}\n')
+
+
+@pytest.mark.parametrize(("body", "why"), [
+    ('{"x": s.pos}', "shape"), ('(1, 2)', "non-empty dict"), ('{"death": s.speed}', "reserved"),
+    ('{"x": s.speed.sum(dim=0, keepdim=True)[None]}', "shape"),
+])
+def test_bad_return_values_are_explained(body, why):
+    with pytest.raises(RewardCodeError, match=why):
+        make_env(f"def reward_terms(s):\n    return {body}\n")
