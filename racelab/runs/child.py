@@ -7,6 +7,7 @@ out-of-memory kill here leaves the parent (the worker) to record the failure.
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import sys
@@ -55,10 +56,29 @@ def _exit_with_parent() -> None:
     threading.Thread(target=watch, daemon=True, name="parent-watch").start()
 
 
+def _lock_run_dir(run_dir: Path, timeout_s: float = 120.0):
+    """Hold an exclusive lock on the run directory for this process's lifetime. A requeued attempt can
+    start while the previous attempt's process is still winding down (it notices its dead worker within
+    a second or so, longer on a loaded machine); waiting here keeps two processes from writing the same
+    checkpoints and metrics.csv.
+    """
+    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            return fd
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"{run_dir} is still locked by an earlier attempt after {timeout_s:.0f} s") from None
+            time.sleep(0.2)
+
+
 def main(argv: list[str]) -> int:
     """Entry point; exit code 0 on success."""
     run_dir = Path(argv[0])
     _exit_with_parent()
+    _lock_run_dir(run_dir)
     try:
         results = perform(run_dir)
     except Exception:  # the parent reads error.txt into the run's error field

@@ -304,6 +304,17 @@ class QuadSim:
         else:
             wp.launch(kernels.step_policy, dim=self.num_envs, inputs=self._step_inputs, device=self.wp_device)
 
+    def warp_state(self) -> dict[str, wp.array]:
+        """Warp views (no copies) of the state, the controller memory and the applied actions, for task
+        kernels that reset environments in place. Writing them is what `set_state` does: a reset must
+        also zero `rate_integral`, set `prev_rate` to the new body rate and clear both contact fields.
+        """
+        names = ("actions", "pos", "quat", "lin_vel", "ang_vel", "motor_speeds", "rate_integral", "prev_rate",
+                 "contact", "contact_count")
+        views = dict(zip(names, self._step_inputs[2:3] + self._step_inputs[8:], strict=True))
+        views["quat"] = wp.from_torch(self.quat, dtype=wp.vec4)
+        return views
+
     def gate_frame_positions(self, gate_ids: torch.Tensor | int) -> torch.Tensor:
         """Each drone's position in the frame of gate `gate_ids[i]`: R_gᵀ (p − p_g).
 

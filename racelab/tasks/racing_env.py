@@ -12,15 +12,16 @@ c_death on a failure step. Each term is a named function below; per-episode sums
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
+import warp as wp
 from tensordict import TensorDict
 
 from racelab.config import EnvConfig, RandomizationConfig
 from racelab.sim import QuadSim
-from racelab.sim.rotations import quat_from_euler_zyx, quat_from_matrix, quat_to_matrix
+from racelab.tasks import task_kernels
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
@@ -137,17 +138,24 @@ def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.G
 class RacingEnv(VecEnv):
     """Drone racing through the gates of a track, N environments at once.
 
+    The per-step work runs in two Warp kernels (`racelab.tasks.task_kernels`); the reward terms are torch
+    functions of a `StepTransition` (or a reward program). Nothing in `step` waits for the device, except
+    once per training iteration to emit the episode log. The config is read at construction.
+
     Attributes:
         num_envs: Number of environments.
         num_actions: 4 (collective thrust, roll, pitch, yaw rate), each in [−1, 1].
         max_episode_length: Policy steps per episode (1500 = 30 s).
-        episode_length_buf: Policy steps since each environment's reset. Shape: (num_envs,), long.
-        target: Index of each environment's target gate. Shape: (num_envs,), long.
-        gates_passed: Gates passed in the current episode. Shape: (num_envs,), long.
+        episode_length_buf: Policy steps since each environment's reset. Shape: (num_envs,), int32.
+        target: Index of each environment's target gate. Shape: (num_envs,), int32.
+        gates_passed: Gates passed in the current episode. Shape: (num_envs,), int32.
+        reset_kind: How each episode started: 0 take-off, 1 gate, 2 mid-loop. Shape: (num_envs,), int32.
         sim: The simulator.
     """
 
     num_actions = 4
+    #: Death causes, in the column order of the kernel's `causes` output.
+    CAUSES = ("too_high", "too_low", "crashed", "non_finite", "wrong_way")
 
     def __init__(
         self,
@@ -164,6 +172,7 @@ class RacingEnv(VecEnv):
         self.device = torch.device(device)
         self.num_envs = cfg.num_envs
         self.sim = QuadSim(num_envs=cfg.num_envs, device=self.device, track=cfg.track)
+        self.device = self.sim.device  # cuda → cuda:N
         self.dt = self.sim.policy_dt
         self.max_episode_length = int(round(cfg.termination.episode_length_s / self.dt))
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
@@ -187,15 +196,26 @@ class RacingEnv(VecEnv):
         self.loop_pair = pairs[0] if pairs else None  # the gate reached through a mid-loop reset
 
         n, dev = self.num_envs, self.device
-        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
-        self.target = torch.zeros(n, dtype=torch.long, device=dev)
-        self.gates_passed = torch.zeros(n, dtype=torch.long, device=dev)
-        self.crash_count = torch.zeros(n, dtype=torch.long, device=dev)
-        self.prev_gate_x = torch.zeros(n, device=dev)
-        self.prev_progress = torch.zeros(n, device=dev)
-        self.prev_actions = torch.zeros(n, 4, device=dev)
-        self.entry_given = torch.zeros(n, dtype=torch.bool, device=dev)
-        self.reset_kind = torch.zeros(n, dtype=torch.long, device=dev)  # 0 take-off, 1 gate, 2 mid-loop
+
+        def buf(*shape: int, dtype=torch.float32) -> torch.Tensor:
+            return torch.zeros(n, *shape, dtype=dtype, device=dev)
+
+        i32, b = torch.int32, torch.bool
+        self._episode_length = buf(dtype=i32)
+        self.target, self.gates_passed, self.crash_count = buf(dtype=i32), buf(dtype=i32), buf(dtype=i32)
+        self.entry_given, self.reset_kind = buf(dtype=i32), buf(dtype=i32)
+        self.prev_gate_x, self.prev_progress, self.prev_actions = buf(), buf(), buf(4)
+        # Outputs of the step kernel (overwritten every step; what leaves `step` is copied).
+        self._passed, self._tight, self._crash, self._entry = buf(dtype=b), buf(dtype=b), buf(dtype=b), buf(dtype=b)
+        self._died, self._time_out, self._done = buf(dtype=b), buf(dtype=b), buf(dtype=b)
+        self._progress_delta, self._speed, self._action_delta_sq = buf(), buf(), buf()
+        self._local, self._causes = buf(3), buf(len(self.CAUSES))
+        self._obs_buf, self._priv_buf = buf(36), buf(6)
+        self._knobs = torch.zeros(4, device=dev)  # unlocked, p0, mid-loop share, ϑ_max (see _set_knobs)
+        self._knob_values: tuple[float, ...] | None = None
+        rng = np.random.default_rng(seed).integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+        self._rng = wp.array(rng, dtype=wp.uint32, device=self.sim.wp_device)
+
         r = cfg.reward
         self.terms = {
             "progress": (r.w_prog, lambda t: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress)),
@@ -208,17 +228,87 @@ class RacingEnv(VecEnv):
         }
         self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
         self.reward_program = load_reward_program(r.code) if r.code else None
-        self.episode_sums = {k: torch.zeros(n, device=dev) for k in self.terms}
+        self._bind_kernels()
         self.reset_idx(torch.arange(n, device=dev))
+        names = list(self.terms)
         if self.reward_program is not None:  # numeric check on the start states; it also names the terms
-            probe = self._transition(torch.zeros(n, dtype=torch.bool, device=dev), torch.zeros(n, device=dev),
-                                     torch.zeros(n, dtype=torch.bool, device=dev),
-                                     torch.zeros(n, 4, device=dev), torch.zeros(n, dtype=torch.bool, device=dev),
-                                     torch.zeros(n, dtype=torch.bool, device=dev),
-                                     self._gate_frame(self.sim.pos, self.target))
-            self.episode_sums = {k: torch.zeros(n, device=dev) for k in check_finite(self.reward_program, probe)}
-        self.episode_sums["death"] = torch.zeros(n, device=dev)
-        self._obs = self._compute_observations()
+            names = list(check_finite(self.reward_program, self._transition()))
+        # Per-episode sums of each term and of the death cost, one column each; `episode_sums` views them.
+        self._sums = buf(len(names) + 1)
+        self.episode_sums = {k: self._sums[:, j] for j, k in enumerate([*names, "death"])}
+        stat_names = [f"Episode_Reward/{k}" for k in self.episode_sums]
+        stat_names += ["Episode/gates_passed", "Episode/death_rate"]
+        stat_names += [f"Death/{c}" for c in self.CAUSES if c != "wrong_way" or cfg.termination.wrong_way]
+        stat_names += ["Episode/length_s"]
+        self._stat_names = stat_names
+        self._log_sum = torch.zeros(len(stat_names), device=dev)
+        self._log_count = torch.zeros((), device=dev)
+        self._obs = self._observations()
+
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        """Policy steps since each environment's reset. Shape: (num_envs,), int32."""
+        return self._episode_length
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        # rsl-rl assigns a new tensor (init_at_random_ep_len); the kernels hold views of this one.
+        self._episode_length.copy_(value)
+
+    def _bind_kernels(self) -> None:
+        cfg, sim = self.cfg, self.sim
+        t, r, rc, m = cfg.termination, cfg.reward, cfg.resets, cfg.curriculum.midloop
+        prm = task_kernels.TaskParams()
+        prm.num_gates = self.num_gates
+        prm.gate_x = GATE_X
+        prm.half_opening = 0.5
+        prm.entry_threshold = r.entry_threshold
+        prm.crash_warmup = t.crash_warmup_steps
+        prm.crash_threshold = t.crash_threshold
+        prm.z_max, prm.z_min, prm.z_min_after_s = t.z_max, t.z_min, t.z_min_after_s
+        prm.dt = self.dt
+        prm.max_episode_length = self.max_episode_length
+        prm.wrong_way = int(t.wrong_way)
+        prm.projection = int(r.progress == "projection")
+        prm.sigma_d = r.sigma_d
+        prm.clip_tight_pair = int(r.clip_tight_pair_progress)
+        rp = task_kernels.ResetParams()
+        rp.dist_low, rp.dist_high = rc.distance
+        rp.lateral, rp.height_noise = rc.lateral, rc.height_noise
+        rp.attitude_noise = wp.vec3(*rc.attitude_noise)
+        rp.speed_low, rp.speed_high = rc.speed
+        rp.start_height = rc.start_height
+        rp.hover_motor_speed = sim.hover_motor_speed()
+        rp.loop_pair = -1 if self.loop_pair is None else self.loop_pair
+        rp.loop_height_base, rp.loop_height_span, rp.loop_height_noise = m.height_base, m.height_span, m.height_noise
+        rp.loop_speed, rp.loop_speed_drop, rp.loop_speed_noise = m.speed, m.speed_drop, m.speed_noise
+
+        def w(x: torch.Tensor, dtype=None):
+            return wp.from_torch(x, dtype=dtype) if dtype is not None else wp.from_torch(x)
+
+        s = sim.warp_state()
+        self._tight_i32 = self.tight_second.int()
+        gates = [w(self.gate_pos, wp.vec3), w(self.gate_rot, wp.mat33)]
+        task_state = [w(self.target), w(self.gates_passed), w(self.crash_count), w(self._episode_length),
+                      w(self.prev_gate_x), w(self.prev_progress), w(self.prev_actions, wp.vec4), w(self.entry_given)]
+        dev = sim.wp_device
+        self._step_cmd = wp.launch(
+            task_kernels.task_step, dim=self.num_envs, device=dev, record_cmd=True,
+            inputs=[prm, *gates, w(self._tight_i32), s["pos"], s["lin_vel"], s["contact"], s["actions"],
+                    *task_state, w(self._passed), w(self._tight), w(self._crash), w(self._entry), w(self._died),
+                    w(self._time_out), w(self._done), w(self._progress_delta), w(self._speed),
+                    w(self._action_delta_sq), w(self._local, wp.vec3), w(self._causes)],
+        )
+        self._reset_cmd = wp.launch(
+            task_kernels.reset_and_observe, dim=self.num_envs, device=dev, record_cmd=True,
+            inputs=[prm, rp, w(self._knobs), *gates, w(self.gate_corners, wp.vec3), w(self._done), self._rng,
+                    s["pos"], s["quat"], s["lin_vel"], s["ang_vel"], s["motor_speeds"], s["rate_integral"],
+                    s["prev_rate"], s["contact"], s["contact_count"], *task_state, w(self.reset_kind),
+                    w(self._obs_buf), w(self._priv_buf)],
+        )
+        # Warp launches on torch's stream, so the kernels and the torch ops around them stay in order.
+        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.device.type == "cuda" \
+            else None
 
     # ------------------------------------------------------------------ curriculum
     @property
@@ -251,100 +341,38 @@ class RacingEnv(VecEnv):
             return m.fraction
         return m.fraction * min(1.0, (rho - m.start) / (m.full_at - m.start))
 
-    # ------------------------------------------------------------------ resets
-    def _uniform(self, n: int, low: float, high: float) -> torch.Tensor:
-        return low + (high - low) * torch.rand(n, generator=self.generator, device=self.device)
-
-    def reset_idx(self, env_ids: torch.Tensor) -> None:
-        """Reset `env_ids`: pick take-off, gate or mid-loop starts by the curriculum and place the drones."""
-        n = len(env_ids)
-        if n == 0:
-            return
+    def _set_knobs(self) -> None:
+        """The curriculum's reset parameters at the current ρ, copied to the device when they change."""
+        m = self.cfg.curriculum.midloop
         if self.race_starts_only or not self.cfg.curriculum.enabled:
-            gates = torch.zeros(n, dtype=torch.long, device=self.device)
-            loop = torch.zeros(n, dtype=torch.bool, device=self.device)
+            values = (0.0, 1.0, 0.0, 0.0)  # U = 0: every reset is a race start
         else:
             _, unlocked, p0 = self.curriculum_stage()
-            other = torch.randint(1, max(2, unlocked), (n,), generator=self.generator, device=self.device)
-            take_off = (torch.rand(n, generator=self.generator, device=self.device) < p0) | (unlocked <= 1)
-            gates = torch.where(take_off, 0, other)
-            loop = torch.rand(n, generator=self.generator, device=self.device) < self.midloop_share()
-        pos, quat, vel, motors = self._gate_starts(gates)
-        if loop.any():
-            lp, lq, lv, lm = self._midloop_starts(int(loop.sum()))
-            pos[loop], quat[loop], vel[loop], motors[loop] = lp, lq, lv, lm
-            gates = torch.where(loop, self.loop_pair, gates)
-        self.sim.set_state(env_ids, pos=pos, quat=quat, lin_vel=vel, ang_vel=torch.zeros_like(vel), motor_speeds=motors)
-        self.reset_kind[env_ids] = torch.where(loop, 2, torch.where(gates == 0, 0, 1))
-        self.target[env_ids] = gates
-        self.gates_passed[env_ids] = 0
-        self.crash_count[env_ids] = 0
-        self.episode_length_buf[env_ids] = 0
-        self.prev_actions[env_ids] = 0.0
-        self.entry_given[env_ids] = False
-        for v in self.episode_sums.values():
-            v[env_ids] = 0.0
-        local = self._gate_frame(self.sim.pos[env_ids], gates)
-        self.prev_gate_x[env_ids] = local[:, 0]
-        self.prev_progress[env_ids] = self._progress_measure(env_ids, gates, torch.zeros_like(gates))
+            theta_max = m.theta_max_early if self.progress_ratio < m.theta_switch else m.theta_max
+            values = (float(unlocked), p0, self.midloop_share(), theta_max)
+        if values != self._knob_values:
+            self._knobs.copy_(torch.tensor(values))
+            self._knob_values = values
 
-    def _gate_starts(self, gates: torch.Tensor):
-        """Seed section IV: 0.5–3.0 m behind gate g along its normal, lateral ±1 m, facing the gate with
-        attitude noise. Gate 0 starts are race starts (on the ground, REFERENCE §5); later gates start in
-        the air at the gate's height ± 0.3 m with v0 ~ U(1.5, 4) m/s along −n and motors at hover.
-        """
-        rc = self.cfg.resets
-        n = len(gates)
-        normal = self.gate_normals[gates]
-        lateral_axis = self.gate_rot[gates][:, :, 1]
-        dist = self._uniform(n, *rc.distance)
-        lat = self._uniform(n, -rc.lateral, rc.lateral)
-        pos = self.gate_pos[gates] + dist[:, None] * normal + lat[:, None] * lateral_axis
-        airborne = gates > 0
-        height = self.gate_pos[gates][:, 2] + self._uniform(n, -rc.height_noise, rc.height_noise)
-        pos[:, 2] = torch.where(airborne, height, torch.full_like(height, rc.start_height))
-        yaw_face = torch.atan2(-normal[:, 1], -normal[:, 0])
-        noise = [self._uniform(n, -a, a) for a in rc.attitude_noise]
-        roll = torch.where(airborne, noise[0], 0.0)
-        pitch = torch.where(airborne, noise[1], 0.0)
-        quat = quat_from_euler_zyx(roll, pitch, yaw_face + noise[2])
-        speed = torch.where(airborne, self._uniform(n, *rc.speed), 0.0)
-        vel = -speed[:, None] * normal
-        motors = torch.where(airborne, self.sim.hover_motor_speed(), 0.0)[:, None].expand(n, 4).contiguous()
-        return pos, quat, vel, motors
+    # ------------------------------------------------------------------ resets
+    def reset_idx(self, env_ids: torch.Tensor) -> None:
+        """Reset `env_ids`: pick take-off, gate or mid-loop starts by the curriculum and place the drones."""
+        self._done.zero_()
+        self._done[torch.as_tensor(env_ids, device=self.device)] = True
+        if hasattr(self, "_sums"):
+            self._sums[self._done] = 0.0
+        self._launch_reset()
+        self._obs = self._observations()
 
-    def _midloop_starts(self, n: int):
-        """Seed section IV, powerloop branch: phase α ~ U(0, 1) from just after the first gate of the pair
-        (α = 0) to the apex (α = 1); z = 0.8 + 1.5α ± 0.15 m, loop pitch ϑ = α·ϑ_max, speed
-        v = 2(1 − 0.7α) ± 0.3 m/s along the loop. The loop lies in the plane of the pair's normal n and
-        the vertical: leaving the first gate along −n, climbing, over the top along +n (upside down), down
-        on the approach side of the second gate. Laterally it drifts from the first gate to the second.
-        """
-        m = self.cfg.curriculum.midloop
-        j = self.loop_pair
-        i = (j - 1) % self.num_gates
-        alpha = self._uniform(n, 0.0, 1.0)
-        theta_max = m.theta_max_early if self.progress_ratio < m.theta_switch else m.theta_max
-        theta = alpha * theta_max
-        n_axis = self.gate_normals[j].expand(n, 3)
-        up = torch.tensor([0.0, 0.0, 1.0], device=self.device).expand(n, 3)
-        radius = m.height_span / 2.0
-        c_i, c_j = self.gate_pos[i], self.gate_pos[j]
-        pos = c_i + (c_j - c_i) * (theta / (2 * math.pi))[:, None] - (radius * torch.sin(theta))[:, None] * n_axis
-        pos[:, 2] = m.height_base + m.height_span * alpha + self._uniform(n, -m.height_noise, m.height_noise)
-        # Body x along the loop tangent, body z toward the loop centre, body y completing the frame.
-        bx = -torch.cos(theta)[:, None] * n_axis + torch.sin(theta)[:, None] * up
-        bz = torch.sin(theta)[:, None] * n_axis + torch.cos(theta)[:, None] * up
-        by = torch.cross(bz, bx, dim=1)
-        quat = quat_from_matrix(torch.stack([bx, by, bz], dim=2))
-        speed = m.speed * (1 - m.speed_drop * alpha) + self._uniform(n, -m.speed_noise, m.speed_noise)
-        vel = speed.clamp(min=0.0)[:, None] * bx
-        motors = torch.full((n, 4), self.sim.hover_motor_speed(), device=self.device)
-        return pos, quat, vel, motors
+    def _launch_reset(self) -> None:
+        """Reset the environments flagged in `_done` and write every observation."""
+        self._set_knobs()
+        self._reset_cmd.launch(stream=self._stream) if self._stream is not None else self._reset_cmd.launch()
 
-    # ------------------------------------------------------------------ geometry
+    # ------------------------------------------------------------------ geometry (torch; tests and programs)
     def _gate_frame(self, pos: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
         """Positions in the frames of `gates`: R_gᵀ (p − p_g). Shape: (n, 3)."""
+        gates = gates.long()
         return torch.einsum("nij,ni->nj", self.gate_rot[gates], pos - self.gate_pos[gates])
 
     def _progress_measure(self, env_ids, target: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
@@ -352,6 +380,7 @@ class RacingEnv(VecEnv):
         s ∈ [0, 1] the advancement along the segment from the previous gate to the target.
         """
         pos = self.sim.pos[env_ids]
+        target = target.long()
         r = self.cfg.reward
         if r.progress == "global":
             d = (pos - self.gate_pos[target]).norm(dim=1)
@@ -367,19 +396,18 @@ class RacingEnv(VecEnv):
         """Observation groups: "policy" (36-D) and, if configured, "privileged" (6-D)."""
         return self._obs
 
-    def _compute_observations(self) -> TensorDict:
-        sim = self.sim
-        rot = quat_to_matrix(sim.quat)  # R_bw, body → world
-        rot_t = rot.transpose(1, 2)
-        v_body = torch.einsum("nij,nj->ni", rot_t, sim.lin_vel)
-        nxt = (self.target + 1) % self.num_gates
-        corners = torch.cat([self.gate_corners[self.target], self.gate_corners[nxt]], dim=1)  # (N, 8, 3)
-        corners_body = torch.einsum("nij,nkj->nki", rot_t, corners - sim.pos[:, None, :])  # eq. 6
-        policy = torch.cat([v_body, rot.reshape(-1, 9), corners_body.reshape(-1, 24)], dim=1)
-        groups = {"policy": policy}
+    def _observations(self) -> TensorDict:
+        # Copies: rsl-rl keeps the previous step's observations while the kernel writes the next ones.
+        groups = {"policy": self._obs_buf.clone()}
         if self.cfg.privileged_critic:
-            groups["privileged"] = torch.cat([sim.ang_vel, sim.pos], dim=1)
+            groups["privileged"] = self._priv_buf.clone()
         return TensorDict(groups, batch_size=[self.num_envs], device=self.device)
+
+    def _compute_observations(self) -> TensorDict:
+        """Recompute the observations of the current state (after the state was written directly)."""
+        self._done.zero_()
+        self._launch_reset()
+        return self._observations()
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         """Apply actions for one policy step, compute rewards and terminations, reset finished envs.
@@ -389,121 +417,80 @@ class RacingEnv(VecEnv):
 
         Returns:
             Observations, rewards (num_envs,), dones (num_envs,), extras with "time_outs" (num_envs,),
-            "gate_passed" (num_envs,) and "log" (scalars of the episodes that ended).
+            "gate_passed" (num_envs,) and "log" (means over the episodes that ended during the last
+            training iteration; given on the iteration's last step).
         """
-        actions = actions.clamp(-1.0, 1.0)
-        sim, cfg = self.sim, self.cfg
-        sim.step(actions)
-        self.episode_length_buf += 1
+        self.sim.step(actions.clamp(-1.0, 1.0))
+        self._step_cmd.launch(stream=self._stream) if self._stream is not None else self._step_cmd.launch()
         self.common_step_counter += 1
-        all_ids = slice(None)
+        died, done = self._died, self._done
 
-        # Gate pass (eq. 4) in the target gate's frame.
-        target_before = self.target
-        local = self._gate_frame(sim.pos, target_before)
-        inside = (local[:, 1].abs() < 0.5) & (local[:, 2].abs() < 0.5)
-        passed = (self.prev_gate_x > GATE_X) & (local[:, 0] <= GATE_X) & inside
-        wrong_way = (self.prev_gate_x < -GATE_X) & (local[:, 0] >= -GATE_X) & inside
-        self.gates_passed += passed.long()
-        self.target = torch.where(passed, (self.target + 1) % self.num_gates, self.target)
-        local_new = torch.where(passed[:, None], self._gate_frame(sim.pos, self.target), local)
-        tight = self.tight_second[target_before]
+        values = torch.stack(list(self._reward_terms(self._transition()).values()), dim=1)
+        values = values.masked_fill(died[:, None], 0.0)
+        death = died.float() * self.cfg.reward.c_death
+        reward = torch.where(died, death, values.sum(dim=1))
+        self._sums += torch.cat([values, death[:, None]], dim=1)
 
-        # Progress (eqs. 2–3) against the target after the pass: G jumps by one there, but that step's
-        # progress reward is zeroed anyway.
-        progress = self._progress_measure(all_ids, self.target, self.gates_passed)
-        delta = progress - self.prev_progress
+        # Episode statistics of the environments that finished, summed until the log is emitted.
+        stats = [self._sums, self.gates_passed[:, None].float(), died[:, None].float(), self._causes,
+                 self._episode_length[:, None].float() * self.dt]
+        if not self.cfg.termination.wrong_way:
+            stats[3] = self._causes[:, :-1]
+        self._log_sum += done.float() @ torch.cat(stats, dim=1)
+        self._log_count += done.sum()
+        self._sums.masked_fill_(done[:, None], 0.0)
 
-        # Entry half-plane: once per visit of the pair's second gate as target, back on its approach side.
-        r = cfg.reward
-        entry = self.tight_second[self.target] & ~self.entry_given & (local_new[:, 0] > r.entry_threshold)
-        self.entry_given = torch.where(passed, False, self.entry_given | entry)
-
-        warm = self.episode_length_buf > cfg.termination.crash_warmup_steps
-        crash = (sim.contact > 0) & warm
-        self.crash_count += crash.long()
-
-        transition = self._transition(passed, delta, tight, actions, crash, entry, local_new)
-
-        # Terminations (REFERENCE §4): deaths, then time-outs that are not deaths.
-        t = cfg.termination
-        z = sim.pos[:, 2]
-        time_s = self.episode_length_buf.float() * self.dt
-        finite = torch.isfinite(sim.pos).all(dim=1) & torch.isfinite(sim.lin_vel).all(dim=1)
-        causes = {
-            "too_high": z > t.z_max,
-            "too_low": (z < t.z_min) & (time_s > t.z_min_after_s),
-            "crashed": self.crash_count > t.crash_threshold,
-            "non_finite": ~finite,
-        }
-        if t.wrong_way:
-            causes["wrong_way"] = wrong_way
-        died = torch.stack(list(causes.values())).any(dim=0)
-        time_out = (self.episode_length_buf >= self.max_episode_length) & ~died
-
-        reward = torch.zeros(self.num_envs, device=self.device)
-        for name, value in self._reward_terms(transition).items():
-            value = torch.where(died, 0.0, value)
-            self.episode_sums[name] += value
-            reward += value
-        death = torch.where(died, r.c_death, 0.0)
-        self.episode_sums["death"] += death
-        reward = torch.where(died, death, reward)
-
-        self.prev_gate_x = local_new[:, 0]
-        self.prev_progress = progress
-        self.prev_actions = actions
-
-        dones = died | time_out
         # "gate_passed": the crossing test fired this step (before any reset), for lap timing.
-        extras = {"time_outs": time_out, "gate_passed": passed, "log": {}}
-        done_ids = dones.nonzero(as_tuple=False).squeeze(-1)
-        if len(done_ids) > 0:
-            extras["log"] = self._episode_log(done_ids, died, causes)
-            self.reset_idx(done_ids)
-        self._obs = self._compute_observations()
+        extras = {"time_outs": self._time_out.clone(), "gate_passed": self._passed.clone(), "log": {}}
+        dones = done.clone()
+        if self.common_step_counter % self.num_steps_per_env == 0:
+            extras["log"] = self._episode_log()
+        self._launch_reset()
+        self._obs = self._observations()
         return self._obs, reward, dones, extras
 
-    def _transition(self, passed, delta, tight, actions, crash, entry, local) -> StepTransition:
+    def _transition(self) -> StepTransition:
+        """The last step as the reward terms see it (the kernel's outputs; more fields for programs)."""
         sim = self.sim
         t = StepTransition(
-            passed=passed,
-            progress_delta=delta,
-            tight_pair=tight,
-            speed=sim.lin_vel.norm(dim=1),
-            action_delta_sq=((actions - self.prev_actions) ** 2).sum(dim=1),
-            crash=crash,
-            entry=entry,
+            passed=self._passed,
+            progress_delta=self._progress_delta,
+            tight_pair=self._tight,
+            speed=self._speed,
+            action_delta_sq=self._action_delta_sq,
+            crash=self._crash,
+            entry=self._entry,
             dt=self.dt,
         )
         if self.reward_program is not None:
-            t.pos, t.lin_vel, t.ang_vel, t.quat, t.actions = sim.pos, sim.lin_vel, sim.ang_vel, sim.quat, actions
-            t.gate_pos = self.gate_pos[self.target]
-            t.gate_normal = self.gate_normals[self.target]
-            t.next_gate_pos = self.gate_pos[(self.target + 1) % self.num_gates]
-            t.gate_local = local
+            target = self.target.long()
+            t.pos, t.lin_vel, t.ang_vel, t.quat = sim.pos, sim.lin_vel, sim.ang_vel, sim.quat
+            t.actions = self.prev_actions  # this step's actions (the kernel stored them for the next step)
+            t.gate_pos = self.gate_pos[target]
+            t.gate_normal = self.gate_normals[target]
+            t.next_gate_pos = self.gate_pos[(target + 1) % self.num_gates]
+            t.gate_local = self._local
         return t
 
     def _reward_terms(self, t: StepTransition) -> dict[str, torch.Tensor]:
         """Weighted reward terms of a step: the reward program's, or the built-in terms of the config."""
         if self.reward_program is not None:
             terms = evaluate_program(self.reward_program, t)
-            if terms.keys() != self.episode_sums.keys() - {"death"}:
+            if list(terms) != list(self.episode_sums)[:-1]:
                 raise RuntimeError(f"reward program changed its term names to {sorted(terms)}")
             return terms
+        if not self.terms:
+            return {"none": torch.zeros_like(t.speed)}
         return {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
 
-    def _episode_log(
-        self, done_ids: torch.Tensor, died: torch.Tensor, causes: dict[str, torch.Tensor]
-    ) -> dict[str, torch.Tensor | float]:
-        log: dict[str, torch.Tensor | float] = {
-            f"Episode_Reward/{k}": v[done_ids].mean() for k, v in self.episode_sums.items()
-        }
-        log["Episode/gates_passed"] = self.gates_passed[done_ids].float().mean()
-        log["Episode/death_rate"] = died[done_ids].float().mean()
-        for cause, mask in causes.items():
-            log[f"Death/{cause}"] = mask[done_ids].float().mean()
-        log["Episode/length_s"] = self.episode_length_buf[done_ids].float().mean() * self.dt
+    def _episode_log(self) -> dict[str, torch.Tensor | float]:
+        count = float(self._log_count)  # the one host sync of an iteration
+        log: dict[str, torch.Tensor | float] = {}
+        if count > 0:
+            means = self._log_sum / count
+            log = {name: means[k] for k, name in enumerate(self._stat_names)}
+        self._log_sum.zero_()
+        self._log_count.zero_()
         stage, _, _ = self.curriculum_stage()
         log["Curriculum/rho"] = self.progress_ratio
         log["Curriculum/stage"] = float(stage)

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from racelab.config import EnvConfig
-from racelab.sim.rotations import quat_from_euler_zyx
+from racelab.sim.rotations import quat_from_euler_zyx, quat_to_matrix
 from racelab.tasks import RacingEnv, StepTransition
 from racelab.tasks.racing_env import reward_progress, tight_pairs
 
@@ -222,3 +222,33 @@ def test_random_actions_keep_everything_finite():
         obs, rew, dones, extras = env.step(torch.rand(32, 4, generator=g) * 2 - 1)
         assert torch.isfinite(obs["policy"]).all() and torch.isfinite(rew).all()
     assert obs["policy"].shape == (32, 36) and obs["privileged"].shape == (32, 6)
+
+
+def test_kernel_state_agrees_with_the_torch_geometry():
+    """The step kernel's gate-frame x and progress G equal the torch helpers on the post-step state."""
+    env = make_env(64)
+    g = torch.Generator().manual_seed(1)
+    for _ in range(80):
+        env.step(torch.rand(64, 4, generator=g) * 2 - 1)
+        fresh = env.episode_length_buf > 0  # not reset this step
+        local = env._gate_frame(env.sim.pos, env.target)
+        torch.testing.assert_close(env.prev_gate_x[fresh], local[fresh, 0], atol=1e-4, rtol=1e-4)
+        progress = env._progress_measure(slice(None), env.target, env.gates_passed)
+        torch.testing.assert_close(env.prev_progress[fresh], progress[fresh], atol=1e-4, rtol=1e-4)
+
+
+def test_reset_attitudes_face_the_gate_and_follow_the_loop():
+    env = make_env(2000)
+    env.common_step_counter = 60 * env.num_steps_per_env
+    env.reset_idx(torch.arange(env.num_envs))
+    rot = quat_to_matrix(env.sim.quat)
+    body_x = rot[:, :, 0]
+    loop = env.reset_kind == 2
+    v = env.sim.lin_vel[loop]
+    fast = v.norm(dim=1) > 0.1
+    cos = (body_x[loop][fast] * v[fast]).sum(1) / v[fast].norm(dim=1)
+    assert cos.min() > 0.999  # mid-loop: flying along body x
+    gate = env.reset_kind == 1
+    facing = -(body_x[gate] * env.gate_normals[env.target[gate].long()]).sum(1)
+    assert facing.min() > math.cos(0.45)  # gate starts: body x toward the gate within the noise
+    assert torch.allclose(env.sim.quat.norm(dim=1), torch.ones(env.num_envs), atol=1e-5)
