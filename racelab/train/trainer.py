@@ -216,7 +216,8 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations)
     started = time.time()
     if remaining > 0:
-        runner.learn(num_learning_iterations=remaining)
+        # On a resume, spread the episode clocks again (a fresh env starts every episode at once).
+        runner.learn(num_learning_iterations=remaining, init_at_random_ep_len=checkpoint is not None)
     wall = time.time() - started
     runner.export_policy_to_jit(str(run_dir), "policy.pt")
     summary = {

@@ -1,0 +1,61 @@
+#!/usr/bin/env bash
+# GPU job: (1) end-to-end training throughput, Warp task kernels vs the torch task layer (alone on the GPU);
+# (2) the seed's configuration (experiments/racing.yaml: 4096 envs, 1500 iterations) trained for each seed
+# in SEEDS, concurrently (each run is launch-bound, so they share the GPU well), then evaluated by the
+# flying, race and robust protocols. Resumes ~/runs/powerloop-s<seed> when an earlier call on the same warm
+# machine was cut off. Brings back: throughput.json, job.log and one powerloop-s<seed>.tar per seed
+# (policy.pt, config.yaml, metrics.csv, train.json, eval.json, the last checkpoint).
+#   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && SEEDS="0 1" bash scripts/gpu/perf_train_job.sh
+set -uo pipefail
+out=${OUT:-gpu-out}
+mkdir -p "$out" "$HOME/runs"
+log=$out/job.log
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$log"
+if [ "${SKIP_BENCH:-0}" != 1 ] && [ ! -f "$HOME/runs/throughput.json" ]; then
+  python3 benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 25 --baseline \
+    --json "$HOME/runs/throughput.json" 2>&1 | tee -a "$log" | grep -E "collect|Error|error"
+fi
+cp "$HOME/runs/throughput.json" "$out/" 2>/dev/null
+for seed in ${SEEDS:-0}; do
+  run=$HOME/runs/powerloop-s$seed
+  if [ -f "$run/train.json" ]; then continue; fi
+  if ls "$run"/model_*.pt >/dev/null 2>&1; then
+    args=(train --resume "$run" --device cuda)
+  else
+    args=(train --config experiments/racing.yaml --device cuda --seed "$seed" --run-dir "$run")
+  fi
+  python3 -m racelab.cli "${args[@]}" > "$HOME/runs/train-s$seed.log" 2>&1 &
+done
+wait
+for seed in ${SEEDS:-0}; do
+  run=$HOME/runs/powerloop-s$seed
+  grep -E "^it .*(000|500)/|resuming|Error|error" "$HOME/runs/train-s$seed.log" | tail -5 | sed "s/^/s$seed: /" | tee -a "$log"
+  cp "$HOME/runs/train-s$seed.log" "$run/train.log" 2>/dev/null
+  if [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
+    for p in flying race robust; do
+      python3 -m racelab.cli eval "$run" --protocol $p --device cuda --json > "$run/eval-$p.json" 2>>"$log"
+    done
+    python3 - "$run" <<'PY'
+import json, sys, pathlib
+run = pathlib.Path(sys.argv[1])
+ev = {p: json.loads((run / f"eval-{p}.json").read_text() or "{}") for p in ("flying", "race", "robust")}
+for r in ev.values():
+    r.pop("per_env_three_lap_s", None)
+(run / "eval.json").write_text(json.dumps(ev, indent=2))
+PY
+  fi
+  last=$(ls "$run"/model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
+  files=(); for f in policy.pt config.yaml metrics.csv train.json train.log eval.json; do [ -f "$run/$f" ] && files+=("$f"); done
+  [ -n "$last" ] && files+=("$(basename "$last")")
+  tar -C "$run" -cf "$out/powerloop-s$seed.tar" "${files[@]}"
+  python3 - "$run" "$seed" <<'PY' | tee -a "$log"
+import json, sys, pathlib
+run, seed = pathlib.Path(sys.argv[1]), sys.argv[2]
+if (run / "train.json").exists():
+    t = json.loads((run / "train.json").read_text())
+    print(f"s{seed} train: {t['iterations']} it, {t['wall_s']:.0f} s, {t['steps_per_s']:.0f} steps/s on {t['device_name']}")
+if (run / "eval.json").exists():
+    for p, r in json.loads((run / "eval.json").read_text()).items():
+        print(f"s{seed}", p, {k: r.get(k) for k in ("three_lap_time_s", "race_time_s", "success_rate", "gates_passed_mean", "num_envs")})
+PY
+done
