@@ -246,7 +246,12 @@ def report_ablations(
         runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
     except ConfigError as exc:
         _fail(str(exc))
-    path = build_ablation_report(store, runs, budget=f"preset {preset}", out=out, evaluation=evaluation)
+    first = next(iter(runs.values()))[0].config
+    budget = (f"preset {preset}: {first['train']['iterations']} iterations × {first['env']['num_envs']} envs "
+              f"({first['train']['iterations'] * first['env']['num_envs'] * first['ppo']['num_steps_per_env']:,} "
+              f"env steps) per run, {seeds} seed(s) per variant, evaluation {evaluation.get('protocol')} over "
+              f"{evaluation.get('num_envs')} envs")
+    path = build_ablation_report(store, runs, budget=budget, out=out, evaluation=evaluation)
     typer.echo(f"report written to {path}")
 
 

@@ -28,6 +28,14 @@ presets:
       env.curriculum.stages:
         - {until: 1.0, unlocked: 1, p0: 1.0}
       env.curriculum.midloop.enabled: false
+  # A short GPU budget (the GPU ablation report): the seed's configuration and curriculum compressed into
+  # 250 iterations of 4096 envs (1/6 of the seed's 147M env steps), robustness evaluation over 1000 envs.
+  gpu_short:
+    evaluation: {protocol: robust, num_envs: 1000}
+    overrides:
+      train.iterations: 250
+      train.save_interval: 50
+      train.device: cuda
   # The seed's budget on a GPU: 4096 envs, 1500 iterations, robustness evaluation.
   full:
     evaluation: {protocol: robust, num_envs: 1000}
