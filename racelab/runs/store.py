@@ -29,10 +29,13 @@ from sqlalchemy import (
     create_engine,
     event,
     func,
+    inspect,
     select,
+    text,
     update,
 )
 from sqlalchemy.engine import Engine
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
 STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
@@ -94,6 +97,9 @@ class RunRow(Base):
     gates_passed: Mapped[float | None] = mapped_column(Float, nullable=True)
     results: Mapped[dict | None] = mapped_column(JSON, nullable=True)
     progress: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    #: What the search that made the run recorded about it (a reward-code candidate: round, sample, parents,
+    #: how it was made). Added after the first release: older databases get the column on open.
+    origin: Mapped[dict | None] = mapped_column(JSON, nullable=True)
 
 
 @dataclass(frozen=True)
@@ -126,6 +132,7 @@ class Run:
     gates_passed: float | None
     results: dict | None
     progress: dict | None
+    origin: dict | None
 
     @classmethod
     def of(cls, row: RunRow) -> Run:
@@ -159,6 +166,7 @@ class RunStore:
         if self.engine.dialect.name == "sqlite":
             self._configure_sqlite()
         Base.metadata.create_all(self.engine)
+        self._add_missing_columns()
         self._session = sessionmaker(self.engine, expire_on_commit=False, future=True)
 
     def _configure_sqlite(self) -> None:
@@ -168,6 +176,26 @@ class RunStore:
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA busy_timeout=30000")
             cur.close()
+
+    def _add_missing_columns(self) -> None:
+        """Columns added to `RunRow` since a database was created (all nullable): ALTER TABLE adds them, so an
+        existing run store keeps its runs.
+        """
+        table = RunRow.__tablename__
+
+        def present() -> set[str]:
+            return {c["name"] for c in inspect(self.engine).get_columns(table)}
+
+        for col in RunRow.__table__.columns:
+            if col.name in present() or not col.nullable:
+                continue
+            kind = col.type.compile(dialect=self.engine.dialect)
+            try:
+                with self.engine.begin() as conn:
+                    conn.execute(text(f"ALTER TABLE {table} ADD COLUMN {col.name} {kind}"))
+            except DBAPIError:
+                if col.name not in present():  # not another process opening the same database at once
+                    raise
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -188,16 +216,23 @@ class RunStore:
         device: str = "cpu",
         git_commit: str = "",
         evaluation: dict | None = None,
+        origin: dict | None = None,
+        failed: str | None = None,
     ) -> Run:
-        """Queue a new run. `evaluation`: {"protocol": …, "num_envs": …} made after training (default flying)."""
+        """Queue a new run. `evaluation`: {"protocol": …, "num_envs": …} made after training (default flying).
+        `origin`: what the search that made it records about it. `failed`: record the run as failed at once
+        with this error (a candidate rejected before it could run), never queued.
+        """
         if not git_commit:
             from racelab.provenance import git_commit as current_commit
 
             git_commit = current_commit()
         with self.session() as s:
+            now = utcnow()
             row = RunRow(name=name, config=config, seed=seed, experiment=experiment, study=study, trial=trial,
-                         device=device, git_commit=git_commit, status="queued", created_at=utcnow(),
-                         evaluation=evaluation)
+                         device=device, git_commit=git_commit, status="queued" if failed is None else "failed",
+                         created_at=now, finished_at=None if failed is None else now, error=failed,
+                         evaluation=evaluation, origin=origin)
             s.add(row)
             s.flush()
             return Run.of(row)
@@ -282,6 +317,16 @@ class RunStore:
             n = s.execute(update(RunRow).where(RunRow.id == run_id, RunRow.worker == worker,
                                                RunRow.status == "running").values(**values)).rowcount
             return n == 1
+
+    def add_results(self, run_id: int, extra: dict) -> Run | None:
+        """Merge `extra` into a finished run's results (analyses made after the run, e.g. reward reflection)."""
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                return None
+            row.results = {**(row.results or {}), **extra}  # a new dict: JSON columns track assignment only
+            s.flush()
+            return Run.of(row)
 
     def requeue(self, run_id: int, worker: str, reason: str) -> bool:
         """Running → queued (a worker shutting down hands its run back)."""

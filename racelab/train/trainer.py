@@ -2,6 +2,7 @@
 
 A run directory holds:
     config.yaml      the fully resolved configuration
+    reward.py        the reward program (env.reward.code) as a readable module, when the run has one
     model_<k>.pt     rsl-rl checkpoints (actor, critic, optimiser, iteration k)
     events.out.*     TensorBoard logs (rsl-rl's logger)
     metrics.csv      one row per iteration: throughput, losses, episode statistics, curriculum
@@ -186,6 +187,8 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         raise FileExistsError(f"{run_dir} already holds checkpoints; use --resume or another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
     dump_config(cfg, run_dir / "config.yaml")
+    if cfg.env.reward.code:  # the same source, readable without digging it out of the YAML
+        (run_dir / "reward.py").write_text(cfg.env.reward.code)
     seed_everything(cfg.train.seed)
     device = cfg.train.device
     if device.startswith("cuda") and not torch.cuda.is_available():

@@ -64,6 +64,35 @@ def test_state_transitions(store):
         store.list(status="bogus")
 
 
+def test_a_rejected_run_is_recorded_failed_and_never_claimed(store):
+    run = store.create_run(name="r", config={}, seed=0, origin={"round": 1}, failed="line 1: imports are not allowed")
+    assert run.status == "failed" and run.error.startswith("line 1") and run.origin == {"round": 1}
+    assert run.finished_at is not None and store.claim_next("w1") is None
+
+
+def test_results_added_after_the_run_are_merged(store):
+    run = store.create_run(name="a", config={}, seed=0)
+    store.claim_next("w1")
+    store.finish(run.id, "w1", status="succeeded", results={"success_rate": 0.5})
+    merged = store.add_results(run.id, {"reflection": {"gate": {"correlation": 0.9}}})
+    assert merged.results == {"success_rate": 0.5, "reflection": {"gate": {"correlation": 0.9}}}
+    assert store.get(run.id).results["reflection"]["gate"]["correlation"] == 0.9
+    assert store.add_results(10**6, {}) is None
+
+
+def test_a_database_from_before_the_origin_column_is_upgraded(tmp_path):
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    old = RunStore(url)
+    old.create_run(name="old", config={"x": 1}, seed=0)
+    with old.engine.begin() as conn:
+        conn.exec_driver_sql("ALTER TABLE racelab_runs DROP COLUMN origin")
+    old.engine.dispose()
+    store = RunStore(url)
+    (run,), _ = store.list()
+    assert run.name == "old" and run.origin is None
+    assert store.create_run(name="new", config={}, seed=0, origin={"round": 2}).origin == {"round": 2}
+
+
 def test_cancel_queued_and_running(store):
     a = store.create_run(name="a", config={}, seed=0)
     b = store.create_run(name="b", config={}, seed=0)
