@@ -78,6 +78,7 @@ class StudySpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
+    kind: Literal["optuna"] = Field("optuna", description="An Optuna study (reward_code: racelab.search.code_search).")
     name: str = Field(min_length=1)
     description: str = ""
     base: str = Field("experiments/racing.yaml", description="Base experiment YAML (relative to the repo).")
@@ -101,30 +102,55 @@ def study_search_path() -> list[Path]:
     return [*extra, Path.cwd() / "experiments" / "studies", _REPO / "experiments" / "studies"]
 
 
-def available_studies() -> list[str]:
-    """Names of the study files found."""
-    return sorted({p.stem for d in study_search_path() if d.is_dir() for p in d.glob("*.yaml")})
+def available_studies(kind: str | None = "optuna") -> list[str]:
+    """Names of the study files found, of one kind ("optuna", "reward_code"; None: all)."""
+    found = {}
+    for d in reversed(study_search_path()):  # earlier folders of the path win
+        if d.is_dir():
+            found.update({p.stem: p for p in d.glob("*.yaml")})
+    return sorted(name for name, path in found.items() if kind is None or study_kind(path) == kind)
 
 
-def load_study(name_or_path: str) -> tuple[StudySpec, Path]:
-    """A study by name or path; errors name the file and the key."""
+def find_study(name_or_path: str) -> Path:
+    """The file of a study given by name (searched on `study_search_path()`) or path."""
     path = Path(name_or_path)
-    if not path.is_file():
-        for folder in study_search_path():
-            if (folder / f"{name_or_path}.yaml").is_file():
-                path = folder / f"{name_or_path}.yaml"
-                break
-        else:
-            raise ConfigError(f"unknown study {name_or_path!r}; available: {', '.join(available_studies()) or 'none'}")
+    if path.is_file():
+        return path
+    for folder in study_search_path():
+        if (folder / f"{name_or_path}.yaml").is_file():
+            return folder / f"{name_or_path}.yaml"
+    raise ConfigError(f"unknown study {name_or_path!r}; available: {', '.join(available_studies(None)) or 'none'}")
+
+
+def study_kind(path: Path) -> str:
+    """The `kind` of a study file: "optuna" (the default) or "reward_code"; unreadable files count as optuna
+    (loading them reports the error).
+    """
     try:
         raw = yaml.safe_load(path.read_text())
-        spec = StudySpec.model_validate(raw)
+    except (OSError, yaml.YAMLError):
+        return "optuna"
+    return str(raw.get("kind", "optuna")) if isinstance(raw, dict) else "optuna"
+
+
+def validate_study_file(path: Path, model: type[BaseModel]) -> BaseModel:
+    """Parse and validate a study file with `model`; errors name the file and the key."""
+    try:
+        raw = yaml.safe_load(path.read_text())
+        return model.model_validate(raw)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     except ValidationError as exc:
         msg = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
         raise ConfigError(f"{path}: {msg}") from exc
-    return spec, path
+
+
+def load_study(name_or_path: str) -> tuple[StudySpec, Path]:
+    """An Optuna study by name or path; errors name the file and the key."""
+    path = find_study(name_or_path)
+    if (kind := study_kind(path)) != "optuna":
+        raise ConfigError(f"{path}: a {kind} study, not an Optuna study (see racelab.search.code_search)")
+    return validate_study_file(path, StudySpec), path
 
 
 def apply_preset(spec: StudySpec, preset: str | None) -> tuple[StudySpec, dict[str, Any]]:

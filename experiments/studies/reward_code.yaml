@@ -1,0 +1,41 @@
+# Eureka-style search over reward code (Ma et al., 2023; issue 6): rounds of candidate reward programs
+# rendered from templates (racelab/search/templates), each trained and evaluated as a run, with per-term
+# reward reflection recorded; the best program is the parent of the next round. `--proposer CMD` swaps
+# the templates for a user command (an LLM client, for instance) that reads the reflection as JSON.
+name: reward_code
+kind: reward_code
+description: Reward programs from the term library (seed terms, velocity alignment through the gate, productive speed, attitude-thrust-next-gate coupling), mutated and recombined from the best.
+base: experiments/racing.yaml
+# The seed's reward (table I) as a program: round 1's first candidate, the baseline.
+initial:
+  terms:
+    - {form: progress, weight: 15.0, params: {clip: 1.0, clip_tight_pair: true}}
+    - {form: gate, weight: 55.0}
+    - {form: time, weight: -0.08}
+rounds: 5
+samples: 16
+seed: 0
+recombine_p: 0.25
+train_seed: 0
+proposer_timeout_s: 300
+evaluation: {protocol: flying, num_envs: 16}
+presets:
+  # A laptop budget: 2 CPU cores, 2 rounds × 2 candidates in about 10 minutes. Short training on take-off
+  # starts only (the first curriculum stage: lift off and pass gate 0), no mid-loop resets.
+  quick:
+    rounds: 2
+    samples: 2
+    evaluation: {protocol: flying, num_envs: 16}
+    overrides:
+      env.num_envs: 256
+      train.iterations: 80
+      train.save_interval: 40
+      train.device: cpu
+      env.curriculum.stages:
+        - {until: 1.0, unlocked: 1, p0: 1.0}
+      env.curriculum.midloop.enabled: false
+  # The seed's budget on a GPU (Eureka's 5 rounds × 16 samples), robustness evaluation.
+  full:
+    evaluation: {protocol: robust, num_envs: 1000}
+    overrides:
+      train.device: cuda

@@ -1,0 +1,421 @@
+"""`platform search --study reward_code`: an Eureka-style search over reward code (Ma et al., 2023).
+
+Rounds of K candidate reward programs. Round 1 holds the study's initial program (the seed's reward, as a
+baseline the search can only improve on) and K − 1 candidates made from it; each later round holds K
+candidates made from the best programs so far: mutations of the best (add, drop or replace a term,
+change a form or a parameter, rescale a weight) and recombinations of the best two
+(racelab.search.reward_code), drawn with an RNG seeded by (study seed, round, sample). With `--proposer
+CMD` the candidates come from a user command instead: it reads the reward reflection as JSON on stdin
+and writes a reward module on stdout (an LLM client, for instance).
+
+Each candidate is one run of the run store (study `reward_code`, trial = the candidate's global index,
+`origin` = its round, sample, parents, how it was made and its spec), performed by the Worker like any
+run; the module is the run's `env.reward.code` and `reward.py` in its directory. A candidate whose code
+fails the static or the numeric check (racelab.search.reward_code.check_program), or a proposer that
+fails, is recorded as a failed run with the reason and the search goes on. When a run finishes, its
+reward reflection (racelab.search.reflection) and objective (racelab.search.study.objective_value) are
+added to its results. The best program over all rounds so far is carried forward.
+
+Resumable: the candidates are found again in the run store by (round, sample); rerunning the command
+continues with the missing ones and never trains a finished candidate twice.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from racelab.config import ConfigError, RaceConfig, dump_config, resolve
+from racelab.runs import FINAL, Run, RunStore, Worker
+from racelab.search.reflection import format_reflection, reflect_run
+from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
+from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
+from racelab.search.study import Evaluation, base_config, find_study, objective_value, study_kind, validate_study_file
+
+
+class CodePreset(BaseModel):
+    """A budget of a reward-code study: overrides of the study and of config keys."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rounds: int | None = Field(None, ge=1)
+    samples: int | None = Field(None, ge=1)
+    evaluation: Evaluation | None = None
+    overrides: dict[str, Any] = Field(default_factory=dict, description="Dotted config keys → values.")
+
+
+class CodeStudySpec(BaseModel):
+    """A reward-code study file (`kind: reward_code`)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["reward_code"]
+    name: str = Field(min_length=1)
+    description: str = ""
+    base: str = Field("experiments/racing.yaml", description="Base experiment YAML (relative to the repo).")
+    initial: ProgramSpec = Field(description="The program of round 1's first candidate (the seed's reward).")
+    rounds: int = Field(5, ge=1, description="Rounds (Eureka: 5).")
+    samples: int = Field(16, ge=1, description="Candidates per round (Eureka: 16).")
+    seed: int = Field(0, description="Seed of the candidates' RNG (mutation, recombination).")
+    recombine_p: float = Field(0.25, ge=0, le=1, description="Chance a candidate recombines the two best.")
+    train_seed: int = Field(0, description="Training seed of every candidate (the same: the reward differs).")
+    proposer_timeout_s: float = Field(300.0, gt=0, description="Seconds a --proposer command may take.")
+    evaluation: Evaluation = Field(default_factory=Evaluation)
+    presets: dict[str, CodePreset] = Field(default_factory=dict)
+
+
+def load_code_study(name_or_path: str) -> tuple[CodeStudySpec, Path]:
+    """A reward-code study by name or path; errors name the file and the key."""
+    path = find_study(name_or_path)
+    if study_kind(path) != "reward_code":
+        raise ConfigError(f"{path}: not a reward_code study (kind: reward_code)")
+    return validate_study_file(path, CodeStudySpec), path  # type: ignore[return-value]
+
+
+def apply_code_preset(spec: CodeStudySpec, preset: str | None) -> tuple[CodeStudySpec, dict[str, Any]]:
+    """The study with the preset's settings, and the preset's config overrides."""
+    if preset is None:
+        return spec, {}
+    if preset not in spec.presets:
+        raise ConfigError(f"study {spec.name!r} has no preset {preset!r}; presets: {', '.join(spec.presets) or 'none'}")
+    p = spec.presets[preset]
+    updated = spec.model_copy(deep=True)
+    for key in ("rounds", "samples", "evaluation"):
+        if getattr(p, key) is not None:
+            setattr(updated, key, getattr(p, key))
+    return updated, dict(p.overrides)
+
+
+# ---------------------------------------------------------------------------------------------- candidates
+@dataclass(frozen=True)
+class Candidate:
+    """A candidate as the run store holds it."""
+
+    run: Run
+
+    @property
+    def round(self) -> int:
+        """Round, from 1."""
+        return int(self.run.origin["round"])
+
+    @property
+    def sample(self) -> int:
+        """Sample within the round, from 0."""
+        return int(self.run.origin["sample"])
+
+    @property
+    def code(self) -> str | None:
+        """The reward module (also for a candidate rejected before it ran)."""
+        return self.run.config.get("env", {}).get("reward", {}).get("code") or self.run.origin.get("code")
+
+    @property
+    def spec(self) -> ProgramSpec | None:
+        """The template spec, when the program came from templates."""
+        raw = self.run.origin.get("spec")
+        return ProgramSpec.model_validate(raw) if raw else None
+
+    @property
+    def objective(self) -> float | None:
+        """The study objective (lower is better); None unless the run succeeded."""
+        if self.run.status != "succeeded" or not self.run.results:
+            return None
+        return objective_value([self.run.results])
+
+
+def load_candidates(store: RunStore, study: str) -> dict[tuple[int, int], Candidate]:
+    """The study's candidates by (round, sample)."""
+    runs, _ = store.list(study=study, limit=1_000_000)
+    out = {}
+    for r in sorted(runs, key=lambda r: r.id):
+        if r.origin and "round" in r.origin and "sample" in r.origin:
+            out.setdefault((int(r.origin["round"]), int(r.origin["sample"])), Candidate(r))
+    return out
+
+
+def ranked(candidates: list[Candidate]) -> list[Candidate]:
+    """Candidates that finished with an objective, best first (ties: the earlier one)."""
+    done = [c for c in candidates if c.objective is not None]
+    return sorted(done, key=lambda c: (c.objective, c.run.id))
+
+
+class ProposerError(RuntimeError):
+    """The proposer command failed; the message says how."""
+
+
+def call_proposer(command: str, payload: dict[str, Any], *, timeout_s: float) -> str:
+    """Run the user's proposer: `payload` as JSON on stdin, a reward module on stdout (a Markdown code fence
+    around it is removed, as LLM clients tend to add one). The command line is split as a shell would, but no
+    shell runs it (use `sh -c '…'` for pipes).
+    """
+    try:
+        proc = subprocess.run(shlex.split(command), input=json.dumps(payload), capture_output=True, text=True,
+                              timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        raise ProposerError(f"proposer timed out after {timeout_s:g} s: {command}") from None
+    except OSError as exc:
+        raise ProposerError(f"proposer could not start: {exc}") from None
+    if proc.returncode != 0:
+        tail = proc.stderr.strip()[-1500:]
+        raise ProposerError(f"proposer exited with code {proc.returncode}" + (f"; its stderr:\n{tail}" if tail else ""))
+    code = proc.stdout.strip()
+    if code.startswith("```"):
+        lines = code.splitlines()
+        code = "\n".join(lines[1:-1] if lines[-1].strip() == "```" else lines[1:]).strip()
+    if not code:
+        raise ProposerError("proposer returned no code (empty stdout)")
+    return code + "\n"
+
+
+def _summary(c: Candidate) -> dict[str, Any]:
+    res = c.run.results or {}
+    return {"run_id": c.run.id, "round": c.round, "sample": c.sample, "status": c.run.status,
+            "how": c.run.origin.get("how"), "objective": c.objective, "three_lap_time_s": res.get("three_lap_time_s"),
+            "success_rate": res.get("success_rate"), "gates_passed_mean": res.get("gates_passed_mean"),
+            "error": (c.run.error or "").strip()[-500:] or None}
+
+
+def proposer_payload(study: str, round_: int, sample: int, best: Candidate | None, initial_code: str,
+                     previous: list[Candidate]) -> dict[str, Any]:
+    """What the proposer reads: the task, the best program with its results and reflection, the previous
+    round's candidates.
+    """
+    reflection = (best.run.results or {}).get("reflection") if best else None
+    return {
+        "study": study,
+        "round": round_,
+        "sample": sample,
+        "contract": (f"Write a Python module defining one function `{ENTRY}(s)` returning a dict of short names to "
+                     "per-environment float tensors (already weighted; their sum is the step reward). No imports; "
+                     "`torch` and `math` are in scope. Read only these fields of s."),
+        "state_fields": sorted(STATE_FIELDS),
+        "best": {
+            **(_summary(best) if best else {"run_id": None, "objective": None}),
+            "code": best.code if best else initial_code,
+            "reflection": reflection,
+            "reflection_text": format_reflection(reflection) if reflection else None,
+        },
+        "previous_round": [_summary(c) for c in previous],
+    }
+
+
+# ---------------------------------------------------------------------------------------------- the search
+def _fmt(v: float | None, spec: str) -> str:
+    return "—" if v is None else format(v, spec)
+
+
+def format_candidate(c: Candidate) -> str:
+    """One line: round, sample, run, state, objective, gates, three laps, success, how it was made."""
+    res = c.run.results or {}
+    succ = res.get("success_rate")
+    succ = _fmt(None if succ is None else 100 * succ, ".0f")
+    line = (f"round {c.round:2d} cand {c.sample:2d} | run {c.run.id:4d} | {c.run.status:9s} | objective "
+            f"{_fmt(c.objective, '.2f'):>8} | gates {_fmt(res.get('gates_passed_mean'), '.2f'):>5} | 3 laps "
+            f"{_fmt(res.get('three_lap_time_s'), '.2f'):>6} s | success {succ:>3} % | {c.run.origin.get('how', '')}")
+    if c.run.status == "failed" and c.run.error:
+        line += f" | {c.run.error.strip().splitlines()[-1][:160]}"
+    return line
+
+
+class CodeSearch:
+    """One reward-code search on a run store (see the module docstring); `run()` performs or resumes it."""
+
+    def __init__(self, spec: CodeStudySpec, *, store: RunStore, preset: str | None = None, rounds: int | None = None,
+                 samples: int | None = None, proposer: str | None = None, device: str | None = None, slots: int = 1,
+                 workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
+                 poll_s: float = 2.0) -> None:
+        self.spec, self.overrides = apply_code_preset(spec, preset)
+        self.preset = preset
+        if rounds is not None:
+            self.spec.rounds = rounds
+        if samples is not None:
+            self.spec.samples = samples
+        if device is not None:
+            self.overrides["train.device"] = device
+        self.store = store
+        self.proposer = proposer
+        self.base: RaceConfig = resolve(self.overrides, base_config(self.spec))
+        self.output = output or Path("experiments") / "generated" / f"{self.spec.name}_best.yaml"
+        self.poll_s = poll_s
+        self.worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}")
+                       if embedded_worker else None)
+        self.reported: set[int] = set()
+
+    # -------------------------------------------------------------------------- making candidates
+    def _create(self, *, round_: int, sample: int, code: str | None, spec: ProgramSpec | None, how: str,
+                source: str, parents: list[Candidate], error: str | None = None) -> Candidate:
+        if error is None:
+            try:
+                check_program(code)
+            except RewardCodeError as exc:
+                error = f"reward code rejected: {exc}"
+        cfg = self.base.model_copy(deep=True)
+        cfg.name = f"{self.spec.name}-r{round_}-c{sample}"
+        if error is None:
+            cfg.env.reward.code = code
+        origin = {"round": round_, "sample": sample, "source": source, "how": how,
+                  "parents": [p.run.id for p in parents], "spec": spec.model_dump() if spec else None}
+        if source == "proposer":
+            origin["proposer"] = self.proposer
+        if error is not None and code:
+            origin["code"] = code[:20_000]
+        trial = self.store.list(study=self.spec.name, limit=1)[1]
+        run = self.store.create_run(name=cfg.name, config=cfg.model_dump(mode="json"), seed=self.spec.train_seed,
+                                    experiment=self.spec.base, study=self.spec.name, trial=trial,
+                                    device=cfg.train.device, evaluation=self.spec.evaluation.model_dump(),
+                                    origin=origin, failed=error)
+        return Candidate(run)
+
+    def _from_templates(self, round_: int, sample: int, parents: list[tuple[ProgramSpec, Candidate | None]],
+                        tried: set[str]) -> Candidate:
+        spec, how = make_candidate([p for p, _ in parents], code_rng(self.spec.seed, round_, sample), tried=tried,
+                                   recombine_p=self.spec.recombine_p)
+        used = [c for _, c in (parents[:2] if how.startswith("recombine") else parents[:1]) if c is not None]
+        if used:
+            how += f" of run {', '.join(str(c.run.id) for c in used)}"
+        return self._create(round_=round_, sample=sample, code=render_program(spec, origin=how), spec=spec, how=how,
+                            source="template", parents=used)
+
+    def _from_proposer(self, round_: int, sample: int, best: Candidate | None, previous: list[Candidate]) -> Candidate:
+        payload = proposer_payload(self.spec.name, round_, sample, best, render_program(self.spec.initial), previous)
+        parents = [best] if best else []
+        how = f"proposer, from run {best.run.id}" if best else "proposer"
+        try:
+            code = call_proposer(self.proposer, payload, timeout_s=self.spec.proposer_timeout_s)
+        except ProposerError as exc:
+            return self._create(round_=round_, sample=sample, code=None, spec=None, how=how, source="proposer",
+                                parents=parents, error=str(exc))
+        return self._create(round_=round_, sample=sample, code=code, spec=None, how=how, source="proposer",
+                            parents=parents)
+
+    def _make_round(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
+        """Create the round's missing candidates, in sample order (so a resumed round draws the same)."""
+        earlier = [c for (r, _), c in sorted(have.items()) if r < round_]
+        best_first = ranked(earlier)
+        templated = [c for c in best_first if c.spec is not None]  # mutation needs a spec (not proposer code)
+        previous = [c for (r, _), c in sorted(have.items()) if r == round_ - 1]
+        for k in range(self.spec.samples):
+            if (round_, k) in have:
+                continue
+            if round_ == 1 and k == 0:
+                spec = self.spec.initial
+                c = self._create(round_=1, sample=0, code=render_program(spec, origin="the study's initial program"),
+                                 spec=spec, how="initial", source="initial", parents=[])
+            elif self.proposer:  # from the best so far; in round 1 the initial program (not trained yet)
+                c = self._from_proposer(round_, k, best_first[0] if best_first else have.get((1, 0)), previous)
+            else:
+                tried = {c.spec.key() for (r, j), c in sorted(have.items()) if c.spec and (r, j) < (round_, k)}
+                c = self._from_templates(round_, k, self._template_parents(templated, have), tried)
+            have[(round_, k)] = c
+            if c.run.status == "failed":
+                self._report(c)
+
+    def _template_parents(self, templated: list[Candidate],
+                          have: dict[tuple[int, int], Candidate]) -> list[tuple[ProgramSpec, Candidate | None]]:
+        """The best template programs so far, best first; before any finished (round 1, or nothing succeeded
+        yet): the initial program, with its candidate when it has one.
+        """
+        if templated:
+            return [(c.spec, c) for c in templated]
+        initial = have.get((1, 0))
+        return [(self.spec.initial, initial if initial is not None and initial.spec is not None else None)]
+
+    # -------------------------------------------------------------------------- waiting and recording
+    def _report(self, c: Candidate) -> None:
+        if c.run.id not in self.reported:
+            self.reported.add(c.run.id)
+            print(format_candidate(c), flush=True)
+
+    def _settle(self, c: Candidate) -> Candidate:
+        """Refresh a candidate; a succeeded one gets its reflection and objective once."""
+        run = self.store.get(c.run.id)
+        c = Candidate(run)
+        if run.status == "succeeded" and run.results is not None and "reflection" not in run.results:
+            reflection = reflect_run(run.run_dir) if run.run_dir else None
+            c = Candidate(self.store.add_results(run.id, {"reflection": reflection, "objective": c.objective}))
+        return c
+
+    def _wait(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
+        keys = [k for k in sorted(have) if k[0] == round_]
+        while True:
+            if self.worker is not None:
+                self.worker.poll()
+            for k in keys:
+                have[k] = self._settle(have[k])
+                if have[k].run.status in FINAL:
+                    self._report(have[k])
+            if all(have[k].run.status in FINAL for k in keys):
+                return
+            time.sleep(self.poll_s)
+
+    def _requeue_orphans(self) -> None:
+        """Runs left running by this search's dead worker go back to the queue."""
+        if self.worker is None:
+            return
+        runs, _ = self.store.list(study=self.spec.name, status="running", limit=1_000_000)
+        for run in runs:
+            if run.worker == self.worker.name:
+                self.store.requeue(run.id, run.worker, "requeued: the search resumed")
+
+    # -------------------------------------------------------------------------- the loop
+    def run(self) -> dict[str, Any]:
+        """Perform (or resume) all rounds; returns the best candidate (None if none finished)."""
+        s = self.spec
+        source = f"proposer {self.proposer!r}" if self.proposer else "templates"
+        print(f"study {s.name!r}: {s.rounds} rounds × {s.samples} candidates from {source}, preset "
+              f"{self.preset or 'none'}, database {self.store.url}", flush=True)
+        self._requeue_orphans()
+        have = load_candidates(self.store, s.name)
+        try:
+            for r in range(1, s.rounds + 1):
+                self._make_round(r, have)
+                self._wait(r, have)
+                best = ranked(list(have.values()))
+                if best:
+                    print(f"after round {r}: best run {best[0].run.id} (objective {best[0].objective:.2f}): "
+                          f"{best[0].run.origin.get('how')}", flush=True)
+        finally:
+            if self.worker is not None:
+                self.worker.stop()
+                self.worker.serve()  # hands unfinished runs back to the queue
+        return self._finish([c for (r, k), c in sorted(have.items()) if r <= s.rounds and k < s.samples])
+
+    def _finish(self, candidates: list[Candidate]) -> dict[str, Any]:
+        print("\n" + "\n".join(format_candidate(c) for c in candidates), flush=True)
+        best = ranked(candidates)
+        if not best:
+            print("no candidate finished", flush=True)
+            return {"study": self.spec.name, "best": None}
+        b = best[0]
+        out = write_best_program(self.spec, b, self.output)
+        print(f"\nbest: run {b.run.id} (round {b.round}, candidate {b.sample}), objective {b.objective:.2f}\n"
+              f"{b.code}\nbest configuration written to {out} (module: {out.with_suffix('.py')})", flush=True)
+        return {"study": self.spec.name, "best": {"run_id": b.run.id, "round": b.round, "sample": b.sample,
+                                                  "objective": b.objective, "code": b.code, "config": str(out)}}
+
+
+def write_best_program(spec: CodeStudySpec, best: Candidate, out: Path) -> Path:
+    """The base experiment (its own budget, not the preset's) with the best program as `env.reward.code`,
+    and the module beside it as `<out>.py`.
+    """
+    cfg = resolve({"env.reward.code": best.code}, base_config(spec))
+    cfg.name = f"{spec.name}-best"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    dump_config(cfg, out)
+    header = (f"# Best reward program of study {spec.name!r}, written {time.strftime('%Y-%m-%d %H:%M:%S')}: run "
+              f"{best.run.id} (round {best.round}, candidate {best.sample}), objective {best.objective:.2f}.\n"
+              f"# Made by: {best.run.origin.get('how')}\n")
+    out.write_text(header + out.read_text())
+    out.with_suffix(".py").write_text(best.code)
+    return out
+
+
+def run_code_search(spec: CodeStudySpec, **kwargs) -> dict[str, Any]:
+    """Run (or resume) a reward-code search; keyword arguments as `CodeSearch`."""
+    return CodeSearch(spec, **kwargs).run()

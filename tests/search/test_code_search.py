@@ -1,0 +1,122 @@
+"""The reward-code search end to end on the CPU with a tiny budget: rounds, reflection in the run store, the
+best program carried forward, resumption, and an external proposer (a local script) with its failures.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from racelab.config import ConfigError, load_config
+from racelab.runs import RunStore
+from racelab.search.code_search import (
+    CodePreset,
+    call_proposer,
+    load_candidates,
+    load_code_study,
+    ranked,
+    run_code_search,
+)
+from racelab.search.study import Evaluation
+
+# Long enough (96 steps of 4 envs) that untrained drones fall and episodes end: reflection has terms.
+TINY = {"env.num_envs": 4, "ppo.num_steps_per_env": 24, "ppo.num_mini_batches": 1, "train.iterations": 4,
+        "train.save_interval": 1}
+PROPOSER = Path(__file__).with_name("proposer.py")
+
+
+def tiny_study(**changes):
+    spec, _ = load_code_study("reward_code")
+    spec.presets["tiny"] = CodePreset(evaluation=Evaluation(num_envs=2), overrides=TINY)
+    return spec.model_copy(update=changes)
+
+
+def search(store, tmp_path, **kwargs):
+    return run_code_search(tiny_study(**kwargs.pop("study", {})), store=store, preset="tiny",
+                           workspace=tmp_path / "ws", output=tmp_path / "best.yaml", poll_s=0.2, **kwargs)
+
+
+def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, capsys):
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    search(store, tmp_path, rounds=1, samples=2)  # as if the search stopped after round 1
+    first = load_candidates(store, "reward_code")
+    assert sorted(first) == [(1, 0), (1, 1)]
+    out = search(store, tmp_path, rounds=2, samples=2)
+    cands = load_candidates(store, "reward_code")
+    assert sorted(cands) == [(1, 0), (1, 1), (2, 0), (2, 1)]
+    assert {k: c.run.id for k, c in first.items()} == {k: cands[k].run.id for k in first}  # round 1 not redone
+    assert [c.run.trial for _, c in sorted(cands.items())] == [0, 1, 2, 3]
+    assert cands[(1, 0)].run.origin["how"] == "initial"
+    assert cands[(1, 1)].run.origin["parents"] == [cands[(1, 0)].run.id]
+    for c in cands.values():
+        assert c.run.status == "succeeded", c.run.error
+        program_terms = {t.form for t in c.spec.terms}
+        reflection = c.run.results["reflection"]
+        assert set(reflection["terms"]) == program_terms | {"death"}
+        assert reflection["iterations"] == 4 and len(reflection["terms"]["death"]["mean"]) == 4
+        assert c.run.results["objective"] == pytest.approx(c.objective)
+        assert (Path(c.run.run_dir) / "reward.py").read_text() == c.code == c.run.config["env"]["reward"]["code"]
+    best_of_round_1 = ranked([cands[(1, 0)], cands[(1, 1)]])[0]
+    for k in (0, 1):
+        assert best_of_round_1.run.id in cands[(2, k)].run.origin["parents"]
+        assert cands[(2, k)].run.origin["how"].split(" of run ")[-1].startswith(str(best_of_round_1.run.id))
+    best = ranked(list(cands.values()))[0]
+    assert out["best"]["run_id"] == best.run.id
+    cfg = load_config(tmp_path / "best.yaml")  # the base experiment's budget with the best program
+    assert cfg.env.reward.code == best.code and cfg.train.iterations == 1500
+    assert (tmp_path / "best.py").read_text() == best.code
+    # Rerunning the finished search trains nothing again.
+    finished = {c.run.id: c.run.finished_at for c in cands.values()}
+    capsys.readouterr()
+    search(store, tmp_path, rounds=2, samples=2)
+    again = load_candidates(store, "reward_code")
+    assert {c.run.id: c.run.finished_at for c in again.values()} == finished
+    printed = capsys.readouterr().out
+    assert printed.count("round  2 cand  1") == 2 and "best configuration written" in printed  # line + table
+
+
+def test_an_external_proposer_its_rejections_and_failures(tmp_path):
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    log = tmp_path / "proposals"
+    search(store, tmp_path, rounds=2, samples=3, proposer=f"{sys.executable} {PROPOSER} {log}",
+           study={"proposer_timeout_s": 3.0})
+    c = load_candidates(store, "reward_code")
+    assert c[(1, 0)].run.status == "succeeded" and c[(1, 1)].run.status == "succeeded"
+    assert '"progress": 22.5 *' in c[(1, 1)].code  # the proposer's 15 × 1.5, fence stripped, trained as a run
+    assert c[(1, 1)].run.origin["source"] == "proposer" and c[(1, 1)].run.origin["parents"] == [c[(1, 0)].run.id]
+    rejected = c[(1, 2)].run
+    assert rejected.status == "failed" and "line 1: imports are not allowed" in rejected.error
+    assert "import os" in rejected.origin["code"] and not rejected.config["env"]["reward"]["code"]
+    assert "exited with code 3" in c[(2, 0)].run.error and "model quota exceeded" in c[(2, 0)].run.error
+    assert "no code (empty stdout)" in c[(2, 1)].run.error
+    assert "timed out after 3 s" in c[(2, 2)].run.error
+    # Round 2's proposer saw round 1's best with its reflection, and all of round 1.
+    seen = json.loads((log / "r2-c0.json").read_text())
+    best = ranked([c[(1, 0)], c[(1, 1)]])[0]
+    assert seen["best"]["run_id"] == best.run.id and seen["best"]["code"] == best.code
+    assert set(seen["best"]["reflection"]["terms"]) == {"progress", "gate", "time", "death"}
+    assert "gates/episode per tenth" in seen["best"]["reflection_text"]
+    assert [p["sample"] for p in seen["previous_round"]] == [0, 1, 2]
+    assert "imports are not allowed" in seen["previous_round"][2]["error"]
+    assert "s.progress_delta" not in seen["state_fields"] and "progress_delta" in seen["state_fields"]
+    first = json.loads((log / "r1-c1.json").read_text())
+    assert first["best"]["objective"] is None and "def reward_terms(s):" in first["best"]["code"]
+
+
+def test_proposer_output_without_a_fence_and_a_missing_command(tmp_path):
+    assert call_proposer(f"{sys.executable} -c \"print('def reward_terms(s):')\"", {}, timeout_s=30) \
+        == "def reward_terms(s):\n"
+    with pytest.raises(RuntimeError, match="could not start"):
+        call_proposer("/nonexistent/proposer", {}, timeout_s=5)
+
+
+def test_code_study_file_errors_name_the_key(tmp_path):
+    f = tmp_path / "bad.yaml"
+    f.write_text("name: bad\nkind: reward_code\ninitial: {terms: [{form: warp_drive, weight: 1.0}]}\n")
+    with pytest.raises(ConfigError, match="bad.yaml: initial.terms.0: Value error, unknown form 'warp_drive'"):
+        load_code_study(str(f))
+    with pytest.raises(ConfigError, match="not a reward_code study"):
+        load_code_study("reward_weights")
