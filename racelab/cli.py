@@ -202,20 +202,42 @@ def worker(
 @app.command()
 def search(
     study: str = typer.Option(..., help="Study name (experiments/studies) or YAML path."),
-    trials: int = typer.Option(None, min=1, help="Number of finished trials to reach (default: the study's)."),
+    trials: int = typer.Option(None, min=1, help="Optuna studies: finished trials to reach (default: the study's)."),
+    rounds: int = typer.Option(None, min=1, help="Reward-code studies: rounds (default: the study's or preset's)."),
+    samples: int = typer.Option(None, min=1, help="Reward-code studies: candidates per round."),
+    proposer: str = typer.Option(
+        None, help="Reward-code studies: a command that reads the reward reflection as JSON on stdin and writes a "
+        "reward module on stdout (instead of the templates)."
+    ),
     preset: str = typer.Option(None, help="Budget preset of the study (quick, full)."),
     db: str = typer.Option(None, help="Database URL for runs and the Optuna study."),
     device: str = typer.Option(None, help="Override train.device of every run."),
-    slots: int = typer.Option(1, min=1, help="Trials at a time (embedded worker slots)."),
+    slots: int = typer.Option(1, min=1, help="Trials (candidates) at a time (embedded worker slots)."),
     no_worker: bool = typer.Option(False, help="Only queue runs; separate `platform worker`s perform them."),
     output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
 ) -> None:
-    """Run (or resume) an Optuna study over reward weights or curricula; writes the best config as YAML."""
+    """Run (or resume) a study: an Optuna study over reward weights or curricula, or a reward-code search
+    (Eureka-style, `--study reward_code`); writes the best configuration as YAML.
+    """
     from racelab.config import ConfigError
-    from racelab.search.runner import run_search
-    from racelab.search.study import load_study
+    from racelab.search.study import find_study, load_study, study_kind
 
     try:
+        kind = study_kind(find_study(study))
+        if kind == "reward_code":
+            from racelab.search.code_search import load_code_study, run_code_search
+
+            if trials is not None:
+                raise typer.BadParameter("a reward-code study counts rounds and samples", param_hint="--trials")
+            spec, _ = load_code_study(study)
+            run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
+                            device=device, slots=slots, embedded_worker=not no_worker, output=output)
+            return
+        for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer)):
+            if value is not None:
+                raise typer.BadParameter("only reward-code studies take it", param_hint=name)
+        from racelab.search.runner import run_search
+
         spec, _ = load_study(study)
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
                    embedded_worker=not no_worker, output=output)
@@ -256,12 +278,16 @@ def report_study(
     db: str = typer.Option(None, help="Database URL."),
     out: Path = typer.Option(None, help="Output file (default reports/study-<name>.html)."),
 ) -> None:
-    """Render a study: optimisation history, parameter importances, best parameters, links to the runs."""
+    """Render a study: optimisation history, parameter importances, best parameters, links to the runs; for a
+    reward-code study its rounds, candidates, the best program and per-term reflection plots.
+    """
     from racelab.config import ConfigError
-    from racelab.report.build import build_study_report
+    from racelab.report.build import build_code_study_report, build_study_report
+    from racelab.search.study import find_study, study_kind
 
     try:
-        path = build_study_report(_store(db), name, out or Path("reports") / f"study-{name}.html")
+        build = build_code_study_report if study_kind(find_study(name)) == "reward_code" else build_study_report
+        path = build(_store(db), name, out or Path("reports") / f"study-{name}.html")
     except (ConfigError, FileNotFoundError) as exc:
         _fail(str(exc))
     typer.echo(f"report written to {path}")

@@ -7,6 +7,7 @@ seed, device and commit.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import os
 import statistics
 from pathlib import Path
@@ -240,6 +241,68 @@ def build_ablation_report(
         reward_png=plots.training_curves(curves_gates, "mean_reward", "mean episode reward"),
         flight_png=flight_png,
         flight_caption=caption,
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(html)
+    return out
+
+
+def build_code_study_report(store: RunStore, name: str, out: Path) -> Path:
+    """`reports/study-reward_code.html`: a reward-code search's rounds, each candidate's lap time and success,
+    the best program's code and its per-term reflection plot.
+    """
+    from racelab.search.code_search import load_candidates, load_code_study, ranked
+
+    spec, _ = load_code_study(name)
+    candidates = load_candidates(store, spec.name)
+    if not candidates:
+        raise FileNotFoundError(f"study {name!r} has no candidates in {store.url}; run `platform search` first")
+    ordered = [c for _, c in sorted(candidates.items())]
+    best_first = ranked(ordered)
+    best_id = best_first[0].run.id if best_first else None
+
+    def row(c) -> dict[str, Any]:
+        res = c.run.results or {}
+        refl = (res.get("reflection") or {}).get("terms", {})
+        succ = res.get("success_rate")
+        error = (c.run.error or "").strip()
+        return {
+            "sample": c.sample,
+            "round": c.round,
+            "run": _run_refs([c.run], out.parent)[0],
+            "status": c.run.status,
+            "objective": _fmt(c.objective),
+            "time": _fmt(res.get("three_lap_time_s")),
+            "success": "—" if succ is None else f"{100 * succ:.0f} %",
+            "gates": _fmt(res.get("gates_passed_mean")),
+            "program": c.spec.summary() if c.spec else "(proposer code)",
+            "how": c.run.origin.get("how", ""),
+            "correlations": ", ".join(f"{k} {_fmt(v.get('correlation'), '+.2f')}" for k, v in refl.items()) or "—",
+            "error": error.splitlines()[-1][:400] if error and c.run.status != "succeeded" else None,
+        }
+
+    rounds: dict[int, list[dict[str, Any]]] = {}
+    for c in ordered:
+        rounds.setdefault(c.round, []).append(row(c))
+    best = None
+    if best_first:
+        b = best_first[0]
+        reflection = (b.run.results or {}).get("reflection") or {}
+        best = {**row(b), "code": b.code,
+                "reflection_png": plots.reflection_terms(reflection) if reflection.get("terms") else None}
+    points = [(c.run.trial if c.run.trial is not None else c.run.id, c.round, c.objective)
+              for c in ordered if c.objective is not None]
+    # The evaluation the runs were made with (a preset may change the study file's).
+    used = sorted({json.dumps(c.run.evaluation, sort_keys=True) for c in ordered if c.run.evaluation})
+    html = _ENV.get_template("code_study.html.j2").render(
+        **_common(f"Study {spec.name}", store),
+        description=spec.description,
+        evaluation=", ".join(used) or json.dumps(spec.evaluation.model_dump()),
+        candidates=len(ordered),
+        rounds=[{"number": k, "candidates": v} for k, v in sorted(rounds.items())],
+        best=best,
+        best_id=best_id,
+        history_png=plots.rounds_history(points),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(html)

@@ -96,3 +96,48 @@ def importances(scores: dict[str, float]) -> str:
     ax.barh(names, [scores[n] for n in names])
     ax.set_xlabel("importance (fANOVA)")
     return to_data_uri(fig)
+
+
+def rounds_history(points: list[tuple[int, int, float]]) -> str:
+    """Reward-code search: objective per candidate (x: candidate index, colour: round) and the running best."""
+    fig, ax = plt.subplots(figsize=(7, 3))
+    if points:
+        xs, rounds, ys = (np.array(v) for v in zip(*points, strict=True))
+        for k, r in enumerate(sorted(set(rounds.tolist()))):
+            sel = rounds == r
+            ax.scatter(xs[sel], ys[sel], s=18, color=f"C{k % 10}", label=f"round {r}")
+        order = np.argsort(xs)
+        ax.plot(xs[order], np.minimum.accumulate(ys[order]), color="k", lw=1, label="best so far")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("candidate")
+    ax.set_ylabel("objective (lower is better)")
+    ax.grid(alpha=0.3)
+    return to_data_uri(fig)
+
+
+def reflection_terms(reflection: dict) -> str:
+    """One panel per reward term: its mean per-episode sum over each tenth of training, the min–max band of
+    the iterations in that tenth, and its correlation r with gates per episode in the title.
+    """
+    terms = reflection.get("terms", {})
+    n = max(1, len(terms))
+    cols = min(4, n)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(2.6 * cols, 2.1 * rows), squeeze=False)
+    slices = reflection.get("slices", [])
+    x = np.array([(a + b) / 2 for a, b in slices], dtype=float)
+    for ax, (name, t) in zip(axes.flat, terms.items(), strict=False):
+        mean = np.array([np.nan if v is None else v for v in t["mean"]], dtype=float)
+        lo = np.array([np.nan if v is None else v for v in t["min"]], dtype=float)
+        hi = np.array([np.nan if v is None else v for v in t["max"]], dtype=float)
+        ax.fill_between(x, lo, hi, alpha=0.25, color="C0")
+        ax.plot(x, mean, marker="o", ms=3, color="C0")
+        r = t.get("correlation")
+        ax.set_title(f"{name}  (r = {'—' if r is None else format(r, '+.2f')})", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(terms):]:
+        ax.axis("off")
+    fig.supxlabel("PPO iteration (centre of each tenth)", fontsize=8)
+    fig.tight_layout()
+    return to_data_uri(fig)

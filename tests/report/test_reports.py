@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import shutil
 import subprocess
+from pathlib import Path
 
 import pytest
 import yaml
@@ -83,3 +84,29 @@ def test_study_report(tmp_path):
     assert "Optimisation history" in html and "Best trial" in html and "w_gate" in html
     dom = open_in_browser(out, tmp_path)
     assert "Study tiny_study" in dom
+
+
+def test_code_study_report(tmp_path):
+    from racelab.report.build import build_code_study_report
+    from racelab.search.code_search import CodePreset, load_code_study, run_code_search
+    from racelab.search.study import Evaluation
+
+    spec, _ = load_code_study("reward_code")
+    # 96 steps of 4 envs: untrained drones fall, episodes end, so the reflection has terms to plot.
+    spec.presets["tiny"] = CodePreset(rounds=1, samples=2, evaluation=Evaluation(num_envs=2),
+                                      overrides={**TINY, "ppo.num_steps_per_env": 24, "train.iterations": 4})
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    out = run_code_search(spec, store=store, preset="tiny", workspace=tmp_path / "ws",
+                          output=tmp_path / "best.yaml", poll_s=0.2)
+    runs, _ = store.list(study="reward_code")
+    assert len(runs) == 2 and all(r.status == "succeeded" for r in runs)
+    path = build_code_study_report(store, "reward_code", tmp_path / "r" / "code.html")
+    html = path.read_text()
+    assert "Best program" in html and "Round 1" in html and "def reward_terms(s):" in html
+    assert f"Run <a href=\"../ws/{Path(store.get(out['best']['run_id']).run_dir).name}\">" in html
+    for r in runs:
+        assert f"run {r.id}</a> (s0, cpu, {r.git_commit or 'unknown'})" in html
+    assert "http://" not in html and "https://" not in html  # self-contained
+    assert len(re.findall(r'src="data:image/png;base64,', html)) == 2  # history + the best's reflection
+    dom = open_in_browser(path, tmp_path)
+    assert "Study reward_code" in dom and "Reward reflection of the best program" in dom and dom.count("<tr") >= 3
