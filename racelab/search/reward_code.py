@@ -138,9 +138,11 @@ class TermSpec(BaseModel):
         unknown = set(self.params) - set(form.defaults())
         if unknown:
             raise ValueError(f"{self.form}: unknown parameters {sorted(unknown)}; it has {sorted(form.defaults())}")
+        # Numbers as the module writes them (6 significant digits): the spec and the code agree exactly.
+        self.weight = float(_num(self.weight))
         params = {**form.defaults(), **self.params}
         for k in form.floats:
-            params[k] = float(params[k])
+            params[k] = float(_num(params[k]))
         for k in form.switches:
             params[k] = bool(params[k])
         self.params = params

@@ -5,6 +5,7 @@ and are reproducible.
 
 from __future__ import annotations
 
+import json
 import math
 import random
 
@@ -110,6 +111,8 @@ def test_mutations_are_valid_reproducible_and_varied():
             lo, hi = TERM_LIBRARY[t.form].weight_range
             assert lo <= t.weight <= hi
         ops.add(what.split()[0])
+        header = next(line for line in render_program(child).splitlines() if line.startswith("# Spec: "))
+        assert ProgramSpec(terms=json.loads(header[len("# Spec: "):])) == child  # the module says its spec
         spec = child if k % 10 == 0 else spec  # walk a little away from the seed
     assert {"rescale", "add", "drop", "replace", "form"} <= ops
     assert any("." in op for op in ops)  # parameter changes ("progress.clip …")
