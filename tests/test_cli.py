@@ -28,3 +28,10 @@ def test_bench_rejects_a_bad_device():
     out = run_cli("bench", "sim", "--device", "tpu", "--envs", "4", "--steps", "1")
     assert out.returncode != 0
     assert "tpu" in out.stderr
+
+
+def test_search_options_belong_to_their_kind_of_study():
+    out = run_cli("search", "--study", "reward_weights", "--rounds", "2", "--db", "sqlite://")
+    assert out.returncode != 0 and "--rounds" in out.stderr and "only reward-code studies" in out.stderr
+    out = run_cli("search", "--study", "reward_code", "--trials", "3", "--db", "sqlite://")
+    assert out.returncode != 0 and "--trials" in out.stderr and "rounds and samples" in out.stderr

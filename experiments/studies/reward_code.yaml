@@ -20,16 +20,17 @@ train_seed: 0
 proposer_timeout_s: 300
 evaluation: {protocol: flying, num_envs: 16}
 presets:
-  # A laptop budget: 2 CPU cores, 2 rounds × 2 candidates in about 10 minutes. Short training on take-off
-  # starts only (the first curriculum stage: lift off and pass gate 0), no mid-loop resets.
+  # A laptop budget: 2 CPU cores, 2 rounds × 2 candidates in under 10 minutes (about 1.5 min a candidate).
+  # Short training on take-off starts only (the first curriculum stage: lift off and pass gate 0), no
+  # mid-loop resets.
   quick:
     rounds: 2
     samples: 2
     evaluation: {protocol: flying, num_envs: 16}
     overrides:
-      env.num_envs: 256
-      train.iterations: 80
-      train.save_interval: 40
+      env.num_envs: 384
+      train.iterations: 100
+      train.save_interval: 50
       train.device: cpu
       env.curriculum.stages:
         - {until: 1.0, unlocked: 1, p0: 1.0}

@@ -8,6 +8,7 @@ import io
 from pathlib import Path
 
 import matplotlib
+import matplotlib.ticker
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -109,6 +110,7 @@ def rounds_history(points: list[tuple[int, int, float]]) -> str:
         order = np.argsort(xs)
         ax.plot(xs[order], np.minimum.accumulate(ys[order]), color="k", lw=1, label="best so far")
         ax.legend(fontsize=7)
+    ax.xaxis.set_major_locator(matplotlib.ticker.MaxNLocator(integer=True))
     ax.set_xlabel("candidate")
     ax.set_ylabel("objective (lower is better)")
     ax.grid(alpha=0.3)

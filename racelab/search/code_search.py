@@ -294,7 +294,7 @@ class CodeSearch:
         return self._create(round_=round_, sample=sample, code=code, spec=None, how=how, source="proposer",
                             parents=parents)
 
-    def _make_round(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
+    def queue_round(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
         """Create the round's missing candidates, in sample order (so a resumed round draws the same)."""
         earlier = [c for (r, _), c in sorted(have.items()) if r < round_]
         best_first = ranked(earlier)
@@ -374,7 +374,7 @@ class CodeSearch:
         have = load_candidates(self.store, s.name)
         try:
             for r in range(1, s.rounds + 1):
-                self._make_round(r, have)
+                self.queue_round(r, have)
                 self._wait(r, have)
                 best = ranked(list(have.values()))
                 if best:

@@ -14,6 +14,7 @@ from racelab.config import ConfigError, load_config
 from racelab.runs import RunStore
 from racelab.search.code_search import (
     CodePreset,
+    CodeSearch,
     call_proposer,
     load_candidates,
     load_code_study,
@@ -41,10 +42,13 @@ def search(store, tmp_path, **kwargs):
 
 def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, capsys):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
-    search(store, tmp_path, rounds=1, samples=2)  # as if the search stopped after round 1
+    # A search that died right after queueing round 1, its worker holding the first run.
+    crashed = CodeSearch(tiny_study(), store=store, preset="tiny", rounds=2, samples=2, workspace=tmp_path / "ws")
+    crashed.queue_round(1, {})
+    assert store.claim_next(crashed.worker.name) is not None
     first = load_candidates(store, "reward_code")
     assert sorted(first) == [(1, 0), (1, 1)]
-    out = search(store, tmp_path, rounds=2, samples=2)
+    out = search(store, tmp_path, rounds=2, samples=2, slots=2)
     cands = load_candidates(store, "reward_code")
     assert sorted(cands) == [(1, 0), (1, 1), (2, 0), (2, 1)]
     assert {k: c.run.id for k, c in first.items()} == {k: cands[k].run.id for k in first}  # round 1 not redone
@@ -71,7 +75,7 @@ def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, c
     # Rerunning the finished search trains nothing again.
     finished = {c.run.id: c.run.finished_at for c in cands.values()}
     capsys.readouterr()
-    search(store, tmp_path, rounds=2, samples=2)
+    search(store, tmp_path, rounds=2, samples=2, slots=2)
     again = load_candidates(store, "reward_code")
     assert {c.run.id: c.run.finished_at for c in again.values()} == finished
     printed = capsys.readouterr().out
