@@ -209,6 +209,9 @@ def search(
         None, help="Reward-code studies: a command that reads the reward reflection as JSON on stdin and writes a "
         "reward module on stdout (instead of the templates)."
     ),
+    proposer_timeout: float = typer.Option(
+        None, min=1, help="Reward-code studies: seconds the proposer may take (default: the study's)."
+    ),
     preset: str = typer.Option(None, help="Budget preset of the study (quick, full)."),
     db: str = typer.Option(None, help="Database URL for runs and the Optuna study."),
     device: str = typer.Option(None, help="Override train.device of every run."),
@@ -231,9 +234,11 @@ def search(
                 raise typer.BadParameter("a reward-code study counts rounds and samples", param_hint="--trials")
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
-                            device=device, slots=slots, embedded_worker=not no_worker, output=output)
+                            proposer_timeout_s=proposer_timeout, device=device, slots=slots,
+                            embedded_worker=not no_worker, output=output)
             return
-        for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer)):
+        for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
+                            ("--proposer-timeout", proposer_timeout)):
             if value is not None:
                 raise typer.BadParameter("only reward-code studies take it", param_hint=name)
         from racelab.search.runner import run_search

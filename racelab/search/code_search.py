@@ -227,7 +227,8 @@ class CodeSearch:
     """One reward-code search on a run store (see the module docstring); `run()` performs or resumes it."""
 
     def __init__(self, spec: CodeStudySpec, *, store: RunStore, preset: str | None = None, rounds: int | None = None,
-                 samples: int | None = None, proposer: str | None = None, device: str | None = None, slots: int = 1,
+                 samples: int | None = None, proposer: str | None = None, proposer_timeout_s: float | None = None,
+                 device: str | None = None, slots: int = 1,
                  workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
                  poll_s: float = 2.0) -> None:
         self.spec, self.overrides = apply_code_preset(spec, preset)
@@ -236,6 +237,8 @@ class CodeSearch:
             self.spec.rounds = rounds
         if samples is not None:
             self.spec.samples = samples
+        if proposer_timeout_s is not None:
+            self.spec.proposer_timeout_s = proposer_timeout_s
         if device is not None:
             self.overrides["train.device"] = device
         self.store = store

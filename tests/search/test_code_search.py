@@ -86,7 +86,7 @@ def test_an_external_proposer_its_rejections_and_failures(tmp_path):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     log = tmp_path / "proposals"
     search(store, tmp_path, rounds=2, samples=3, proposer=f"{sys.executable} {PROPOSER} {log}",
-           study={"proposer_timeout_s": 3.0})
+           proposer_timeout_s=3.0)
     c = load_candidates(store, "reward_code")
     assert c[(1, 0)].run.status == "succeeded" and c[(1, 1)].run.status == "succeeded"
     assert '"progress": 22.5 *' in c[(1, 1)].code  # the proposer's 15 × 1.5, fence stripped, trained as a run
