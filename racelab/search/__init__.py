@@ -1,4 +1,6 @@
-"""Optuna studies over reward weights and curricula, and the search that runs them through the run store."""
+"""Optuna studies over reward weights and curricula, the search that runs them through the run store, and the
+Eureka-style reward-code search (racelab.search.code_search: templated programs, reflection, proposers).
+"""
 
 from racelab.search.study import StudySpec, available_studies, load_study, objective_value
 
