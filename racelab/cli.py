@@ -276,8 +276,7 @@ def report_ablations(
     first = next(iter(runs.values()))[0].config
     budget = (f"preset {preset}: {first['train']['iterations']} iterations × {first['env']['num_envs']} envs "
               f"({first['train']['iterations'] * first['env']['num_envs'] * first['ppo']['num_steps_per_env']:,} "
-              f"env steps) per run, {seeds} seed(s) per variant, evaluation {evaluation.get('protocol')} over "
-              f"{evaluation.get('num_envs')} envs")
+              f"env steps) per run")
     path = build_ablation_report(store, runs, budget=budget, out=out, evaluation=evaluation)
     typer.echo(f"report written to {path}")
 

@@ -146,7 +146,9 @@ class RacingEnv(VecEnv):
         num_envs: Number of environments.
         num_actions: 4 (collective thrust, roll, pitch, yaw rate), each in [−1, 1].
         max_episode_length: Policy steps per episode (1500 = 30 s).
-        episode_length_buf: Policy steps since each environment's reset. Shape: (num_envs,), int32.
+        episode_length_buf: The episode clock for time-outs, in policy steps. Shape: (num_envs,), int32.
+        steps_since_reset: Policy steps since the reset, for the take-off grace and the crash warm-up
+            (equal to the clock unless the trainer started the clock at random values). Shape: (num_envs,).
         target: Index of each environment's target gate. Shape: (num_envs,), int32.
         gates_passed: Gates passed in the current episode. Shape: (num_envs,), int32.
         reset_kind: How each episode started: 0 take-off, 1 gate, 2 mid-loop. Shape: (num_envs,), int32.
@@ -202,6 +204,7 @@ class RacingEnv(VecEnv):
 
         i32, b = torch.int32, torch.bool
         self._episode_length = buf(dtype=i32)
+        self.steps_since_reset = buf(dtype=i32)  # the episode clock may start at random values; this not
         self.target, self.gates_passed, self.crash_count = buf(dtype=i32), buf(dtype=i32), buf(dtype=i32)
         self.entry_given, self.reset_kind = buf(dtype=i32), buf(dtype=i32)
         self.prev_gate_x, self.prev_progress, self.prev_actions = buf(), buf(), buf(4)
@@ -247,7 +250,7 @@ class RacingEnv(VecEnv):
 
     @property
     def episode_length_buf(self) -> torch.Tensor:
-        """Policy steps since each environment's reset. Shape: (num_envs,), int32."""
+        """The episode clock for time-outs, in policy steps. Shape: (num_envs,), int32."""
         return self._episode_length
 
     @episode_length_buf.setter
@@ -290,7 +293,8 @@ class RacingEnv(VecEnv):
         self._tight_i32 = self.tight_second.int()
         gates = [w(self.gate_pos, wp.vec3), w(self.gate_rot, wp.mat33)]
         task_state = [w(self.target), w(self.gates_passed), w(self.crash_count), w(self._episode_length),
-                      w(self.prev_gate_x), w(self.prev_progress), w(self.prev_actions, wp.vec4), w(self.entry_given)]
+                      w(self.steps_since_reset), w(self.prev_gate_x), w(self.prev_progress),
+                      w(self.prev_actions, wp.vec4), w(self.entry_given)]
         dev = sim.wp_device
         self._step_cmd = wp.launch(
             task_kernels.task_step, dim=self.num_envs, device=dev, record_cmd=True,

@@ -141,6 +141,7 @@ def task_step(
     gates_passed: wp.array(dtype=wp.int32),
     crash_count: wp.array(dtype=wp.int32),
     episode_length: wp.array(dtype=wp.int32),
+    since_reset: wp.array(dtype=wp.int32),
     prev_gate_x: wp.array(dtype=float),
     prev_progress: wp.array(dtype=float),
     prev_actions: wp.array(dtype=wp.vec4),
@@ -171,6 +172,9 @@ def task_step(
     passed = px > prm.gate_x and local[0] <= prm.gate_x and inside
     wrong = px < -prm.gate_x and local[0] >= -prm.gate_x and inside
     ep = episode_length[i] + 1
+    # The take-off grace and the crash warm-up count from the reset, not from the episode clock, which a
+    # trainer may start at random values (rsl-rl's init_at_random_ep_len) to spread the time-outs.
+    flown = since_reset[i] + 1
     gp = gates_passed[i]
     t_new = t
     local_new = local
@@ -188,12 +192,12 @@ def task_step(
         entry_given[i] = 0
     elif entry:
         entry_given[i] = 1
-    crash = contact[i] > 0 and ep > prm.crash_warmup
+    crash = contact[i] > 0 and flown > prm.crash_warmup
     cc = crash_count[i]
     if crash:
         cc = cc + 1
 
-    time_s = float(ep) * prm.dt
+    time_s = float(flown) * prm.dt
     too_high = p[2] > prm.z_max
     too_low = p[2] < prm.z_min and time_s > prm.z_min_after_s
     crashed = cc > prm.crash_threshold
@@ -209,6 +213,7 @@ def task_step(
     gates_passed[i] = gp
     crash_count[i] = cc
     episode_length[i] = ep
+    since_reset[i] = flown
     prev_gate_x[i] = local_new[0]
     prev_progress[i] = progress
     prev_actions[i] = a
@@ -256,6 +261,7 @@ def reset_and_observe(
     gates_passed: wp.array(dtype=wp.int32),
     crash_count: wp.array(dtype=wp.int32),
     episode_length: wp.array(dtype=wp.int32),
+    since_reset: wp.array(dtype=wp.int32),
     prev_gate_x: wp.array(dtype=float),
     prev_progress: wp.array(dtype=float),
     prev_actions: wp.array(dtype=wp.vec4),
@@ -349,6 +355,7 @@ def reset_and_observe(
         gates_passed[i] = 0
         crash_count[i] = 0
         episode_length[i] = 0
+        since_reset[i] = 0
         prev_actions[i] = wp.vec4(0.0)
         entry_given[i] = 0
         prev_gate_x[i] = gate_local(gate_pos, gate_rot, g, p)[0]

@@ -32,6 +32,7 @@ def place(env: RacingEnv, pos, *, quat=(1.0, 0, 0, 0), vel=(0.0, 0, 0), target=0
     env.prev_gate_x[0] = env._gate_frame(env.sim.pos[:1], env.target[:1])[0, 0]
     env.prev_progress[0] = env._progress_measure(slice(0, 1), env.target[:1], env.gates_passed[:1])[0]
     env.episode_length_buf[0] = 200
+    env.steps_since_reset[0] = 200
 
 
 def hover(env: RacingEnv) -> torch.Tensor:
@@ -118,7 +119,7 @@ def test_reward_is_the_weighted_sum_and_death_overrides_it():
     env = make_env(2)
     place(env, (2.0, 2.0, 1.0), vel=(0.0, 2.0, 0.0), target=0)
     env.sim.set_state([1], pos=torch.tensor([6.0, 0.0, 3.5]), quat=torch.tensor([1.0, 0, 0, 0]))  # too high
-    env.episode_length_buf[1] = 200
+    env.episode_length_buf[1] = env.steps_since_reset[1] = 200
     g_before = env.prev_progress[0].clone()
     _, reward, dones, extras = env.step(hover(env))
     g_after = env._progress_measure(slice(0, 1), env.target[:1], env.gates_passed[:1])[0]
@@ -141,8 +142,8 @@ def test_ground_after_grace_time_is_a_death_but_not_before():
     env = make_env(2)
     for i in range(2):
         env.sim.set_state([i], pos=torch.tensor([6.0, 0.0, 0.05]), motor_speeds=torch.zeros(4))
-    env.episode_length_buf[0] = 10  # 0.2 s: take-off grace
-    env.episode_length_buf[1] = 100  # 2 s
+    env.steps_since_reset[0] = 10  # 0.2 s: take-off grace
+    env.steps_since_reset[1] = 100  # 2 s
     a = hover(env)
     a[:, 0] = -1.0
     _, _, dones, extras = env.step(a)
@@ -150,10 +151,9 @@ def test_ground_after_grace_time_is_a_death_but_not_before():
 
 
 def test_crash_count_over_threshold_kills():
-    env = make_env(1, termination__crash_threshold=3)
+    env = make_env(1, termination__crash_threshold=3, termination__z_min=-1.0)  # only the crash rule
     env.sim.set_state([0], pos=torch.tensor([6.0, 0.0, 0.5]))
-    env.episode_length_buf[0] = 150
-    env.cfg.termination.z_min = -1.0  # isolate the crash rule from the height rule
+    env.steps_since_reset[0] = 150  # past the crash warm-up
     a = hover(env)
     a[:, 0] = -1.0
     deaths = []
@@ -252,3 +252,12 @@ def test_reset_attitudes_face_the_gate_and_follow_the_loop():
     facing = -(body_x[gate] * env.gate_normals[env.target[gate].long()]).sum(1)
     assert facing.min() > math.cos(0.45)  # gate starts: body x toward the gate within the noise
     assert torch.allclose(env.sim.quat.norm(dim=1), torch.ones(env.num_envs), atol=1e-5)
+
+
+def test_a_random_episode_clock_keeps_the_take_off_grace():
+    """rsl-rl's init_at_random_ep_len moves the time-out clock; a ground start must still get its grace."""
+    env = make_env(8)
+    env.episode_length_buf = torch.full((8,), 1000, dtype=torch.int32)  # what the runner assigns
+    _, _, dones, _ = env.step(hover(env))
+    assert not dones.any() and int(env.episode_length_buf[0]) == 1001
+    assert int(env.steps_since_reset[0]) == 1

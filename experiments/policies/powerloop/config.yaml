@@ -17,6 +17,7 @@ env:
     w_crash: 0.0
     w_entry: 0.0
     entry_threshold: 0.15
+    code: null
   termination:
     z_max: 3.0
     z_min: 0.1
