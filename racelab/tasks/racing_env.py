@@ -218,6 +218,7 @@ class RacingEnv(VecEnv):
         self._knob_values: tuple[float, ...] | None = None
         rng = np.random.default_rng(seed).integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
         self._rng = wp.array(rng, dtype=wp.uint32, device=self.sim.wp_device)
+        wp.synchronize_device(self.sim.wp_device)  # the upload ran on Warp's stream; the kernels use torch's
 
         r = cfg.reward
         self.terms = {
@@ -233,11 +234,14 @@ class RacingEnv(VecEnv):
         self.reward_program = load_reward_program(r.code) if r.code else None
         self._bind_kernels()
         self.reset_idx(torch.arange(n, device=dev))
-        names = list(self.terms)
+        names = list(self.terms) or ["none"]  # "none": every built-in weight is 0 (see _reward_terms)
         if self.reward_program is not None:  # numeric check on the start states; it also names the terms
+            self._local.copy_(self._gate_frame(self.sim.pos, self.target))
+            self._speed.copy_(self.sim.lin_vel.norm(dim=1))
             names = list(check_finite(self.reward_program, self._transition()))
         # Per-episode sums of each term and of the death cost, one column each; `episode_sums` views them.
         self._sums = buf(len(names) + 1)
+        self._term_names = names
         self.episode_sums = {k: self._sums[:, j] for j, k in enumerate([*names, "death"])}
         stat_names = [f"Episode_Reward/{k}" for k in self.episode_sums]
         stat_names += ["Episode/gates_passed", "Episode/death_rate"]
@@ -310,9 +314,6 @@ class RacingEnv(VecEnv):
                     s["prev_rate"], s["contact"], s["contact_count"], *task_state, w(self.reset_kind),
                     w(self._obs_buf), w(self._priv_buf)],
         )
-        # Warp launches on torch's stream, so the kernels and the torch ops around them stay in order.
-        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.device.type == "cuda" \
-            else None
 
     # ------------------------------------------------------------------ curriculum
     @property
@@ -355,7 +356,8 @@ class RacingEnv(VecEnv):
             theta_max = m.theta_max_early if self.progress_ratio < m.theta_switch else m.theta_max
             values = (float(unlocked), p0, self.midloop_share(), theta_max)
         if values != self._knob_values:
-            self._knobs.copy_(torch.tensor(values))
+            for k, v in enumerate(values):  # fills, not a host-to-device copy: no sync
+                self._knobs[k].fill_(v)
             self._knob_values = values
 
     # ------------------------------------------------------------------ resets
@@ -371,7 +373,16 @@ class RacingEnv(VecEnv):
     def _launch_reset(self) -> None:
         """Reset the environments flagged in `_done` and write every observation."""
         self._set_knobs()
-        self._reset_cmd.launch(stream=self._stream) if self._stream is not None else self._reset_cmd.launch()
+        self._launch(self._reset_cmd)
+
+    def _launch(self, cmd) -> None:
+        """Launch a recorded kernel on torch's current stream, so that it and the torch ops around it stay
+        in order (the simulator's own graph synchronises with that stream in `QuadSim.step`).
+        """
+        if self.device.type == "cuda":
+            cmd.launch(stream=wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+        else:
+            cmd.launch()
 
     # ------------------------------------------------------------------ geometry (torch; tests and programs)
     def _gate_frame(self, pos: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
@@ -425,11 +436,12 @@ class RacingEnv(VecEnv):
             training iteration; given on the iteration's last step).
         """
         self.sim.step(actions.clamp(-1.0, 1.0))
-        self._step_cmd.launch(stream=self._stream) if self._stream is not None else self._step_cmd.launch()
+        self._launch(self._step_cmd)
         self.common_step_counter += 1
         died, done = self._died, self._done
 
-        values = torch.stack(list(self._reward_terms(self._transition()).values()), dim=1)
+        terms = self._reward_terms(self._transition())
+        values = torch.stack([terms[k] for k in self._term_names], dim=1)  # the columns of _sums
         values = values.masked_fill(died[:, None], 0.0)
         death = died.float() * self.cfg.reward.c_death
         reward = torch.where(died, death, values.sum(dim=1))
@@ -440,7 +452,8 @@ class RacingEnv(VecEnv):
                  self._episode_length[:, None].float() * self.dt]
         if not self.cfg.termination.wrong_way:
             stats[3] = self._causes[:, :-1]
-        self._log_sum += done.float() @ torch.cat(stats, dim=1)
+        # where, not a product with the done mask: a non-finite value of a running episode must not leak in.
+        self._log_sum += torch.where(done[:, None], torch.cat(stats, dim=1), 0.0).sum(dim=0)
         self._log_count += done.sum()
         self._sums.masked_fill_(done[:, None], 0.0)
 
@@ -480,7 +493,7 @@ class RacingEnv(VecEnv):
         """Weighted reward terms of a step: the reward program's, or the built-in terms of the config."""
         if self.reward_program is not None:
             terms = evaluate_program(self.reward_program, t)
-            if list(terms) != list(self.episode_sums)[:-1]:
+            if set(terms) != set(self.episode_sums) - {"death"}:
                 raise RuntimeError(f"reward program changed its term names to {sorted(terms)}")
             return terms
         if not self.terms:
@@ -495,8 +508,10 @@ class RacingEnv(VecEnv):
             log = {name: means[k] for k, name in enumerate(self._stat_names)}
         self._log_sum.zero_()
         self._log_count.zero_()
-        stage, _, _ = self.curriculum_stage()
-        log["Curriculum/rho"] = self.progress_ratio
+        # The iteration that just ended (the step counter already points at the next one).
+        rho = min(1.0, (self.iteration - 1) / max(1, self.total_iterations))
+        stage, _, _ = self.curriculum_stage(rho)
+        log["Curriculum/rho"] = rho
         log["Curriculum/stage"] = float(stage)
-        log["Curriculum/midloop_share"] = self.midloop_share()
+        log["Curriculum/midloop_share"] = self.midloop_share(rho)
         return log

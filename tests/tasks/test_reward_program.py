@@ -70,3 +70,29 @@ def test_a_hostile_program_is_rejected_with_its_line():
 def test_bad_return_values_are_explained(body, why):
     with pytest.raises(RewardCodeError, match=why):
         make_env(f"def reward_terms(s):\n    return {body}\n")
+
+
+def test_the_start_check_sees_the_real_start_states():
+    """Gate-frame positions and speeds of the start states reach the check (not zero-filled buffers)."""
+    env = make_env('def reward_terms(s):\n    return {"inv": 0.001 / s.gate_local[:, 0]}\n')
+    assert set(env.episode_sums) == {"inv", "death"}
+
+
+def test_term_order_may_change_between_steps_names_may_not():
+    code = ('def reward_terms(s):\n'
+            '    a = {"x": s.speed * 0.0 + 1.0, "y": s.speed * 0.0 + 2.0}\n'
+            '    b = {"y": s.speed * 0.0 + 2.0, "x": s.speed * 0.0 + 1.0}\n'
+            '    return a if s.progress_delta.abs().sum() > 0.0 else b\n')  # b at the start check, a after a step
+    env = make_env(code)
+    assert list(env.episode_sums) == ["y", "x", "death"]
+    _, _, dones, _ = env.step(torch.zeros(8, 4))
+    alive = ~dones
+    assert torch.all(env.episode_sums["x"][alive] == 1.0) and torch.all(env.episode_sums["y"][alive] == 2.0)
+
+
+def test_all_builtin_weights_zero_gives_zero_reward():
+    cfg = EnvConfig(num_envs=4)
+    cfg.reward.w_gate = cfg.reward.w_prog = cfg.reward.w_time = 0.0
+    env = RacingEnv(cfg, total_iterations=100)
+    _, reward, dones, _ = env.step(torch.zeros(4, 4))
+    assert torch.all(reward[~dones] == 0.0)
