@@ -11,6 +11,7 @@ worker down.
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import os
 import signal
@@ -33,10 +34,25 @@ class _Child:
     log_path: Path
 
 
-def run_directory(workspace: Path, run: Run) -> Path:
-    """Where a run writes its files: <workspace>/<id>-<name>."""
+def run_directory(workspace: Path, run: Run, db_url: str = "") -> Path:
+    """Where a run writes its files: <workspace>/<id>-<name>, unless that folder belongs to another run
+    (the same id in another database sharing the workspace): then <id>-<name>-<hash of the run's identity>.
+    Reusing it would resume the other run's checkpoints as if they were this run's.
+    """
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in run.name)[:80]
-    return workspace / f"{run.id:06d}-{safe}"
+    plain = workspace / f"{run.id:06d}-{safe}"
+    owner = _owner(run, db_url)
+    marker = plain / ".owner"
+    # A folder made before the markers existed is ours if the store recorded it for this run.
+    ours = marker.read_text() == owner if marker.exists() else run.run_dir == str(plain)
+    if not plain.exists() or ours:
+        return plain
+    return workspace / f"{run.id:06d}-{safe}-{hashlib.sha1(owner.encode()).hexdigest()[:8]}"
+
+
+def _owner(run: Run, db_url: str) -> str:
+    created = run.created_at.isoformat() if run.created_at else ""
+    return f"{db_url}|{run.id}|{created}"
 
 
 def last_progress(run_dir: Path) -> dict | None:
@@ -99,8 +115,9 @@ class Worker:
 
     # ------------------------------------------------------------------ one run
     def _start(self, run: Run) -> None:
-        run_dir = run_directory(self.workspace, run)
+        run_dir = run_directory(self.workspace, run, self.store.url)
         run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / ".owner").write_text(_owner(run, self.store.url))
         for stale in ("result.json", "error.txt"):
             (run_dir / stale).unlink(missing_ok=True)
         spec = {"id": run.id, "config": run.config, "seed": run.seed,
