@@ -84,12 +84,17 @@ def train(
     seed: int = typer.Option(None, help="Seed (train.seed)."),
     run_dir: Path = typer.Option(None, help="Run directory (default runs/<name>-s<seed>)."),
     resume: Path = typer.Option(None, help="Resume the run in this directory from its last checkpoint."),
+    eval_interval: int = typer.Option(
+        None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
+    ),
 ) -> None:
     """Train a racing policy with rsl-rl-lib's PPO; checkpoints, metrics and TensorBoard logs in the run dir."""
     from racelab.config import ConfigError, load_config
     from racelab.train.trainer import train as run_training
 
     overrides = _overrides(device, envs, iterations, seed)
+    if eval_interval is not None:
+        overrides["train.eval_interval"] = eval_interval
     try:
         if resume is not None:
             cfg = load_config(resume / "config.yaml", overrides)

@@ -208,6 +208,13 @@ class TrainConfig(_Model):
     seed: int = Field(0, description="Seeds torch, numpy, Python and the environment's generator.")
     device: str = Field("cpu", description="cpu or cuda[:N].")
     save_interval: int = Field(100, ge=1, description="Checkpoint every this many iterations.")
+    eval_interval: int = Field(
+        0, ge=0, description="Evaluate the current policy every this many iterations and at the end (0: off). "
+        "Results go to metrics.csv (Eval/*); the best by the search objective is kept as policy_best.pt "
+        "with best.json."
+    )
+    eval_protocol: Literal["flying", "race", "robust"] = Field("robust", description="Protocol of those evaluations.")
+    eval_envs: int = Field(64, ge=1, le=4096, description="Environments per evaluation during training.")
 
 
 class RaceConfig(_Model):

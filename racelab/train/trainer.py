@@ -7,6 +7,8 @@ A run directory holds:
     events.out.*     TensorBoard logs (rsl-rl's logger)
     metrics.csv      one row per iteration: throughput, losses, episode statistics, curriculum
     policy.pt        the final actor with its observation normaliser, TorchScript (36-D obs → 4 actions)
+    policy_best.pt   with train.eval_interval: the best actor of the evaluations during training,
+    best.json        its iteration and evaluation
     train.json       summary: iterations, wall time, env steps, steps/s, device
 """
 
@@ -89,13 +91,68 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
     return max(found)[1] if found else None
 
 
+class CheckpointEvaluator:
+    """Evaluates the current policy every `train.eval_interval` iterations (and after the last one) by
+    `train.eval_protocol` on `train.eval_envs` environments, keeping the best by the search objective.
+
+    The evaluation runs in the training process on the training device with its own environment; the
+    random generators are restored afterwards, so enabling it does not change the training's own draws.
+    """
+
+    def __init__(self, runner, run_dir: Path, cfg: RaceConfig) -> None:
+        self.runner, self.run_dir, self.cfg = runner, run_dir, cfg
+        best = run_dir / "best.json"
+        self.best = json.loads(best.read_text())["objective"] if best.exists() else float("inf")
+
+    def due(self, it: int) -> bool:
+        """Whether iteration `it` (0-based) ends with an evaluation."""
+        k = self.cfg.train.eval_interval
+        return k > 0 and ((it + 1) % k == 0 or it + 1 == self.cfg.train.iterations)
+
+    def __call__(self, it: int) -> dict[str, float | str]:
+        """Evaluate now; returns the metrics.csv columns of this evaluation."""
+        from racelab.search.study import objective_value
+        from racelab.train.evaluate import evaluate
+
+        t = self.cfg.train
+        candidate = self.run_dir / "policy_eval.pt"
+        self.runner.export_policy_to_jit(str(self.run_dir), candidate.name)
+        states = (random.getstate(), np.random.get_state(), torch.get_rng_state(),
+                  torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)
+        try:
+            result = evaluate(candidate, protocol=t.eval_protocol, num_envs=t.eval_envs, device=t.device)
+        finally:
+            random.setstate(states[0])
+            np.random.set_state(states[1])
+            torch.set_rng_state(states[2])
+            if states[3] is not None:
+                torch.cuda.set_rng_state_all(states[3])
+        objective = objective_value([result.to_dict()])
+        if objective < self.best:
+            self.best = objective
+            candidate.replace(self.run_dir / "policy_best.pt")
+            summary = {"iteration": it + 1, "objective": objective, "evaluation": result.to_dict()}
+            summary["evaluation"].pop("per_env_three_lap_s", None)
+            (self.run_dir / "best.json").write_text(json.dumps(summary, indent=2))
+        else:
+            candidate.unlink(missing_ok=True)
+        return {
+            "Eval/three_lap_time_s": "" if result.three_lap_time_s is None else result.three_lap_time_s,
+            "Eval/success_rate": result.success_rate,
+            "Eval/gates_passed": result.gates_passed_mean,
+            "Eval/objective": objective,
+        }
+
+
 class _ProgressLogger:
     """Wraps rsl-rl's logger: keeps its TensorBoard scalars, replaces its per-iteration console block with one
     line, and appends a row to metrics.csv.
     """
 
-    def __init__(self, inner, run_dir: Path, total_iterations: int) -> None:
+    def __init__(self, inner, run_dir: Path, total_iterations: int,
+                 evaluator: CheckpointEvaluator | None = None) -> None:
         self.inner = inner
+        self.evaluator = evaluator
         self.csv_path = run_dir / "metrics.csv"
         self.total = total_iterations
         self.started = time.time()
@@ -135,6 +192,8 @@ class _ProgressLogger:
         with contextlib.redirect_stdout(io.StringIO()):  # keep the scalars, drop the 40-line block
             inner.log(it=it, collect_time=collect_time, learn_time=learn_time, loss_dict=loss_dict,
                       learning_rate=learning_rate, action_std=action_std, **kwargs)
+        if self.evaluator is not None and self.evaluator.due(it):
+            row.update(self.evaluator(it))
         self._write_row(row)
         if self.first_it is None:
             self.first_it = it
@@ -150,6 +209,12 @@ class _ProgressLogger:
             f"ETA {int(eta) // 60}:{int(eta) % 60:02d}",
             flush=True,
         )
+        if "Eval/objective" in row:
+            lap = row["Eval/three_lap_time_s"]
+            print(f"   eval at it {it + 1}: {self.evaluator.cfg.train.eval_protocol}, success "
+                  f"{100 * row['Eval/success_rate']:.1f} %, gates {row['Eval/gates_passed']:.2f}, three laps "
+                  f"{'—' if lap == '' else f'{lap:.2f} s'}, objective {row['Eval/objective']:.2f} "
+                  f"(best {self.evaluator.best:.2f})", flush=True)
 
     def _write_row(self, row: dict[str, Any]) -> None:
         new_file = self.fieldnames is None
@@ -216,7 +281,8 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     remaining = cfg.train.iterations - start_iteration
     # rsl-rl stores the git diff of the repositories it is told about: ours, not rsl-rl's install folder.
     runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
-    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations)
+    evaluator = CheckpointEvaluator(runner, run_dir, cfg) if cfg.train.eval_interval > 0 else None
+    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, evaluator)
     started = time.time()
     if remaining > 0:
         # On a resume, spread the episode clocks again (a fresh env starts every episode at once).

@@ -4,7 +4,9 @@
 # in SEEDS, concurrently (each run is launch-bound, so they share the GPU well), then evaluated by the
 # flying, race and robust protocols. Resumes ~/runs/powerloop-s<seed> when an earlier call on the same warm
 # machine was cut off. Brings back: throughput.json, job.log and one powerloop-s<seed>.tar per seed
-# (policy.pt, config.yaml, metrics.csv, train.json, eval.json, the last checkpoint).
+# (policy.pt, config.yaml, metrics.csv, train.json, eval.json, the last checkpoint; with EVAL_INTERVAL
+# (default 100) also policy_best.pt and best.json, the best of the evaluations during training).
+# CONFIG=<experiment YAML> trains another experiment (default experiments/racing.yaml).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && SEEDS="0 1" bash scripts/gpu/perf_train_job.sh
 set -uo pipefail
 out=${OUT:-gpu-out}
@@ -22,7 +24,8 @@ for seed in ${SEEDS:-0}; do
   if ls "$run"/model_*.pt >/dev/null 2>&1; then
     args=(train --resume "$run" --device cuda)
   else
-    args=(train --config experiments/racing.yaml --device cuda --seed "$seed" --run-dir "$run")
+    args=(train --config "${CONFIG:-experiments/racing.yaml}" --device cuda --seed "$seed" --run-dir "$run"
+          --eval-interval "${EVAL_INTERVAL:-100}")
   fi
   python3 -m racelab.cli "${args[@]}" > "$HOME/runs/train-s$seed.log" 2>&1 &
 done
@@ -45,7 +48,7 @@ for r in ev.values():
 PY
   fi
   last=$(ls "$run"/model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
-  files=(); for f in policy.pt config.yaml metrics.csv train.json train.log eval.json; do [ -f "$run/$f" ] && files+=("$f"); done
+  files=(); for f in policy.pt policy_best.pt best.json config.yaml metrics.csv train.json train.log eval.json; do [ -f "$run/$f" ] && files+=("$f"); done
   [ -n "$last" ] && files+=("$(basename "$last")")
   tar -C "$run" -cf "$out/powerloop-s$seed.tar" "${files[@]}"
   python3 - "$run" "$seed" <<'PY' | tee -a "$log"

@@ -85,3 +85,23 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
         assert key in result
     out = subprocess.run([*cmd, "eval", str(run), "--protocol", "sprint"], capture_output=True, text=True)
     assert out.returncode != 0 and "sprint" in out.stderr
+
+
+def test_checkpoint_evaluation_keeps_the_best_and_leaves_training_unchanged(tmp_path):
+    plain = train(tiny(4), tmp_path / "plain")
+    cfg = tiny(4)
+    cfg.train.eval_interval, cfg.train.eval_envs, cfg.train.eval_protocol = 3, 2, "robust"
+    run = tmp_path / "evaluated"
+    train(cfg, run)
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    evaluated = [int(r["iteration"]) for r in rows if r.get("Eval/objective")]
+    assert evaluated == [2, 3]  # every 3 iterations, and after the last
+    best = json.loads((run / "best.json").read_text())
+    assert best["iteration"] in (3, 4) and best["evaluation"]["num_envs"] == 2
+    assert torch.jit.load(str(run / "policy_best.pt"))(torch.zeros(1, 36)).shape == (1, 4)
+    assert not (run / "policy_eval.pt").exists()
+    # The evaluations draw from their own generators: the training itself is the same as without them.
+    base = list(csv.DictReader((tmp_path / "plain" / "metrics.csv").open()))
+    losses = [k for k in rows[0] if k.startswith("Loss/") and k != "Loss/learning_rate"]
+    assert losses and [[r[k] for k in losses] for r in rows] == [[r[k] for k in losses] for r in base]
+    assert plain["iterations"] == 4
