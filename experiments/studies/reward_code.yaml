@@ -35,6 +35,16 @@ presets:
       env.curriculum.stages:
         - {until: 1.0, unlocked: 1, p0: 1.0}
       env.curriculum.midloop.enabled: false
+  # A short GPU budget (as reward_weights' gpu_short, where the baseline already flies laps: 21 s, 67 %
+  # robust success): 250 iterations × 4096 envs per candidate; run with --slots 6 on one GPU.
+  gpu_short:
+    rounds: 2
+    samples: 6
+    evaluation: {protocol: robust, num_envs: 1000}
+    overrides:
+      train.iterations: 250
+      train.save_interval: 50
+      train.device: cuda
   # The seed's budget on a GPU (Eureka's 5 rounds × 16 samples), robustness evaluation.
   full:
     evaluation: {protocol: robust, num_envs: 1000}
