@@ -6,125 +6,30 @@ Not used by the platform.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict
 
-from racelab.config import EnvConfig, RandomizationConfig
+from racelab.config import EnvConfig
 from racelab.sim import QuadSim
 from racelab.sim.rotations import quat_from_euler_zyx, quat_from_matrix, quat_to_matrix
+
+# The reward terms, StepTransition and helpers are shared with the current task (unchanged since b4040c5).
+from racelab.tasks.racing_env import (
+    GATE_X,
+    StepTransition,
+    VecEnv,
+    reward_crash,
+    reward_entry,
+    reward_gate,
+    reward_progress,
+    reward_smooth,
+    reward_speed,
+    reward_time,
+    sample_env_params,
+    tight_pairs,
+)
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
-
-try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
-    from rsl_rl.env import VecEnv
-except ImportError:  # pragma: no cover - rsl-rl-lib is a dependency
-    VecEnv = object  # type: ignore[assignment,misc]
-
-#: Gate-pass test of eq. 4: x(t−1) > GATE_X and x(t) ≤ GATE_X in the target gate's frame.
-GATE_X = 0.1
-
-
-@dataclass
-class StepTransition:
-    """What the reward terms see of one policy step. Shapes: (num_envs,) unless noted."""
-
-    passed: torch.Tensor  # bool, the target gate was passed (eq. 4)
-    progress_delta: torch.Tensor  # G(t) − G(t−1) of the active progress measure, before clamping
-    tight_pair: torch.Tensor  # bool, the target (before the pass) is the 2nd gate of a tight pair
-    speed: torch.Tensor  # |v| [m/s]
-    action_delta_sq: torch.Tensor  # ‖a_t − a_{t−1}‖²
-    crash: torch.Tensor  # bool, contact after the warm-up
-    entry: torch.Tensor  # bool, the one-time entry half-plane bonus fires
-    # Filled only for reward programs (racelab.tasks.reward_program), which may read any of these:
-    pos: torch.Tensor | None = None  # (N, 3) world position [m]
-    lin_vel: torch.Tensor | None = None  # (N, 3) world velocity [m/s]
-    ang_vel: torch.Tensor | None = None  # (N, 3) body rates [rad/s]
-    quat: torch.Tensor | None = None  # (N, 4) attitude (w, x, y, z), body → world
-    actions: torch.Tensor | None = None  # (N, 4) this step's actions in [−1, 1]
-    gate_pos: torch.Tensor | None = None  # (N, 3) centre of the target gate (after a pass: the new one)
-    gate_normal: torch.Tensor | None = None  # (N, 3) its normal (pointing toward the approach side)
-    next_gate_pos: torch.Tensor | None = None  # (N, 3) centre of the gate after the target
-    gate_local: torch.Tensor | None = None  # (N, 3) position in the target gate's frame [m]
-    dt: float = 0.02  # policy step [s]
-
-
-def reward_progress(t: StepTransition, *, clip_tight_pair: bool) -> torch.Tensor:
-    """r_prog = clamp(G(t) − G(t−1), −1, 1) (eq. 3); 0 on a gate-pass step (no double counting with the
-    gate bonus); negative increments clipped to 0 while flying the tight same-direction pair.
-    """
-    r = t.progress_delta.clamp(-1.0, 1.0)
-    if clip_tight_pair:
-        r = torch.where(t.tight_pair, r.clamp(min=0.0), r)
-    return torch.where(t.passed, torch.zeros_like(r), r)
-
-
-def reward_gate(t: StepTransition) -> torch.Tensor:
-    """r_gate ∈ {0, 1}: the crossing test of eq. 4 fired."""
-    return t.passed.float()
-
-
-def reward_time(t: StepTransition) -> torch.Tensor:
-    """r_time = 1 every step (weighted by w_time < 0)."""
-    return torch.ones_like(t.speed)
-
-
-def reward_speed(t: StepTransition, *, scale: float) -> torch.Tensor:
-    """Ablated speed bonus tanh(|v| / scale)."""
-    return torch.tanh(t.speed / scale)
-
-
-def reward_smooth(t: StepTransition) -> torch.Tensor:
-    """Ablated action smoothness term ‖a(t) − a(t−1)‖² (weighted by w_smooth ≤ 0)."""
-    return t.action_delta_sq
-
-
-def reward_crash(t: StepTransition) -> torch.Tensor:
-    """Ablated crash term: 1 on a contact after the warm-up (weighted by w_crash ≤ 0)."""
-    return t.crash.float()
-
-
-def reward_entry(t: StepTransition) -> torch.Tensor:
-    """Ablated entry half-plane bonus: 1 once per lap when the drone is back on the approach side
-    (x_g > threshold) of the second gate of a tight same-direction pair.
-    """
-    return t.entry.float()
-
-
-def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: float = 3.0) -> list[int]:
-    """Indices j of gates whose predecessor j−1 faces the same way and stands within `max_distance`
-    (powerloop: gate 3 after gate 2). Flying such a pair forces the drone away from the second gate.
-    """
-    n = len(positions)
-    out = []
-    for j in range(n):
-        i = (j - 1) % n
-        same = float(normals[i] @ normals[j]) > 0.99
-        if same and float((positions[j] - positions[i]).norm()) < max_distance:
-            out.append(j)
-    return out
-
-
-def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.Generator) -> None:
-    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place."""
-    n, dev = sim.num_envs, sim.device
-    v = sim.vehicle
-
-    def factor(r) -> torch.Tensor:
-        return r.low + (r.high - r.low) * torch.rand(n, generator=generator, device=dev)
-
-    p = sim.params
-    p.thrust_to_weight.copy_(v.thrust_to_weight * factor(cfg.thrust_to_weight))
-    p.drag_coef[:, 0] = v.drag_coef[0] * (xy := factor(cfg.drag_xy))
-    p.drag_coef[:, 1] = v.drag_coef[1] * xy
-    p.drag_coef[:, 2] = v.drag_coef[2] * factor(cfg.drag_z)
-    kp_rp, ki_rp, kd_rp = factor(cfg.kp_roll_pitch), factor(cfg.ki_roll_pitch), factor(cfg.kd_roll_pitch)
-    for axis in (0, 1):
-        p.kp[:, axis] = v.kp[axis] * kp_rp
-        p.ki[:, axis] = v.ki[axis] * ki_rp
-        p.kd[:, axis] = v.kd[axis] * kd_rp
-    p.kp[:, 2] = v.kp[2] * factor(cfg.kp_yaw)
-    p.ki[:, 2] = v.ki[2] * factor(cfg.ki_yaw)
 
 
 class RacingEnv(VecEnv):
