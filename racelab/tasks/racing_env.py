@@ -380,7 +380,10 @@ class RacingEnv(VecEnv):
         in order (the simulator's own graph synchronises with that stream in `QuadSim.step`).
         """
         if self.device.type == "cuda":
-            cmd.launch(stream=wp.stream_from_torch(torch.cuda.current_stream(self.device)))
+            current = torch.cuda.current_stream(self.device)
+            if getattr(self, "_wp_stream_of", None) != current.cuda_stream:  # wrap each torch stream once
+                self._wp_stream, self._wp_stream_of = wp.stream_from_torch(current), current.cuda_stream
+            cmd.launch(stream=self._wp_stream)
         else:
             cmd.launch()
 
