@@ -203,24 +203,29 @@ class QuadSim:
             return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
         p = self.params
+        # Named views of what the task layer may write (see `warp_state`), in the kernel's argument order.
+        self._state_views = {
+            "pos": view(self.pos, wp.vec3),
+            "quat": view(self.quat),
+            "lin_vel": view(self.lin_vel, wp.vec3),
+            "ang_vel": view(self.ang_vel, wp.vec3),
+            "motor_speeds": view(self.motor_speeds, wp.vec4),
+            "rate_integral": view(self._rate_integral, wp.vec3),
+            "prev_rate": view(self._prev_rate, wp.vec3),
+            "contact": view(self.contact),
+            "contact_count": view(self.contact_count),
+        }
+        self._actions_view = view(self._actions, wp.vec4)
         return [
             self._vehicle,
             self._frames,
-            view(self._actions, wp.vec4),
+            self._actions_view,
             view(p.thrust_to_weight),
             view(p.drag_coef, wp.vec3),
             view(p.kp, wp.vec3),
             view(p.ki, wp.vec3),
             view(p.kd, wp.vec3),
-            view(self.pos, wp.vec3),
-            view(self.quat),
-            view(self.lin_vel, wp.vec3),
-            view(self.ang_vel, wp.vec3),
-            view(self.motor_speeds, wp.vec4),
-            view(self._rate_integral, wp.vec3),
-            view(self._prev_rate, wp.vec3),
-            view(self.contact),
-            view(self.contact_count),
+            *self._state_views.values(),
         ]
 
     # ------------------------------------------------------------------ public API
@@ -309,10 +314,8 @@ class QuadSim:
         kernels that reset environments in place. Writing them is what `set_state` does: a reset must
         also zero `rate_integral`, set `prev_rate` to the new body rate and clear both contact fields.
         """
-        names = ("actions", "pos", "quat", "lin_vel", "ang_vel", "motor_speeds", "rate_integral", "prev_rate",
-                 "contact", "contact_count")
-        views = dict(zip(names, self._step_inputs[2:3] + self._step_inputs[8:], strict=True))
-        views["quat"] = wp.from_torch(self.quat, dtype=wp.vec4)
+        views = {"actions": self._actions_view, **self._state_views}
+        views["quat"] = wp.from_torch(self.quat, dtype=wp.vec4)  # the task kernels read it as a vector
         return views
 
     def gate_frame_positions(self, gate_ids: torch.Tensor | int) -> torch.Tensor:

@@ -295,24 +295,27 @@ class RacingEnv(VecEnv):
 
         s = sim.warp_state()
         self._tight_i32 = self.tight_second.int()
-        gates = [w(self.gate_pos, wp.vec3), w(self.gate_rot, wp.mat33)]
-        task_state = [w(self.target), w(self.gates_passed), w(self.crash_count), w(self._episode_length),
-                      w(self.steps_since_reset), w(self.prev_gate_x), w(self.prev_progress),
-                      w(self.prev_actions, wp.vec4), w(self.entry_given)]
+        gates = task_kernels.Gates()
+        gates.pos, gates.rot = w(self.gate_pos, wp.vec3), w(self.gate_rot, wp.mat33)
+        gates.corners, gates.tight_second = w(self.gate_corners, wp.vec3), w(self._tight_i32)
+        st = task_kernels.TaskState()
+        st.target, st.gates_passed, st.crash_count = w(self.target), w(self.gates_passed), w(self.crash_count)
+        st.episode_length, st.since_reset = w(self._episode_length), w(self.steps_since_reset)
+        st.prev_gate_x, st.prev_progress = w(self.prev_gate_x), w(self.prev_progress)
+        st.prev_actions, st.entry_given = w(self.prev_actions, wp.vec4), w(self.entry_given)
         dev = sim.wp_device
         self._step_cmd = wp.launch(
             task_kernels.task_step, dim=self.num_envs, device=dev, record_cmd=True,
-            inputs=[prm, *gates, w(self._tight_i32), s["pos"], s["lin_vel"], s["contact"], s["actions"],
-                    *task_state, w(self._passed), w(self._tight), w(self._crash), w(self._entry), w(self._died),
-                    w(self._time_out), w(self._done), w(self._progress_delta), w(self._speed),
-                    w(self._action_delta_sq), w(self._local, wp.vec3), w(self._causes)],
+            inputs=[prm, gates, s["pos"], s["lin_vel"], s["contact"], s["actions"], st, w(self._passed),
+                    w(self._tight), w(self._crash), w(self._entry), w(self._died), w(self._time_out), w(self._done),
+                    w(self._progress_delta), w(self._speed), w(self._action_delta_sq), w(self._local, wp.vec3),
+                    w(self._causes)],
         )
         self._reset_cmd = wp.launch(
             task_kernels.reset_and_observe, dim=self.num_envs, device=dev, record_cmd=True,
-            inputs=[prm, rp, w(self._knobs), *gates, w(self.gate_corners, wp.vec3), w(self._done), self._rng,
-                    s["pos"], s["quat"], s["lin_vel"], s["ang_vel"], s["motor_speeds"], s["rate_integral"],
-                    s["prev_rate"], s["contact"], s["contact_count"], *task_state, w(self.reset_kind),
-                    w(self._obs_buf), w(self._priv_buf)],
+            inputs=[prm, rp, w(self._knobs), gates, w(self._done), self._rng, s["pos"], s["quat"], s["lin_vel"],
+                    s["ang_vel"], s["motor_speeds"], s["rate_integral"], s["prev_rate"], s["contact"],
+                    s["contact_count"], st, w(self.reset_kind), w(self._obs_buf), w(self._priv_buf)],
         )
 
     # ------------------------------------------------------------------ curriculum

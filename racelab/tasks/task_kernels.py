@@ -65,6 +65,31 @@ class ResetParams:
     loop_speed_noise: float
 
 
+@wp.struct
+class Gates:
+    """The track's gates in flight order (views of the task's torch tensors)."""
+
+    pos: wp.array(dtype=wp.vec3)
+    rot: wp.array(dtype=wp.mat33)  # R_g, columns: normal (toward the approach side), lateral, up
+    corners: wp.array2d(dtype=wp.vec3)  # (G, 4)
+    tight_second: wp.array(dtype=wp.int32)  # 1: the second gate of a tight same-direction pair
+
+
+@wp.struct
+class TaskState:
+    """Per-environment task state, updated in place by both kernels (views of RacingEnv's tensors)."""
+
+    target: wp.array(dtype=wp.int32)
+    gates_passed: wp.array(dtype=wp.int32)
+    crash_count: wp.array(dtype=wp.int32)
+    episode_length: wp.array(dtype=wp.int32)  # the time-out clock
+    since_reset: wp.array(dtype=wp.int32)  # take-off grace and crash warm-up
+    prev_gate_x: wp.array(dtype=float)
+    prev_progress: wp.array(dtype=float)
+    prev_actions: wp.array(dtype=wp.vec4)
+    entry_given: wp.array(dtype=wp.int32)
+
+
 @wp.func
 def quat_wxyz_to_matrix(q: wp.vec4) -> wp.mat33:
     """(w, x, y, z) → body-to-world rotation, as racelab.sim.rotations.quat_to_matrix."""
@@ -103,18 +128,18 @@ def quat_wxyz_from_axes(bx: wp.vec3, by: wp.vec3, bz: wp.vec3) -> wp.vec4:
 
 
 @wp.func
-def gate_local(gate_pos: wp.array(dtype=wp.vec3), gate_rot: wp.array(dtype=wp.mat33), g: int, p: wp.vec3) -> wp.vec3:
+def gate_local(gates: Gates, g: int, p: wp.vec3) -> wp.vec3:
     """R_gᵀ (p − p_g): the position in gate g's frame (x along its normal)."""
-    return wp.transpose(gate_rot[g]) * (p - gate_pos[g])
+    return wp.transpose(gates.rot[g]) * (p - gates.pos[g])
 
 
 @wp.func
-def progress_measure(prm: TaskParams, gate_pos: wp.array(dtype=wp.vec3), target: int, passed: int, p: wp.vec3) -> float:
+def progress_measure(prm: TaskParams, gates: Gates, target: int, passed: int, p: wp.vec3) -> float:
     """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or n_passed + the clamped projection on the segment."""
     if prm.projection == 0:
-        return float(passed) + 1.0 - wp.tanh(wp.length(p - gate_pos[target]) / prm.sigma_d)
-    start = gate_pos[(target - 1 + prm.num_gates) % prm.num_gates]
-    seg = gate_pos[target] - start
+        return float(passed) + 1.0 - wp.tanh(wp.length(p - gates.pos[target]) / prm.sigma_d)
+    start = gates.pos[(target - 1 + prm.num_gates) % prm.num_gates]
+    seg = gates.pos[target] - start
     length = wp.max(wp.length(seg), 1.0e-6)
     s = wp.dot(p - start, seg) / (length * length)
     return float(passed) + wp.clamp(s, 0.0, 1.0)
@@ -129,23 +154,12 @@ def finite3(v: wp.vec3) -> bool:
 @wp.kernel
 def task_step(
     prm: TaskParams,
-    gate_pos: wp.array(dtype=wp.vec3),
-    gate_rot: wp.array(dtype=wp.mat33),
-    tight_second: wp.array(dtype=wp.int32),
+    gates: Gates,
     pos: wp.array(dtype=wp.vec3),
     lin_vel: wp.array(dtype=wp.vec3),
     contact: wp.array(dtype=wp.int32),
     actions: wp.array(dtype=wp.vec4),
-    # task state, updated in place
-    target: wp.array(dtype=wp.int32),
-    gates_passed: wp.array(dtype=wp.int32),
-    crash_count: wp.array(dtype=wp.int32),
-    episode_length: wp.array(dtype=wp.int32),
-    since_reset: wp.array(dtype=wp.int32),
-    prev_gate_x: wp.array(dtype=float),
-    prev_progress: wp.array(dtype=float),
-    prev_actions: wp.array(dtype=wp.vec4),
-    entry_given: wp.array(dtype=wp.int32),
+    st: TaskState,  # updated in place
     # outputs of this step
     passed_out: wp.array(dtype=wp.bool),
     tight_out: wp.array(dtype=wp.bool),
@@ -164,36 +178,36 @@ def task_step(
     i = wp.tid()
     p = pos[i]
     v = lin_vel[i]
-    t = target[i]
-    local = gate_local(gate_pos, gate_rot, t, p)
+    t = st.target[i]
+    local = gate_local(gates, t, p)
     inside = wp.abs(local[1]) < prm.half_opening and wp.abs(local[2]) < prm.half_opening
-    px = prev_gate_x[i]
-    prev_g = prev_progress[i]
+    px = st.prev_gate_x[i]
+    prev_g = st.prev_progress[i]
     passed = px > prm.gate_x and local[0] <= prm.gate_x and inside
     wrong = px < -prm.gate_x and local[0] >= -prm.gate_x and inside
-    ep = episode_length[i] + 1
+    ep = st.episode_length[i] + 1
     # The take-off grace and the crash warm-up count from the reset, not from the episode clock, which a
     # trainer may start at random values (rsl-rl's init_at_random_ep_len) to spread the time-outs.
-    flown = since_reset[i] + 1
-    gp = gates_passed[i]
+    flown = st.since_reset[i] + 1
+    gp = st.gates_passed[i]
     t_new = t
     local_new = local
     if passed:
         gp = gp + 1
         t_new = (t + 1) % prm.num_gates
-        local_new = gate_local(gate_pos, gate_rot, t_new, p)
+        local_new = gate_local(gates, t_new, p)
     # Progress against the target after the pass: G jumps by one there, but that step's progress reward
     # is zeroed anyway.
-    progress = progress_measure(prm, gate_pos, t_new, gp, p)
+    progress = progress_measure(prm, gates, t_new, gp, p)
     # Entry half-plane: once per visit of the pair's second gate as target, back on its approach side.
-    given = entry_given[i]
-    entry = tight_second[t_new] != 0 and given == 0 and local_new[0] > prm.entry_threshold
+    given = st.entry_given[i]
+    entry = gates.tight_second[t_new] != 0 and given == 0 and local_new[0] > prm.entry_threshold
     if passed:
-        entry_given[i] = 0
+        st.entry_given[i] = 0
     elif entry:
-        entry_given[i] = 1
+        st.entry_given[i] = 1
     crash = contact[i] > 0 and flown > prm.crash_warmup
-    cc = crash_count[i]
+    cc = st.crash_count[i]
     if crash:
         cc = cc + 1
 
@@ -207,19 +221,19 @@ def task_step(
     time_out = ep >= prm.max_episode_length and not died
 
     a = actions[i]
-    da = a - prev_actions[i]
+    da = a - st.prev_actions[i]
 
-    target[i] = t_new
-    gates_passed[i] = gp
-    crash_count[i] = cc
-    episode_length[i] = ep
-    since_reset[i] = flown
-    prev_gate_x[i] = local_new[0]
-    prev_progress[i] = progress
-    prev_actions[i] = a
+    st.target[i] = t_new
+    st.gates_passed[i] = gp
+    st.crash_count[i] = cc
+    st.episode_length[i] = ep
+    st.since_reset[i] = flown
+    st.prev_gate_x[i] = local_new[0]
+    st.prev_progress[i] = progress
+    st.prev_actions[i] = a
 
     passed_out[i] = passed
-    tight_out[i] = tight_second[t] != 0
+    tight_out[i] = gates.tight_second[t] != 0
     crash_out[i] = crash
     entry_out[i] = entry
     died_out[i] = died
@@ -241,9 +255,7 @@ def reset_and_observe(
     prm: TaskParams,
     rp: ResetParams,
     knobs: wp.array(dtype=float),  # unlocked gates U (0: race starts only), p0, mid-loop share, ϑ_max
-    gate_pos: wp.array(dtype=wp.vec3),
-    gate_rot: wp.array(dtype=wp.mat33),
-    gate_corners: wp.array2d(dtype=wp.vec3),
+    gates: Gates,
     reset_mask: wp.array(dtype=wp.bool),
     rng: wp.array(dtype=wp.uint32),
     # simulator state (written for the environments that reset)
@@ -256,16 +268,7 @@ def reset_and_observe(
     prev_rate: wp.array(dtype=wp.vec3),
     contact: wp.array(dtype=wp.int32),
     contact_count: wp.array(dtype=wp.int32),
-    # task state
-    target: wp.array(dtype=wp.int32),
-    gates_passed: wp.array(dtype=wp.int32),
-    crash_count: wp.array(dtype=wp.int32),
-    episode_length: wp.array(dtype=wp.int32),
-    since_reset: wp.array(dtype=wp.int32),
-    prev_gate_x: wp.array(dtype=float),
-    prev_progress: wp.array(dtype=float),
-    prev_actions: wp.array(dtype=wp.vec4),
-    entry_given: wp.array(dtype=wp.int32),
+    st: TaskState,
     reset_kind: wp.array(dtype=wp.int32),
     # observations of every environment
     obs: wp.array2d(dtype=float),  # (N, 36)
@@ -288,10 +291,10 @@ def reset_and_observe(
         # Gate start: 0.5–3.0 m behind gate g along its normal, lateral ±1 m, facing the gate. Gate 0 is a
         # race start on the ground; later gates start in the air at ± 0.3 m of the gate's height with
         # v0 ~ U(1.5, 4) m/s along −n and the motors at hover.
-        r_g = gate_rot[g]
+        r_g = gates.rot[g]
         normal = wp.vec3(r_g[0, 0], r_g[1, 0], r_g[2, 0])
         lateral = wp.vec3(r_g[0, 1], r_g[1, 1], r_g[2, 1])
-        p = gate_pos[g] + wp.randf(state, rp.dist_low, rp.dist_high) * normal \
+        p = gates.pos[g] + wp.randf(state, rp.dist_low, rp.dist_high) * normal \
             + wp.randf(state, -rp.lateral, rp.lateral) * lateral
         airborne = g > 0
         yaw = wp.atan2(-normal[1], -normal[0]) + wp.randf(state, -rp.attitude_noise[2], rp.attitude_noise[2])
@@ -300,7 +303,7 @@ def reset_and_observe(
         speed = float(0.0)
         motor = float(0.0)
         if airborne:
-            p = wp.vec3(p[0], p[1], gate_pos[g][2] + wp.randf(state, -rp.height_noise, rp.height_noise))
+            p = wp.vec3(p[0], p[1], gates.pos[g][2] + wp.randf(state, -rp.height_noise, rp.height_noise))
             roll = wp.randf(state, -rp.attitude_noise[0], rp.attitude_noise[0])
             pitch = wp.randf(state, -rp.attitude_noise[1], rp.attitude_noise[1])
             speed = wp.randf(state, rp.speed_low, rp.speed_high)
@@ -318,12 +321,12 @@ def reset_and_observe(
             k = (j - 1 + prm.num_gates) % prm.num_gates
             alpha = wp.randf(state)
             theta = alpha * knobs[3]
-            r_j = gate_rot[j]
+            r_j = gates.rot[j]
             n_axis = wp.vec3(r_j[0, 0], r_j[1, 0], r_j[2, 0])
             up = wp.vec3(0.0, 0.0, 1.0)
             radius = rp.loop_height_span * 0.5
-            c_k = gate_pos[k]
-            p = c_k + (gate_pos[j] - c_k) * (theta / TWO_PI) - (radius * wp.sin(theta)) * n_axis
+            c_k = gates.pos[k]
+            p = c_k + (gates.pos[j] - c_k) * (theta / TWO_PI) - (radius * wp.sin(theta)) * n_axis
             p = wp.vec3(p[0], p[1], rp.loop_height_base + rp.loop_height_span * alpha
                         + wp.randf(state, -rp.loop_height_noise, rp.loop_height_noise))
             # Body x along the loop tangent, body z toward the loop centre.
@@ -351,15 +354,15 @@ def reset_and_observe(
         elif g == 0:
             kind = 0
         reset_kind[i] = kind
-        target[i] = g
-        gates_passed[i] = 0
-        crash_count[i] = 0
-        episode_length[i] = 0
-        since_reset[i] = 0
-        prev_actions[i] = wp.vec4(0.0)
-        entry_given[i] = 0
-        prev_gate_x[i] = gate_local(gate_pos, gate_rot, g, p)[0]
-        prev_progress[i] = progress_measure(prm, gate_pos, g, 0, p)
+        st.target[i] = g
+        st.gates_passed[i] = 0
+        st.crash_count[i] = 0
+        st.episode_length[i] = 0
+        st.since_reset[i] = 0
+        st.prev_actions[i] = wp.vec4(0.0)
+        st.entry_given[i] = 0
+        st.prev_gate_x[i] = gate_local(gates, g, p)[0]
+        st.prev_progress[i] = progress_measure(prm, gates, g, 0, p)
         rng[i] = state
 
     # Observation (table II, eq. 6): v^b = R_bwᵀ v, R_bw row-major, the corners of the target and of the
@@ -373,11 +376,11 @@ def reset_and_observe(
     for row in range(3):
         for col in range(3):
             obs[i, 3 + 3 * row + col] = r[row, col]
-    t = target[i]
+    t = st.target[i]
     nxt = (t + 1) % prm.num_gates
     for k in range(4):
-        a = rt * (gate_corners[t, k] - p)
-        b = rt * (gate_corners[nxt, k] - p)
+        a = rt * (gates.corners[t, k] - p)
+        b = rt * (gates.corners[nxt, k] - p)
         for c in range(3):
             obs[i, 12 + 3 * k + c] = a[c]
             obs[i, 24 + 3 * k + c] = b[c]
