@@ -233,7 +233,8 @@ class RacingEnv(VecEnv):
         self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
         self.reward_program = load_reward_program(r.code) if r.code else None
         self._bind_kernels()
-        self.reset_idx(torch.arange(n, device=dev))
+        self._done.fill_(True)  # every environment starts with a reset
+        self._launch_reset()
         names = list(self.terms) or ["none"]  # "none": every built-in weight is 0 (see _reward_terms)
         if self.reward_program is not None:  # numeric check on the start states; it also names the terms
             self._local.copy_(self._gate_frame(self.sim.pos, self.target))
@@ -368,8 +369,7 @@ class RacingEnv(VecEnv):
         """Reset `env_ids`: pick take-off, gate or mid-loop starts by the curriculum and place the drones."""
         self._done.zero_()
         self._done[torch.as_tensor(env_ids, device=self.device)] = True
-        if hasattr(self, "_sums"):
-            self._sums[self._done] = 0.0
+        self._sums[self._done] = 0.0
         self._launch_reset()
         self._obs = self._observations()
 
