@@ -14,10 +14,12 @@ from racelab.config import EnvConfig
 from racelab.sim import QuadSim
 from racelab.sim.rotations import quat_from_euler_zyx, quat_from_matrix, quat_to_matrix
 
-# The reward terms, StepTransition and helpers are shared with the current task (unchanged since b4040c5).
+# The reward terms, StepTransition, the curriculum schedule and the gate geometry are shared with the
+# current task (unchanged since b4040c5).
 from racelab.tasks.racing_env import (
     GATE_X,
     StepTransition,
+    TaskSchedule,
     VecEnv,
     reward_crash,
     reward_entry,
@@ -32,7 +34,7 @@ from racelab.tasks.racing_env import (
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
 
 
-class RacingEnv(VecEnv):
+class RacingEnv(TaskSchedule, VecEnv):
     """Drone racing through the gates of a track, N environments at once.
 
     Attributes:
@@ -117,37 +119,6 @@ class RacingEnv(VecEnv):
             self.episode_sums = {k: torch.zeros(n, device=dev) for k in check_finite(self.reward_program, probe)}
         self.episode_sums["death"] = torch.zeros(n, device=dev)
         self._obs = self._compute_observations()
-
-    # ------------------------------------------------------------------ curriculum
-    @property
-    def iteration(self) -> int:
-        """The training iteration this step belongs to (for ρ)."""
-        return self.start_iteration + self.common_step_counter // self.num_steps_per_env
-
-    @property
-    def progress_ratio(self) -> float:
-        """ρ = k / K of seed section IV, in [0, 1]."""
-        return min(1.0, self.iteration / max(1, self.total_iterations))
-
-    def curriculum_stage(self, rho: float | None = None) -> tuple[int, int, float]:
-        """(stage number from 1, unlocked gates U, p0) at ρ (default: now), seed table III."""
-        rho = self.progress_ratio if rho is None else rho
-        stages = self.cfg.curriculum.stages
-        for k, s in enumerate(stages):
-            if rho < s.until:
-                return k + 1, min(s.unlocked, self.num_gates), s.p0
-        s = stages[-1]
-        return len(stages), min(s.unlocked, self.num_gates), s.p0
-
-    def midloop_share(self, rho: float | None = None) -> float:
-        """Share of resets given to the mid-loop branch at ρ: 0 until `start`, linear up to `fraction`."""
-        m = self.cfg.curriculum.midloop
-        rho = self.progress_ratio if rho is None else rho
-        if not (m.enabled and self.cfg.curriculum.enabled) or self.loop_pair is None or rho <= m.start:
-            return 0.0
-        if m.full_at <= m.start:
-            return m.fraction
-        return m.fraction * min(1.0, (rho - m.start) / (m.full_at - m.start))
 
     # ------------------------------------------------------------------ resets
     def _uniform(self, n: int, low: float, high: float) -> torch.Tensor:
@@ -239,26 +210,6 @@ class RacingEnv(VecEnv):
         vel = speed.clamp(min=0.0)[:, None] * bx
         motors = torch.full((n, 4), self.sim.hover_motor_speed(), device=self.device)
         return pos, quat, vel, motors
-
-    # ------------------------------------------------------------------ geometry
-    def _gate_frame(self, pos: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
-        """Positions in the frames of `gates`: R_gᵀ (p − p_g). Shape: (n, 3)."""
-        return torch.einsum("nij,ni->nj", self.gate_rot[gates], pos - self.gate_pos[gates])
-
-    def _progress_measure(self, env_ids, target: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
-        """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or the projection-based measure n_passed + s with
-        s ∈ [0, 1] the advancement along the segment from the previous gate to the target.
-        """
-        pos = self.sim.pos[env_ids]
-        r = self.cfg.reward
-        if r.progress == "global":
-            d = (pos - self.gate_pos[target]).norm(dim=1)
-            return passed.float() + 1.0 - torch.tanh(d / r.sigma_d)
-        start = self.gate_pos[(target - 1) % self.num_gates]
-        seg = self.gate_pos[target] - start
-        length = seg.norm(dim=1).clamp(min=1e-6)
-        s = ((pos - start) * seg).sum(dim=1) / length**2
-        return passed.float() + s.clamp(0.0, 1.0)
 
     # ------------------------------------------------------------------ VecEnv
     def get_observations(self) -> TensorDict:

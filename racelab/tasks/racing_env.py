@@ -135,7 +135,67 @@ def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.G
     p.ki[:, 2] = v.ki[2] * factor(cfg.ki_yaw)
 
 
-class RacingEnv(VecEnv):
+class TaskSchedule:
+    """The curriculum schedule (seed table III, the mid-loop share) and the torch gate geometry, shared by
+    `RacingEnv` and the torch task layer kept as the benchmark baseline. Needs `cfg`, `sim`, `gate_pos`,
+    `gate_rot`, `num_gates`, `loop_pair`, `start_iteration`, `common_step_counter`, `num_steps_per_env`
+    and `total_iterations`.
+    """
+
+    @property
+    def iteration(self) -> int:
+        """The training iteration this step belongs to (for ρ)."""
+        return self.start_iteration + self.common_step_counter // self.num_steps_per_env
+
+    @property
+    def progress_ratio(self) -> float:
+        """ρ = k / K of seed section IV, in [0, 1]."""
+        return min(1.0, self.iteration / max(1, self.total_iterations))
+
+    def curriculum_stage(self, rho: float | None = None) -> tuple[int, int, float]:
+        """(stage number from 1, unlocked gates U, p0) at ρ (default: now), seed table III."""
+        rho = self.progress_ratio if rho is None else rho
+        stages = self.cfg.curriculum.stages
+        for k, s in enumerate(stages):
+            if rho < s.until:
+                return k + 1, min(s.unlocked, self.num_gates), s.p0
+        s = stages[-1]
+        return len(stages), min(s.unlocked, self.num_gates), s.p0
+
+    def midloop_share(self, rho: float | None = None) -> float:
+        """Share of resets given to the mid-loop branch at ρ: 0 until `start`, linear up to `fraction`."""
+        m = self.cfg.curriculum.midloop
+        rho = self.progress_ratio if rho is None else rho
+        if not (m.enabled and self.cfg.curriculum.enabled) or self.loop_pair is None or rho <= m.start:
+            return 0.0
+        if m.full_at <= m.start:
+            return m.fraction
+        return m.fraction * min(1.0, (rho - m.start) / (m.full_at - m.start))
+
+    # geometry (torch: tests, reward programs, the benchmark baseline)
+    def _gate_frame(self, pos: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
+        """Positions in the frames of `gates`: R_gᵀ (p − p_g). Shape: (n, 3)."""
+        gates = gates.long()
+        return torch.einsum("nij,ni->nj", self.gate_rot[gates], pos - self.gate_pos[gates])
+
+    def _progress_measure(self, env_ids, target: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
+        """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or the projection-based measure n_passed + s with
+        s ∈ [0, 1] the advancement along the segment from the previous gate to the target.
+        """
+        pos = self.sim.pos[env_ids]
+        target = target.long()
+        r = self.cfg.reward
+        if r.progress == "global":
+            d = (pos - self.gate_pos[target]).norm(dim=1)
+            return passed.float() + 1.0 - torch.tanh(d / r.sigma_d)
+        start = self.gate_pos[(target - 1) % self.num_gates]
+        seg = self.gate_pos[target] - start
+        length = seg.norm(dim=1).clamp(min=1e-6)
+        s = ((pos - start) * seg).sum(dim=1) / length**2
+        return passed.float() + s.clamp(0.0, 1.0)
+
+
+class RacingEnv(TaskSchedule, VecEnv):
     """Drone racing through the gates of a track, N environments at once.
 
     The per-step work runs in two Warp kernels (`racelab.tasks.task_kernels`); the reward terms are torch
@@ -320,36 +380,6 @@ class RacingEnv(VecEnv):
         )
 
     # ------------------------------------------------------------------ curriculum
-    @property
-    def iteration(self) -> int:
-        """The training iteration this step belongs to (for ρ)."""
-        return self.start_iteration + self.common_step_counter // self.num_steps_per_env
-
-    @property
-    def progress_ratio(self) -> float:
-        """ρ = k / K of seed section IV, in [0, 1]."""
-        return min(1.0, self.iteration / max(1, self.total_iterations))
-
-    def curriculum_stage(self, rho: float | None = None) -> tuple[int, int, float]:
-        """(stage number from 1, unlocked gates U, p0) at ρ (default: now), seed table III."""
-        rho = self.progress_ratio if rho is None else rho
-        stages = self.cfg.curriculum.stages
-        for k, s in enumerate(stages):
-            if rho < s.until:
-                return k + 1, min(s.unlocked, self.num_gates), s.p0
-        s = stages[-1]
-        return len(stages), min(s.unlocked, self.num_gates), s.p0
-
-    def midloop_share(self, rho: float | None = None) -> float:
-        """Share of resets given to the mid-loop branch at ρ: 0 until `start`, linear up to `fraction`."""
-        m = self.cfg.curriculum.midloop
-        rho = self.progress_ratio if rho is None else rho
-        if not (m.enabled and self.cfg.curriculum.enabled) or self.loop_pair is None or rho <= m.start:
-            return 0.0
-        if m.full_at <= m.start:
-            return m.fraction
-        return m.fraction * min(1.0, (rho - m.start) / (m.full_at - m.start))
-
     def _set_knobs(self) -> None:
         """The curriculum's reset parameters at the current ρ, copied to the device when they change."""
         m = self.cfg.curriculum.midloop
@@ -389,28 +419,6 @@ class RacingEnv(VecEnv):
             cmd.launch(stream=self._wp_stream)
         else:
             cmd.launch()
-
-    # ------------------------------------------------------------------ geometry (torch; tests and programs)
-    def _gate_frame(self, pos: torch.Tensor, gates: torch.Tensor) -> torch.Tensor:
-        """Positions in the frames of `gates`: R_gᵀ (p − p_g). Shape: (n, 3)."""
-        gates = gates.long()
-        return torch.einsum("nij,ni->nj", self.gate_rot[gates], pos - self.gate_pos[gates])
-
-    def _progress_measure(self, env_ids, target: torch.Tensor, passed: torch.Tensor) -> torch.Tensor:
-        """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or the projection-based measure n_passed + s with
-        s ∈ [0, 1] the advancement along the segment from the previous gate to the target.
-        """
-        pos = self.sim.pos[env_ids]
-        target = target.long()
-        r = self.cfg.reward
-        if r.progress == "global":
-            d = (pos - self.gate_pos[target]).norm(dim=1)
-            return passed.float() + 1.0 - torch.tanh(d / r.sigma_d)
-        start = self.gate_pos[(target - 1) % self.num_gates]
-        seg = self.gate_pos[target] - start
-        length = seg.norm(dim=1).clamp(min=1e-6)
-        s = ((pos - start) * seg).sum(dim=1) / length**2
-        return passed.float() + s.clamp(0.0, 1.0)
 
     # ------------------------------------------------------------------ VecEnv
     def get_observations(self) -> TensorDict:
