@@ -37,18 +37,23 @@ from racelab.runs import FINAL, Run, RunStore, Worker
 from racelab.search.reflection import format_reflection, reflect_run
 from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
-from racelab.search.study import Evaluation, base_config, find_study, objective_value, study_kind, validate_study_file
+from racelab.search.study import (
+    Evaluation,
+    PresetBase,
+    apply_preset,
+    base_config,
+    find_study,
+    objective_value,
+    study_kind,
+    validate_study_file,
+)
 
 
-class CodePreset(BaseModel):
-    """A budget of a reward-code study: overrides of the study and of config keys."""
-
-    model_config = ConfigDict(extra="forbid")
+class CodePreset(PresetBase):
+    """A budget of a reward-code study."""
 
     rounds: int | None = Field(None, ge=1)
     samples: int | None = Field(None, ge=1)
-    evaluation: Evaluation | None = None
-    overrides: dict[str, Any] = Field(default_factory=dict, description="Dotted config keys → values.")
 
 
 class CodeStudySpec(BaseModel):
@@ -77,20 +82,6 @@ def load_code_study(name_or_path: str) -> tuple[CodeStudySpec, Path]:
     if study_kind(path) != "reward_code":
         raise ConfigError(f"{path}: not a reward_code study (kind: reward_code)")
     return validate_study_file(path, CodeStudySpec), path  # type: ignore[return-value]
-
-
-def apply_code_preset(spec: CodeStudySpec, preset: str | None) -> tuple[CodeStudySpec, dict[str, Any]]:
-    """The study with the preset's settings, and the preset's config overrides."""
-    if preset is None:
-        return spec, {}
-    if preset not in spec.presets:
-        raise ConfigError(f"study {spec.name!r} has no preset {preset!r}; presets: {', '.join(spec.presets) or 'none'}")
-    p = spec.presets[preset]
-    updated = spec.model_copy(deep=True)
-    for key in ("rounds", "samples", "evaluation"):
-        if getattr(p, key) is not None:
-            setattr(updated, key, getattr(p, key))
-    return updated, dict(p.overrides)
 
 
 # ---------------------------------------------------------------------------------------------- candidates
@@ -231,7 +222,7 @@ class CodeSearch:
                  device: str | None = None, slots: int = 1,
                  workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
                  poll_s: float = 2.0) -> None:
-        self.spec, self.overrides = apply_code_preset(spec, preset)
+        self.spec, self.overrides = apply_preset(spec, preset)
         self.preset = preset
         if rounds is not None:
             self.spec.rounds = rounds

@@ -18,7 +18,7 @@ import os
 import statistics
 import time
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -62,15 +62,20 @@ class Evaluation(BaseModel):
     num_envs: int = Field(16, ge=1, description="Race starts (random, seed 42) flown per run.")
 
 
-class Preset(BaseModel):
-    """A budget: overrides of the study and of config keys."""
+class PresetBase(BaseModel):
+    """A budget: fields that replace the study's own (those left None keep them) and config overrides."""
 
     model_config = ConfigDict(extra="forbid")
 
-    trials: int | None = Field(None, ge=1)
-    seeds_per_trial: int | None = Field(None, ge=1)
     evaluation: Evaluation | None = None
     overrides: dict[str, Any] = Field(default_factory=dict, description="Dotted config keys → values.")
+
+
+class Preset(PresetBase):
+    """A budget of an Optuna study."""
+
+    trials: int | None = Field(None, ge=1)
+    seeds_per_trial: int | None = Field(None, ge=1)
 
 
 class StudySpec(BaseModel):
@@ -153,20 +158,20 @@ def load_study(name_or_path: str) -> tuple[StudySpec, Path]:
     return validate_study_file(path, StudySpec), path
 
 
-def apply_preset(spec: StudySpec, preset: str | None) -> tuple[StudySpec, dict[str, Any]]:
-    """The study with the preset's settings, and the preset's config overrides."""
+SpecT = TypeVar("SpecT", bound=BaseModel)
+
+
+def apply_preset(spec: SpecT, preset: str | None) -> tuple[SpecT, dict[str, Any]]:
+    """The study (an Optuna or a reward-code study) with the preset's settings, and its config overrides."""
     if preset is None:
         return spec, {}
     if preset not in spec.presets:
         raise ConfigError(f"study {spec.name!r} has no preset {preset!r}; presets: {', '.join(spec.presets) or 'none'}")
     p = spec.presets[preset]
     updated = spec.model_copy(deep=True)
-    if p.trials is not None:
-        updated.trials = p.trials
-    if p.seeds_per_trial is not None:
-        updated.seeds_per_trial = p.seeds_per_trial
-    if p.evaluation is not None:
-        updated.evaluation = p.evaluation
+    for key in type(p).model_fields:
+        if key != "overrides" and getattr(p, key) is not None:
+            setattr(updated, key, getattr(p, key))
     return updated, dict(p.overrides)
 
 
