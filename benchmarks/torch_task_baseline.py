@@ -11,15 +11,14 @@ import torch
 from tensordict import TensorDict
 
 from racelab.config import EnvConfig
-from racelab.sim import QuadSim
 from racelab.sim.rotations import quat_from_euler_zyx, quat_from_matrix, quat_to_matrix
 
-# The reward terms, StepTransition, the curriculum schedule and the gate geometry are shared with the
-# current task (unchanged since b4040c5).
+# The reward terms, StepTransition, the set-up, the curriculum schedule and the gate geometry are shared
+# with the current task (unchanged since b4040c5).
 from racelab.tasks.racing_env import (
     GATE_X,
+    RacingTaskBase,
     StepTransition,
-    TaskSchedule,
     VecEnv,
     reward_crash,
     reward_entry,
@@ -28,13 +27,11 @@ from racelab.tasks.racing_env import (
     reward_smooth,
     reward_speed,
     reward_time,
-    sample_env_params,
-    tight_pairs,
 )
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
 
 
-class RacingEnv(TaskSchedule, VecEnv):
+class RacingEnv(RacingTaskBase, VecEnv):
     """Drone racing through the gates of a track, N environments at once.
 
     Attributes:
@@ -60,31 +57,9 @@ class RacingEnv(TaskSchedule, VecEnv):
         start_iteration: int = 0,
         race_starts_only: bool = False,
     ) -> None:
-        self.cfg = cfg
-        self.device = torch.device(device)
-        self.num_envs = cfg.num_envs
-        self.sim = QuadSim(num_envs=cfg.num_envs, device=self.device, track=cfg.track)
-        self.dt = self.sim.policy_dt
-        self.max_episode_length = int(round(cfg.termination.episode_length_s / self.dt))
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.total_iterations = total_iterations
-        self.num_steps_per_env = num_steps_per_env
-        self.start_iteration = start_iteration
-        self.race_starts_only = race_starts_only
-        self.common_step_counter = 0
-        if cfg.randomization.enabled:
-            sample_env_params(self.sim, cfg.randomization, self.generator)
-
-        track = self.sim.track
-        self.num_gates = track.num_gates
-        self.gate_pos = self.sim.gate_pos
-        self.gate_rot = self.sim.gate_rot
-        self.gate_normals = self.gate_rot[:, :, 0]
-        self.gate_corners = self.sim.gate_corners  # (G, 4, 3)
-        pairs = tight_pairs(self.gate_pos.cpu(), self.gate_normals.cpu())
-        self.tight_second = torch.zeros(self.num_gates, dtype=torch.bool, device=self.device)
-        self.tight_second[pairs] = True
-        self.loop_pair = pairs[0] if pairs else None  # the gate reached through a mid-loop reset
+        super().__init__(cfg, device=device, seed=seed, total_iterations=total_iterations,
+                         num_steps_per_env=num_steps_per_env, start_iteration=start_iteration,
+                         race_starts_only=race_starts_only)
 
         n, dev = self.num_envs, self.device
         self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)

@@ -135,12 +135,50 @@ def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.G
     p.ki[:, 2] = v.ki[2] * factor(cfg.ki_yaw)
 
 
-class TaskSchedule:
-    """The curriculum schedule (seed table III, the mid-loop share) and the torch gate geometry, shared by
-    `RacingEnv` and the torch task layer kept as the benchmark baseline. Needs `cfg`, `sim`, `gate_pos`,
-    `gate_rot`, `num_gates`, `loop_pair`, `start_iteration`, `common_step_counter`, `num_steps_per_env`
-    and `total_iterations`.
+class RacingTaskBase:
+    """What `RacingEnv` and the torch task layer kept as the benchmark baseline share: the simulator and
+    the track's gates, domain randomisation, the curriculum schedule (seed table III, the mid-loop
+    share) and the torch gate geometry.
     """
+
+    def __init__(
+        self,
+        cfg: EnvConfig,
+        *,
+        device: str = "cpu",
+        seed: int = 0,
+        total_iterations: int = 1500,
+        num_steps_per_env: int = 24,
+        start_iteration: int = 0,
+        race_starts_only: bool = False,
+    ) -> None:
+        """The simulator, the gates and the schedule's counters (the config is read here, once)."""
+        self.cfg = cfg
+        self.device = torch.device(device)
+        self.num_envs = cfg.num_envs
+        self.sim = QuadSim(num_envs=cfg.num_envs, device=self.device, track=cfg.track)
+        self.device = self.sim.device  # cuda → cuda:N
+        self.dt = self.sim.policy_dt
+        self.max_episode_length = int(round(cfg.termination.episode_length_s / self.dt))
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.total_iterations = total_iterations
+        self.num_steps_per_env = num_steps_per_env
+        self.start_iteration = start_iteration
+        self.race_starts_only = race_starts_only
+        self.common_step_counter = 0
+        if cfg.randomization.enabled:
+            sample_env_params(self.sim, cfg.randomization, self.generator)
+
+        track = self.sim.track
+        self.num_gates = track.num_gates
+        self.gate_pos = self.sim.gate_pos
+        self.gate_rot = self.sim.gate_rot
+        self.gate_normals = self.gate_rot[:, :, 0]
+        self.gate_corners = self.sim.gate_corners  # (G, 4, 3)
+        pairs = tight_pairs(self.gate_pos.cpu(), self.gate_normals.cpu())
+        self.tight_second = torch.zeros(self.num_gates, dtype=torch.bool, device=self.device)
+        self.tight_second[pairs] = True
+        self.loop_pair = pairs[0] if pairs else None  # the gate reached through a mid-loop reset
 
     @property
     def iteration(self) -> int:
@@ -195,7 +233,7 @@ class TaskSchedule:
         return passed.float() + s.clamp(0.0, 1.0)
 
 
-class RacingEnv(TaskSchedule, VecEnv):
+class RacingEnv(RacingTaskBase, VecEnv):
     """Drone racing through the gates of a track, N environments at once.
 
     The per-step work runs in two Warp kernels (`racelab.tasks.task_kernels`); the reward terms are torch
@@ -230,32 +268,9 @@ class RacingEnv(TaskSchedule, VecEnv):
         start_iteration: int = 0,
         race_starts_only: bool = False,
     ) -> None:
-        self.cfg = cfg
-        self.device = torch.device(device)
-        self.num_envs = cfg.num_envs
-        self.sim = QuadSim(num_envs=cfg.num_envs, device=self.device, track=cfg.track)
-        self.device = self.sim.device  # cuda → cuda:N
-        self.dt = self.sim.policy_dt
-        self.max_episode_length = int(round(cfg.termination.episode_length_s / self.dt))
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
-        self.total_iterations = total_iterations
-        self.num_steps_per_env = num_steps_per_env
-        self.start_iteration = start_iteration
-        self.race_starts_only = race_starts_only
-        self.common_step_counter = 0
-        if cfg.randomization.enabled:
-            sample_env_params(self.sim, cfg.randomization, self.generator)
-
-        track = self.sim.track
-        self.num_gates = track.num_gates
-        self.gate_pos = self.sim.gate_pos
-        self.gate_rot = self.sim.gate_rot
-        self.gate_normals = self.gate_rot[:, :, 0]
-        self.gate_corners = self.sim.gate_corners  # (G, 4, 3)
-        pairs = tight_pairs(self.gate_pos.cpu(), self.gate_normals.cpu())
-        self.tight_second = torch.zeros(self.num_gates, dtype=torch.bool, device=self.device)
-        self.tight_second[pairs] = True
-        self.loop_pair = pairs[0] if pairs else None  # the gate reached through a mid-loop reset
+        super().__init__(cfg, device=device, seed=seed, total_iterations=total_iterations,
+                         num_steps_per_env=num_steps_per_env, start_iteration=start_iteration,
+                         race_starts_only=race_starts_only)
 
         n, dev = self.num_envs, self.device
 
