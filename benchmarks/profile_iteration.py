@@ -1,7 +1,10 @@
 """Where a training iteration's time goes: torch profiler over one rollout and one PPO update of rsl-rl's
 OnPolicyRunner on RacingEnv (the seed's configuration), after a few warm-up iterations.
 
-    python benchmarks/profile_iteration.py --device cuda --envs 4096 [--json F]
+    python benchmarks/profile_iteration.py --device cuda --envs 4096 [--update sync_free,rsl_rl] [--json F]
+
+The rollout here is the environment and the algorithm's own per-step work (`act`, `step`,
+`process_env_step`); the runner's logger and NaN check are left out. One profile per `--update` loop.
 
 Prints, per phase: wall time, GPU kernel time, number of CUDA kernel launches and of host syncs
 (device-to-host copies and stream/device synchronisations), and the top operators by host time.
@@ -46,11 +49,24 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--envs", type=int, default=4096)
+    ap.add_argument("--update", default="sync_free,rsl_rl", help="ppo.update loops to profile, comma-separated")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
+    out = {"device_name": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
+           "envs": args.envs}
+    for update in args.update.split(","):
+        print(f"ppo.update = {update}", flush=True)
+        out[update] = profile_phases(args, update)
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+def profile_phases(args, update: str) -> dict:
+    """Warm up three iterations, then profile one rollout and one update."""
     from rsl_rl.runners import OnPolicyRunner
 
     cfg = load_config(ROOT / "experiments" / "racing.yaml")
+    cfg.ppo.update = update
     cfg.env.num_envs = args.envs
     cfg.train.device = args.device
     env = RacingEnv(cfg.env, device=args.device, total_iterations=cfg.train.iterations,
@@ -71,8 +87,7 @@ def main() -> None:
                 alg.process_env_step(obs, rewards, dones, extras)
             alg.compute_returns(obs)
 
-    out = {"device_name": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",
-           "envs": args.envs}
+    out = {}
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if args.device.startswith("cuda") else [])
     for phase, fn in (("rollout", rollout), ("update", alg.update)):
         if args.device.startswith("cuda"):
@@ -89,8 +104,7 @@ def main() -> None:
               f"launches {s['kernel_launches']:6d}  host syncs {s['host_syncs']:5d}", flush=True)
         for op in s["top_host_ops"][:6]:
             print(f"    {op['op']:32s} ×{op['count']:5d}  {op['self_cpu_ms']:7.1f} ms host")
-    if args.json:
-        args.json.write_text(json.dumps(out, indent=2))
+    return out
 
 
 if __name__ == "__main__":

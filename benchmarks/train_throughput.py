@@ -1,11 +1,17 @@
-"""End-to-end training throughput: rsl-rl's PPO on RacingEnv (collect + update), Warp task kernels vs the
-torch task layer of commit b4040c5, in one process on one device.
+"""End-to-end training throughput: PPO on RacingEnv (collect + update), in one process on one device.
 
     python benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 30 [--baseline] [--json F]
 
+Variants: the Warp task kernels with the sync-free PPO update (`ppo.update: sync_free`, the default) and
+with rsl-rl's own update loop (`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
+of commit b4040c5 with rsl-rl's update (the configuration before both changes).
+
 Each variant trains the seed's configuration (experiments/racing.yaml) for `--iterations` iterations with
 the real trainer (racelab.train.trainer.train) and reads its metrics.csv; the first 3 iterations (warm-up,
-kernel compilation, CUDA graph capture) are left out of the medians.
+kernel compilation, CUDA graph capture) are left out of the medians. `iteration_s` is the median wall time
+between consecutive iterations (everything included); `collect_s` and `learn_s` are rsl-rl's own split,
+which without host syncs in the rollout moves GPU work still queued at the end of collection into
+`learn_s`, so only their sum and `iteration_s` compare across update loops.
 """
 
 from __future__ import annotations
@@ -28,9 +34,10 @@ from racelab.config import load_config  # noqa: E402
 from racelab.train import trainer  # noqa: E402
 
 
-def measure(env_class, device: str, envs: int, iterations: int) -> dict:
-    """Train with `env_class` in place of RacingEnv; median seconds per iteration of collection and update."""
+def measure(env_class, update: str, device: str, envs: int, iterations: int) -> dict:
+    """Train with `env_class` in place of RacingEnv and `update` as ppo.update; median seconds per iteration."""
     cfg = load_config(ROOT / "experiments" / "racing.yaml")
+    cfg.ppo.update = update
     cfg.env.num_envs = envs
     cfg.train.iterations = iterations
     cfg.train.device = device
@@ -42,12 +49,15 @@ def measure(env_class, device: str, envs: int, iterations: int) -> dict:
             rows = list(csv.DictReader((Path(tmp) / "metrics.csv").open()))
     finally:
         trainer.RacingEnv = original
+    walls = [float(r["wall_s"]) for r in rows]
+    iteration = statistics.median(b - a for a, b in zip(walls[3:], walls[4:]))
     rows = rows[3:]
     collect = statistics.median(float(r["collect_s"]) for r in rows)
     learn = statistics.median(float(r["learn_s"]) for r in rows)
     steps = envs * cfg.ppo.num_steps_per_env
-    return {"collect_s": collect, "learn_s": learn, "steps_per_s": steps / (collect + learn),
-            "projected_1500_it_s": 1500 * (collect + learn), "iterations_timed": len(rows)}
+    return {"update": update, "collect_s": collect, "learn_s": learn, "iteration_s": iteration,
+            "steps_per_s": steps / iteration, "projected_1500_it_s": 1500 * iteration,
+            "iterations_timed": len(rows)}
 
 
 def main() -> None:
@@ -60,18 +70,20 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
     from racelab.tasks import RacingEnv
-    variants = {"warp_task_kernels": RacingEnv}
+    variants = {"warp_task_kernels+sync_free_update": (RacingEnv, "sync_free"),
+                "warp_task_kernels+rsl_rl_update": (RacingEnv, "rsl_rl")}
     if args.baseline:
         from torch_task_baseline import RacingEnv as TorchTaskEnv
-        variants["torch_task_layer_b4040c5"] = TorchTaskEnv
+        variants["torch_task_layer_b4040c5+rsl_rl_update"] = (TorchTaskEnv, "rsl_rl")
     out = {"device": args.device, "device_name": torch.cuda.get_device_name(args.device)
            if args.device.startswith("cuda") else "cpu", "envs": args.envs, "commit": provenance.git_commit(),
            "results": {}}
-    for name, cls in variants.items():
-        r = measure(cls, args.device, args.envs, args.iterations)
+    for name, (cls, update) in variants.items():
+        r = measure(cls, update, args.device, args.envs, args.iterations)
         out["results"][name] = r
-        print(f"{name:28s} collect {r['collect_s'] * 1e3:7.1f} ms  learn {r['learn_s'] * 1e3:7.1f} ms  "
-              f"{r['steps_per_s']:10,.0f} steps/s  1500 it ≈ {r['projected_1500_it_s'] / 60:5.1f} min", flush=True)
+        print(f"{name:40s} iteration {r['iteration_s'] * 1e3:7.1f} ms (collect {r['collect_s'] * 1e3:6.1f} + "
+              f"learn {r['learn_s'] * 1e3:6.1f})  {r['steps_per_s']:10,.0f} steps/s  "
+              f"1500 it ≈ {r['projected_1500_it_s'] / 60:5.1f} min", flush=True)
     if args.json:
         args.json.write_text(json.dumps(out, indent=2))
 

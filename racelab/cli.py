@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import typer
+import yaml
 
 app = typer.Typer(
     name="platform",
@@ -87,6 +88,10 @@ def train(
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
     ),
+    set_: list[str] = typer.Option(
+        None, "--set", help="Override one config key, KEY=VALUE with a dotted key and a YAML value, e.g. "
+        "--set env.reward.w_time=-0.2 (repeatable; not with --resume)."
+    ),
 ) -> None:
     """Train a racing policy with rsl-rl-lib's PPO; checkpoints, metrics and TensorBoard logs in the run dir."""
     from racelab.config import ConfigError, load_config
@@ -95,6 +100,16 @@ def train(
     overrides = _overrides(device, envs, iterations, seed)
     if eval_interval is not None:
         overrides["train.eval_interval"] = eval_interval
+    if set_ and resume is not None:
+        _fail("--set cannot change a run being resumed (its config.yaml is the run's record)")
+    for item in set_ or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key:
+            _fail(f"--set {item!r}: expected KEY=VALUE, e.g. env.reward.w_time=-0.2")
+        try:
+            overrides[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            _fail(f"--set {item!r}: the value is not valid YAML: {exc}")
     try:
         if resume is not None:
             cfg = load_config(resume / "config.yaml", overrides)

@@ -199,6 +199,11 @@ class PPOConfig(_Model):
     activation: str = "elu"
     init_noise_std: float = Field(1.0, gt=0)
     obs_normalization: bool = Field(True, description="Running mean/std normaliser on observations.")
+    update: Literal["sync_free", "rsl_rl"] = Field(
+        "sync_free", description="PPO update loop: sync_free = racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with "
+        "the learning rate, losses and NaN check kept on the device: no host sync per mini-batch or step); "
+        "rsl_rl = rsl_rl.algorithms.PPO as it is."
+    )
 
 
 class TrainConfig(_Model):

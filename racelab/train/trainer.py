@@ -63,7 +63,7 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
             "obs_normalization": p.obs_normalization,
         },
         "algorithm": {
-            "class_name": "PPO",
+            "class_name": "racelab.train.ppo:SyncFreePPO" if p.update == "sync_free" else "PPO",
             "learning_rate": p.learning_rate,
             "schedule": p.schedule,
             "desired_kl": p.desired_kl,
@@ -79,7 +79,8 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
         },
         "logger": "tensorboard",
         "run_name": cfg.name,
-        "check_for_nan": True,
+        # SyncFreePPO checks for NaN on the device and reads the flag once per iteration.
+        "check_for_nan": p.update == "rsl_rl",
     }
 
 
@@ -150,8 +151,9 @@ class _ProgressLogger:
     """
 
     def __init__(self, inner, run_dir: Path, total_iterations: int,
-                 evaluator: CheckpointEvaluator | None = None) -> None:
+                 evaluator: CheckpointEvaluator | None = None, defer_episode_sync: bool = False) -> None:
         self.inner = inner
+        self.defer_episode_sync = defer_episode_sync
         self.evaluator = evaluator
         self.csv_path = run_dir / "metrics.csv"
         self.total = total_iterations
@@ -159,6 +161,7 @@ class _ProgressLogger:
         self.first_it: int | None = None
         self.env_steps = 0
         self.fieldnames: list[str] | None = None
+        self._ended: list[torch.Tensor] = []
         if self.csv_path.exists():
             with self.csv_path.open() as f:
                 self.fieldnames = next(csv.reader(f), None)
@@ -166,9 +169,41 @@ class _ProgressLogger:
     def __getattr__(self, name: str):
         return getattr(self.inner, name)
 
+    def process_env_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict,
+                         intrinsic_rewards: torch.Tensor | None = None) -> None:
+        """rsl-rl's per-step bookkeeping without its host sync: rsl-rl moves the returns and lengths of the
+        episodes that ended to the host at every step (`nonzero` + `.cpu()`); here they stay on the device
+        (NaN where no episode ended) and reach its 100-episode buffers in one copy per iteration, in the
+        same order, so the logged means are the same."""
+        inner = self.inner
+        if not self.defer_episode_sync or intrinsic_rewards is not None or inner.writer is None:
+            return inner.process_env_step(rewards, dones, extras, intrinsic_rewards)
+        if "episode" in extras:
+            inner.ep_extras.append(extras["episode"])
+        elif "log" in extras:
+            inner.ep_extras.append(extras["log"])
+        inner.cur_reward_sum += rewards
+        inner.cur_episode_length += 1
+        ended = dones > 0
+        self._ended.append(torch.stack([torch.where(ended, inner.cur_reward_sum, torch.nan),
+                                        torch.where(ended, inner.cur_episode_length, torch.nan)]))
+        inner.cur_reward_sum.masked_fill_(ended, 0.0)
+        inner.cur_episode_length.masked_fill_(ended, 0.0)
+
+    def _flush_ended_episodes(self) -> None:
+        if not self._ended:
+            return
+        ended = torch.stack(self._ended).cpu().numpy()  # steps × (return, length) × envs
+        self._ended.clear()
+        for returns, lengths in ended:
+            keep = ~np.isnan(returns)
+            self.inner.rewbuffer.extend(returns[keep].tolist())
+            self.inner.lenbuffer.extend(lengths[keep].tolist())
+
     def log(self, *, it: int, collect_time: float, learn_time: float, loss_dict: dict, learning_rate: float,
             action_std: torch.Tensor, **kwargs) -> None:
         inner = self.inner
+        self._flush_ended_episodes()
         extras: dict[str, list[float]] = {}
         for ep in inner.ep_extras:
             for k, v in ep.items():
@@ -282,7 +317,9 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     # rsl-rl stores the git diff of the repositories it is told about: ours, not rsl-rl's install folder.
     runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
     evaluator = CheckpointEvaluator(runner, run_dir, cfg) if cfg.train.eval_interval > 0 else None
-    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, evaluator)
+    # With the sync-free update the episode bookkeeping is sync-free too; ppo.update: rsl_rl keeps rsl-rl's.
+    runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, evaluator,
+                                    defer_episode_sync=cfg.ppo.update == "sync_free")
     started = time.time()
     if remaining > 0:
         # On a resume, spread the episode clocks again (a fresh env starts every episode at once).

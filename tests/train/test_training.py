@@ -74,10 +74,16 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     cfg.write_text("env:\n  num_envs: 8\nppo:\n  num_steps_per_env: 8\n  num_mini_batches: 2\n")
     run = tmp_path / "run"
     cmd = [sys.executable, "-m", "racelab.cli"]
-    out = subprocess.run([*cmd, "train", "--config", str(cfg), "--iterations", "2", "--run-dir", str(run)],
+    out = subprocess.run([*cmd, "train", "--config", str(cfg), "--iterations", "2", "--run-dir", str(run),
+                          "--set", "env.reward.w_time=-0.25", "--set", "ppo.update=rsl_rl"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert "it     2/2" in out.stdout and "done: 2 iterations" in out.stdout
+    written = load_config(run / "config.yaml")
+    assert written.env.reward.w_time == -0.25 and written.ppo.update == "rsl_rl"
+    out = subprocess.run([*cmd, "train", "--config", str(cfg), "--set", "env.reward.w_tme=1"],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode != 0 and "env.reward.w_tme: unknown key" in out.stderr
     out = subprocess.run([*cmd, "eval", str(run), "--json"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)

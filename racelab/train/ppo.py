@@ -1,0 +1,142 @@
+"""rsl-rl-lib's PPO with an update loop that never waits for the GPU.
+
+`rsl_rl.algorithms.PPO.update` reads five numbers back to the host per mini-batch (the KL for the adaptive
+learning rate and four losses for the log) and the runner's NaN check reads four more per environment
+step. Each read is a full device synchronisation, and with networks this small (a 128-128 actor) the GPU
+then spends most of an iteration idle while the host launches the next kernels. `SyncFreePPO` is the same
+algorithm (same storage, models, mini-batches, losses, clipping and adaptive-learning-rate rule; a test
+checks it against rsl-rl's update step for step) with the bookkeeping kept on the device:
+
+- the learning rate is a device tensor that the fused Adam step reads, and the adaptive rule updates it
+  with `torch.where` instead of a Python `if` on `kl_mean`;
+- the losses are summed as tensors and read back once per update, together with the learning rate;
+- the NaN check of observations and rewards is an on-device flag, read with the losses once per iteration
+  (`check_for_nan` of the runner is switched off when this class is used), raising the same error.
+
+Select it with `ppo.update: sync_free` (the default) or keep rsl-rl's own loop with `ppo.update: rsl_rl`.
+"""
+
+from __future__ import annotations
+
+from itertools import chain
+
+import torch
+import torch.nn as nn
+from rsl_rl.algorithms import PPO
+
+
+def _adam(params, lr: torch.Tensor) -> torch.optim.Adam:
+    """Adam that takes its learning rate from a tensor on the parameters' device: one fused kernel where
+    torch has it for the device, else the capturable multi-tensor version (which also accepts a tensor lr)."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True, capturable=True)
+
+
+class SyncFreePPO(PPO):
+    """`rsl_rl.algorithms.PPO` whose `update` and per-step NaN check do not synchronise with the device."""
+
+    def __init__(self, actor, critic, storage, *, learning_rate: float = 0.001, optimizer: str = "adam",
+                 rnd_cfg: dict | None = None, symmetry_cfg: dict | None = None,
+                 multi_gpu_cfg: dict | None = None, **kwargs) -> None:
+        if rnd_cfg or symmetry_cfg or multi_gpu_cfg:
+            raise ValueError("SyncFreePPO supports neither RND, symmetry nor multi-GPU training; "
+                             "use ppo.update: rsl_rl for those")
+        if optimizer != "adam":
+            raise ValueError(f"SyncFreePPO uses Adam; got optimizer={optimizer!r} (use ppo.update: rsl_rl)")
+        super().__init__(actor, critic, storage, learning_rate=learning_rate, optimizer=optimizer, **kwargs)
+        if self.actor.is_recurrent or self.critic.is_recurrent:
+            raise ValueError("SyncFreePPO supports feed-forward models only; use ppo.update: rsl_rl")
+        self._lr = torch.tensor(float(learning_rate), dtype=torch.float32, device=self.device)
+        self.optimizer = _adam(chain(self.actor.parameters(), self.critic.parameters()), self._lr)
+        self._nan_in = torch.zeros(2, dtype=torch.bool, device=self.device)  # observations, rewards
+
+    def process_env_step(self, obs, rewards, dones, extras) -> None:
+        for tensor in obs.values():
+            self._nan_in[0] |= torch.isnan(tensor).any()
+        self._nan_in[1] |= torch.isnan(rewards).any()
+        super().process_env_step(obs, rewards, dones, extras)
+
+    def _adapt_learning_rate(self, kl_mean: torch.Tensor) -> None:
+        """rsl-rl's adaptive rule (÷1.5 above 2·KL*, ×1.5 below KL*/2 when KL > 0, kept in [1e-5, 1e-2])."""
+        lr = self._lr
+        down = torch.clamp(lr / 1.5, min=1e-5)
+        up = torch.clamp(lr * 1.5, max=1e-2)
+        new = torch.where(kl_mean > self.desired_kl * 2.0, down,
+                          torch.where((kl_mean < self.desired_kl / 2.0) & (kl_mean > 0.0), up, lr))
+        lr.copy_(new)
+
+    def update(self) -> dict[str, float]:
+        sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy
+        generator = self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs)
+        adaptive = self.desired_kl is not None and self.schedule == "adaptive"
+        for batch in generator:
+            if self.normalize_advantage_per_mini_batch:
+                with torch.no_grad():
+                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
+                                    dtype=torch.bfloat16):
+                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                           stochastic_output=True)
+                actions_log_prob = self.actor.get_output_log_prob(batch.actions)
+                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+                distribution_params = self.actor.output_distribution_params
+                entropy = self.actor.output_entropy
+
+                if adaptive:
+                    with torch.inference_mode():
+                        kl = self.actor.get_kl_divergence(batch.old_distribution_params, distribution_params)
+                        self._adapt_learning_rate(torch.mean(kl))
+
+                ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
+                advantages = torch.squeeze(batch.advantages)
+                surrogate = -advantages * ratio
+                surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
+                surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
+
+                if self.use_clipped_value_loss:
+                    value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                    value_losses = (values - batch.returns).pow(2)
+                    value_losses_clipped = (value_clipped - batch.returns).pow(2)
+                    value_loss = torch.max(value_losses, value_losses_clipped).mean()
+                else:
+                    value_loss = (batch.returns - values).pow(2).mean()
+
+                entropy_mean = entropy.mean()
+                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+
+            self.optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+            nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+            self.optimizer.step()
+            sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_mean.detach()])
+
+        obs = self.storage.observations.flatten(0, 1)
+        self.actor.update_normalization(obs)
+        self.critic.update_normalization(obs)
+
+        num_updates = self.num_learning_epochs * self.num_mini_batches
+        # The one read-back of the iteration: losses, learning rate and the NaN flags of the rollout.
+        host = torch.cat([sums / num_updates, self._lr.reshape(1), self._nan_in.float()]).cpu()
+        self._nan_in.zero_()
+        self.storage.clear()
+        if host[4]:
+            raise ValueError("The observations returned by the environment contain NaN values. This usually "
+                             "indicates a bug in the environment's step() or reset() function.")
+        if host[5]:
+            raise ValueError("The rewards returned by the environment contain NaN values. This usually indicates "
+                             "a bug in the environment's reward computation.")
+        self.learning_rate = float(host[3])
+        return {"value": float(host[0]), "surrogate": float(host[1]), "entropy": float(host[2])}
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        loaded = super().load(loaded_dict, load_cfg, strict)
+        # A checkpoint stores the learning rate as a number (rsl-rl's own PPO wrote it): back into the tensor.
+        for group in self.optimizer.param_groups:
+            lr = group["lr"]
+            self._lr.fill_(float(lr))
+            group["lr"] = self._lr
+        self.learning_rate = float(self._lr)
+        return loaded

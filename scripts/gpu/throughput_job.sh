@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# GPU job for issue 3's throughput goal, in one call:
+#   (1) the CUDA tests (simulator CPU-vs-CUDA agreement, task kernels CPU-vs-CUDA, sync-free PPO vs
+#       rsl-rl's loop on the GPU);
+#   (2) benchmarks/train_throughput.py --baseline: sync-free update vs rsl-rl's update vs the torch task
+#       layer, 25 iterations each, in one process;
+#   (3) benchmarks/profile_iteration.py: launches, syncs and GPU time per phase, both update loops;
+#   (4) the seed's configuration trained alone for the full 1500 iterations (seed $SEED, default 2, no
+#       evaluations during training so that train.json's wall time is the training alone), then evaluated
+#       by the flying, race and robust protocols. Resumes ~/runs/timed-s$SEED on a warm machine.
+# Brings back job.log, tests.log, throughput.json, profile.json and timed-s$SEED.tar.
+#   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && RACELAB_GIT_COMMIT=<sha> bash scripts/gpu/throughput_job.sh
+set -uo pipefail
+out=${OUT:-gpu-out}
+mkdir -p "$out" "$HOME/runs"
+log=$out/job.log
+seed=${SEED:-2}
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee -a "$log"
+if [ "${SKIP_TESTS:-0}" != 1 ]; then
+  python3 -m pytest -q -k cuda tests/sim/test_agreement.py tests/train/test_cuda.py 2>&1 > "$out/tests.log"
+  tail -3 "$out/tests.log" | tee -a "$log"
+fi
+if [ ! -f "$HOME/runs/throughput.json" ]; then
+  python3 benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 25 --baseline \
+    --json "$HOME/runs/throughput.json" 2>&1 | grep -E "iteration |Error|error" | tee -a "$log"
+fi
+cp "$HOME/runs/throughput.json" "$out/" 2>/dev/null
+if [ ! -f "$HOME/runs/profile.json" ]; then
+  python3 benchmarks/profile_iteration.py --device cuda --envs 4096 --json "$HOME/runs/profile.json" 2>&1 \
+    | grep -vE "USDT|Warp" | tee -a "$log"
+fi
+cp "$HOME/runs/profile.json" "$out/" 2>/dev/null
+run=$HOME/runs/timed-s$seed
+if [ "${SKIP_FULL:-0}" != 1 ] && [ ! -f "$run/train.json" ]; then
+  if ls "$run"/model_*.pt >/dev/null 2>&1; then
+    args=(train --resume "$run" --device cuda)
+  else
+    args=(train --config experiments/racing.yaml --device cuda --seed "$seed" --run-dir "$run" --eval-interval 0)
+  fi
+  python3 -m racelab.cli "${args[@]}" > "$run.log" 2>&1
+  grep -E "^it .*(000|500)/|resuming|done:|Error|error" "$run.log" | tail -6 | tee -a "$log"
+  cp "$run.log" "$run/train.log" 2>/dev/null
+fi
+if [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
+  bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
+fi
+[ -d "$run" ] && bash scripts/gpu/pack_run.sh "$run" "$out/timed-s$seed.tar"

@@ -1,0 +1,42 @@
+#!/usr/bin/env bash
+# GPU job: several configurations of the seed's experiment trained at the full budget at the same time on
+# one GPU (each run is launch-bound, so they share it), then evaluated (final and best policy) by the
+# flying, race and robust protocols. VARIANTS holds one variant per line: a name, then `platform train`
+# options, e.g.
+#   VARIANTS=$'time015 --seed 0 --set env.reward.w_time=-0.15\ntime025 --seed 0 --set env.reward.w_time=-0.25'
+# Runs live in ~/runs/<name> and resume from their last checkpoint when the next call comes on the same
+# warm machine (a call stops at 600 s). EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7
+# variants (one tar each, plus job.log, come back).
+#   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
+set -uo pipefail
+out=${OUT:-gpu-out}
+mkdir -p "$out" "$HOME/runs"
+log=$out/job.log
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$log"
+names=()
+while read -r name opts; do
+  [ -z "$name" ] && continue
+  names+=("$name")
+  run=$HOME/runs/$name
+  [ -f "$run/train.json" ] && continue
+  if ls "$run"/model_*.pt >/dev/null 2>&1; then
+    args=(train --resume "$run" --device "${DEVICE:-cuda}")
+  else
+    # shellcheck disable=SC2206
+    args=(train --config "${CONFIG:-experiments/racing.yaml}" --device "${DEVICE:-cuda}" --run-dir "$run"
+          --eval-interval "${EVAL_INTERVAL:-100}" $opts)
+  fi
+  python3 -m racelab.cli "${args[@]}" >> "$run.log" 2>&1 &
+done <<< "${VARIANTS:?set VARIANTS (see the header)}"
+wait
+for name in "${names[@]}"; do
+  run=$HOME/runs/$name
+  grep -E "^it .*(000|500)/|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
+  cp "$run.log" "$run/train.log" 2>/dev/null
+  if [ -f "$run/train.json" ]; then
+    [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
+    [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
+      bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
+  fi
+  bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
+done

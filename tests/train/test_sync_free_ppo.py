@@ -1,0 +1,105 @@
+"""SyncFreePPO is rsl-rl's PPO: same losses, same parameters, same learning-rate schedule, same logs."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from racelab.config import RaceConfig
+from racelab.train.ppo import SyncFreePPO
+from racelab.train.trainer import train
+
+
+def tiny(update: str, iterations: int = 3) -> RaceConfig:
+    cfg = RaceConfig()
+    cfg.env.num_envs = 16
+    cfg.ppo.num_steps_per_env = 16
+    cfg.ppo.num_mini_batches = 2
+    cfg.ppo.num_learning_epochs = 3
+    cfg.ppo.update = update
+    cfg.env.termination.episode_length_s = 0.2  # 10 steps: episodes end in every rollout, so the logs fill
+    cfg.train.iterations = iterations
+    cfg.train.save_interval = 1
+    return cfg
+
+
+def test_same_training_as_rsl_rl_ppo(tmp_path):
+    """Three iterations of the real task with each update loop from the same seed: the losses, learning rates
+    (the adaptive schedule moves it), logged episode statistics and the final weights agree to float
+    rounding (fused Adam and a float32 learning rate against rsl-rl's per-parameter Adam and a Python float).
+    """
+    runs = {u: tmp_path / u for u in ("rsl_rl", "sync_free")}
+    for update, run in runs.items():
+        train(tiny(update), run)
+    rows = {u: list(csv.DictReader((run / "metrics.csv").open())) for u, run in runs.items()}
+    assert len(rows["rsl_rl"]) == len(rows["sync_free"]) == 3
+    assert all(r["mean_reward"] != "" and r["mean_episode_length"] != "" for r in rows["sync_free"])
+    rates = [float(r["learning_rate"]) for r in rows["rsl_rl"]]
+    assert len(set(rates)) > 1, "the adaptive schedule should have moved the learning rate"
+    for ref, new in zip(rows["rsl_rl"], rows["sync_free"]):
+        for key in ("Loss/value", "Loss/surrogate", "Loss/entropy", "learning_rate", "mean_reward",
+                    "mean_episode_length", "Episode/gates_passed"):
+            if ref.get(key, "") == "":
+                assert new.get(key, "") == "", key
+                continue
+            assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-3, abs=1e-5), key
+    ref = torch.load(runs["rsl_rl"] / "model_2.pt", weights_only=False)
+    new = torch.load(runs["sync_free"] / "model_2.pt", weights_only=False)
+    for part in ("actor_state_dict", "critic_state_dict"):
+        for name, tensor in ref[part].items():
+            torch.testing.assert_close(new[part][name], tensor, rtol=1e-3, atol=1e-5, msg=f"{part}.{name}")
+
+
+def test_resume_across_update_loops(tmp_path):
+    """A checkpoint written by either loop resumes under the other (the learning rate is a number in one
+    and a tensor in the other) and carries its learning rate over."""
+    run = tmp_path / "run"
+    train(tiny("rsl_rl", 2), run)
+    train(tiny("sync_free", 3), run, resume=True)
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2]
+    saved = torch.load(run / "model_2.pt", weights_only=False)
+    lr = saved["optimizer_state_dict"]["param_groups"][0]["lr"]
+    assert float(lr) == pytest.approx(float(rows[-1]["learning_rate"]))
+    train(tiny("rsl_rl", 4), run, resume=True)
+    assert len(list(csv.DictReader((run / "metrics.csv").open()))) == 4
+
+
+def test_nan_from_the_environment_is_reported(tmp_path):
+    """The NaN check is deferred to the end of the rollout but still raises, naming what held the NaN."""
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+
+    obs = TensorDict({"policy": torch.zeros(4, 3)}, batch_size=[4])
+    groups = {"actor": ["policy"], "critic": ["policy"]}
+    actor = MLPModel(obs, groups, "actor", 2, hidden_dims=[8],
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[8])
+    storage = RolloutStorage("rl", 4, 2, obs, [2], "cpu")
+    alg = SyncFreePPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=1)
+    for step in range(2):
+        alg.act(obs)
+        rewards = torch.zeros(4)
+        if step == 1:
+            rewards[2] = torch.nan
+        alg.process_env_step(obs, rewards, torch.zeros(4), {})
+    alg.compute_returns(obs)
+    with pytest.raises(ValueError, match="rewards returned by the environment contain NaN"):
+        alg.update()
+
+
+def test_rejects_what_it_does_not_implement():
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+
+    obs = TensorDict({"policy": torch.zeros(4, 3)}, batch_size=[4])
+    groups = {"actor": ["policy"], "critic": ["policy"]}
+    actor = MLPModel(obs, groups, "actor", 2, hidden_dims=[8],
+                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[8])
+    storage = RolloutStorage("rl", 4, 2, obs, [2], "cpu")
+    with pytest.raises(ValueError, match="use ppo.update: rsl_rl"):
+        SyncFreePPO(actor, critic, storage, optimizer="sgd")
