@@ -2,8 +2,8 @@
 # GPU job for issue 3's throughput goal, in one call:
 #   (1) the CUDA tests (simulator CPU-vs-CUDA agreement, task kernels CPU-vs-CUDA, sync-free PPO vs
 #       rsl-rl's loop on the GPU);
-#   (2) benchmarks/train_throughput.py --baseline: sync-free update vs rsl-rl's update vs the torch task
-#       layer, 25 iterations each, in one process;
+#   (2) benchmarks/train_throughput.py: sync-free update vs rsl-rl's update (and with BASELINE=1 the torch
+#       task layer too), 25 iterations each, in one process;
 #   (3) benchmarks/profile_iteration.py: launches, syncs and GPU time per phase, both update loops;
 #   (4) the seed's configuration trained alone for the full 1500 iterations (seed $SEED, default 2, no
 #       evaluations during training so that train.json's wall time is the training alone), then evaluated
@@ -21,7 +21,8 @@ if [ "${SKIP_TESTS:-0}" != 1 ]; then
   tail -3 "$out/tests.log" | tee -a "$log"
 fi
 if [ ! -f "$HOME/runs/throughput.json" ]; then
-  python3 benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 25 --baseline \
+  python3 benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 25 \
+    $([ "${BASELINE:-0}" = 1 ] && echo --baseline) \
     --json "$HOME/runs/throughput.json" 2>&1 | grep -E "iteration |Error|error" | tee -a "$log"
 fi
 cp "$HOME/runs/throughput.json" "$out/" 2>/dev/null
