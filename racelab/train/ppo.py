@@ -11,7 +11,11 @@ checks it against rsl-rl's update step for step) with the bookkeeping kept on th
   with `torch.where` instead of a Python `if` on `kl_mean`;
 - the losses are summed as tensors and read back once per update, together with the learning rate;
 - the NaN check of observations and rewards is an on-device flag, read with the losses once per iteration
-  (`check_for_nan` of the runner is switched off when this class is used), raising the same error.
+  (`check_for_nan` of the runner is switched off when this class is used), raising the same error;
+- actions are sampled by `SyncFreeGaussianDistribution`: torch's `normal(mean, std)` checks `std >= 0`
+  with a host read at every call (each rollout step and each mini-batch); the same draw written as
+  `mean + std * randn_like(mean)` gives bit-identical samples from the same generator state, unchecked
+  (rsl-rl's distribution clamps std to at least 1e-6 anyway).
 
 Select it with `ppo.update: sync_free` (the default) or keep rsl-rl's own loop with `ppo.update: rsl_rl`.
 """
@@ -23,6 +27,16 @@ from itertools import chain
 import torch
 import torch.nn as nn
 from rsl_rl.algorithms import PPO
+from rsl_rl.modules.distribution import GaussianDistribution
+
+
+class SyncFreeGaussianDistribution(GaussianDistribution):
+    """rsl-rl's Gaussian action distribution, sampled without torch.normal's host-side `std >= 0` check."""
+
+    def sample(self) -> torch.Tensor:
+        d = self._distribution
+        with torch.no_grad():
+            return d.loc + d.scale * torch.randn_like(d.loc)
 
 
 def _adam(params, lr: torch.Tensor) -> torch.optim.Adam:

@@ -54,7 +54,9 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
             "hidden_dims": list(p.actor_hidden_dims),
             "activation": p.activation,
             "obs_normalization": p.obs_normalization,
-            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": p.init_noise_std},
+            "distribution_cfg": {"class_name": "racelab.train.ppo:SyncFreeGaussianDistribution"
+                                 if p.update == "sync_free" else "GaussianDistribution",
+                                 "init_std": p.init_noise_std},
         },
         "critic": {
             "class_name": "MLPModel",
