@@ -88,10 +88,29 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The checkpoint with the highest iteration in `run_dir`, if any."""
+    found = _checkpoints(run_dir)
+    return found[-1] if found else None
+
+
+def _checkpoints(run_dir: Path) -> list[Path]:
     found = [
         (int(m.group(1)), p) for p in run_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))
     ]
-    return max(found)[1] if found else None
+    return [p for _, p in sorted(found)]
+
+
+def _load_latest_readable(run_dir: Path) -> tuple[Path, dict]:
+    """The newest checkpoint that loads. A process killed while rsl-rl was writing one leaves a truncated
+    file; that one is renamed to `*.pt.corrupt` (kept for inspection) and the one before it is used."""
+    for path in reversed(_checkpoints(run_dir)):
+        try:
+            return path, torch.load(path, map_location="cpu", weights_only=False)
+        except Exception as exc:  # noqa: BLE001 - any unreadable file: fall back to the previous one
+            bad = path.with_name(path.name + ".corrupt")
+            path.replace(bad)
+            print(f"warning: {path.name} is unreadable ({type(exc).__name__}: {exc}); moved to {bad.name}, "
+                  "resuming from the checkpoint before it", flush=True)
+    raise FileNotFoundError(f"--resume: no readable model_<k>.pt checkpoint in {run_dir}")
 
 
 class CheckpointEvaluator:
@@ -300,7 +319,9 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
 
     start_iteration = 0
     if checkpoint is not None:
-        start_iteration = int(torch.load(checkpoint, map_location="cpu", weights_only=False)["iter"]) + 1
+        checkpoint, saved = _load_latest_readable(run_dir)
+        start_iteration = int(saved["iter"]) + 1
+        del saved
     env = RacingEnv(
         cfg.env,
         device=device,

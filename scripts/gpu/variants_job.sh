@@ -5,8 +5,10 @@
 # options, e.g.
 #   VARIANTS=$'time015 --seed 0 --set env.reward.w_time=-0.15\ntime025 --seed 0 --set env.reward.w_time=-0.25'
 # Runs live in ~/runs/<name> and resume from their last checkpoint when the next call comes on the same
-# warm machine (a call stops at 600 s). EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7
-# variants (one tar each, plus job.log, come back).
+# warm machine. TIME_LIMIT (seconds, default 480) stops the trainings still running by then (each keeps
+# its last checkpoint, every train.save_interval iterations) so that the evaluations and the tars still
+# come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
+# (one tar each, plus job.log, come back).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
 set -uo pipefail
 out=${OUT:-gpu-out}
@@ -14,6 +16,8 @@ mkdir -p "$out" "$HOME/runs"
 log=$out/job.log
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee -a "$log"
 names=()
+pids=()
+started=$(date +%s)
 while read -r name opts; do
   [ -z "$name" ] && continue
   names+=("$name")
@@ -27,8 +31,18 @@ while read -r name opts; do
           --eval-interval "${EVAL_INTERVAL:-100}" $opts)
   fi
   python3 -m racelab.cli "${args[@]}" >> "$run.log" 2>&1 &
+  pids+=($!)
 done <<< "${VARIANTS:?set VARIANTS (see the header)}"
-wait
+deadline=$((started + ${TIME_LIMIT:-480}))
+while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
+  alive=(); for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive+=("$p"); done
+  pids=("${alive[@]}")
+  [ ${#pids[@]} -gt 0 ] && sleep 5
+done
+if [ ${#pids[@]} -gt 0 ]; then
+  echo "TIME_LIMIT reached: stopping ${#pids[@]} training(s); the next call resumes them" | tee -a "$log"
+  kill "${pids[@]}" 2>/dev/null; wait
+fi
 for name in "${names[@]}"; do
   run=$HOME/runs/$name
   grep -E "^it .*(000|500)/|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"

@@ -111,3 +111,14 @@ def test_checkpoint_evaluation_keeps_the_best_and_leaves_training_unchanged(tmp_
     losses = [k for k in rows[0] if k.startswith("Loss/") and k != "Loss/learning_rate"]
     assert losses and [[r[k] for k in losses] for r in rows] == [[r[k] for k in losses] for r in base]
     assert plain["iterations"] == 4
+
+
+def test_resume_skips_a_checkpoint_truncated_by_a_kill(tmp_path):
+    """A run killed while a checkpoint was being written resumes from the one before it."""
+    run = tmp_path / "run"
+    train(tiny(3), run)
+    good = (run / "model_2.pt").read_bytes()
+    (run / "model_2.pt").write_bytes(good[: len(good) // 3])
+    summary = train(tiny(4), run, resume=True)
+    assert summary["start_iteration"] == 2
+    assert (run / "model_2.pt.corrupt").is_file() and latest_checkpoint(run).name == "model_3.pt"
