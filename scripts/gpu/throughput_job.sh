@@ -8,6 +8,7 @@
 #   (4) the seed's configuration trained alone for the full 1500 iterations (seed $SEED, default 2, no
 #       evaluations during training so that train.json's wall time is the training alone), then evaluated
 #       by the flying, race and robust protocols. Resumes ~/runs/timed-s$SEED on a warm machine.
+# SKIP_TESTS=1, SKIP_PROFILE=1 and SKIP_FULL=1 leave parts out.
 # Brings back job.log, tests.log, throughput.json, profile.json and timed-s$SEED.tar.
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && RACELAB_GIT_COMMIT=<sha> bash scripts/gpu/throughput_job.sh
 set -uo pipefail
@@ -26,7 +27,7 @@ if [ ! -f "$HOME/runs/throughput.json" ]; then
     --json "$HOME/runs/throughput.json" 2>&1 | grep -E "iteration |Error|error" | tee -a "$log"
 fi
 cp "$HOME/runs/throughput.json" "$out/" 2>/dev/null
-if [ ! -f "$HOME/runs/profile.json" ]; then
+if [ "${SKIP_PROFILE:-0}" != 1 ] && [ ! -f "$HOME/runs/profile.json" ]; then
   python3 benchmarks/profile_iteration.py --device cuda --envs 4096 --json "$HOME/runs/profile.json" 2>&1 \
     | grep -vE "USDT|Warp" | tee -a "$log"
 fi
