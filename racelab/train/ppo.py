@@ -39,7 +39,7 @@ class SyncFreeGaussianDistribution(GaussianDistribution):
             return d.loc + d.scale * torch.randn_like(d.loc)
 
 
-def _adam(params, lr: torch.Tensor) -> torch.optim.Adam:
+def _adam(params: list, lr: torch.Tensor) -> torch.optim.Adam:
     """Adam that takes its learning rate from a tensor on the parameters' device: one fused kernel where
     torch has it for the device, else the capturable multi-tensor version (which also accepts a tensor lr)."""
     try:
@@ -63,7 +63,7 @@ class SyncFreePPO(PPO):
         if self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward models only; use ppo.update: rsl_rl")
         self._lr = torch.tensor(float(learning_rate), dtype=torch.float32, device=self.device)
-        self.optimizer = _adam(chain(self.actor.parameters(), self.critic.parameters()), self._lr)
+        self.optimizer = _adam(list(chain(self.actor.parameters(), self.critic.parameters())), self._lr)
         self._nan_in = torch.zeros(2, dtype=torch.bool, device=self.device)  # observations, rewards
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
