@@ -50,7 +50,7 @@ def measure(env_class, update: str, device: str, envs: int, iterations: int) -> 
     finally:
         trainer.RacingEnv = original
     walls = [float(r["wall_s"]) for r in rows]
-    iteration = statistics.median(b - a for a, b in zip(walls[3:], walls[4:]))
+    iteration = statistics.median(b - a for a, b in zip(walls[3:], walls[4:], strict=False))
     rows = rows[3:]
     collect = statistics.median(float(r["collect_s"]) for r in rows)
     learn = statistics.median(float(r["learn_s"]) for r in rows)

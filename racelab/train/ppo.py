@@ -34,6 +34,7 @@ class SyncFreeGaussianDistribution(GaussianDistribution):
     """rsl-rl's Gaussian action distribution, sampled without torch.normal's host-side `std >= 0` check."""
 
     def sample(self) -> torch.Tensor:
+        """One draw per row: the same numbers torch.normal(mean, std) gives from this generator state."""
         d = self._distribution
         with torch.no_grad():
             return d.loc + d.scale * torch.randn_like(d.loc)
@@ -41,7 +42,8 @@ class SyncFreeGaussianDistribution(GaussianDistribution):
 
 def _adam(params: list, lr: torch.Tensor) -> torch.optim.Adam:
     """Adam that takes its learning rate from a tensor on the parameters' device: one fused kernel where
-    torch has it for the device, else the capturable multi-tensor version (which also accepts a tensor lr)."""
+    torch has it for the device, else the capturable multi-tensor version (which also accepts a tensor lr).
+    """
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
     except (RuntimeError, ValueError):
@@ -67,6 +69,7 @@ class SyncFreePPO(PPO):
         self._nan_in = torch.zeros(2, dtype=torch.bool, device=self.device)  # observations, rewards
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
+        """rsl-rl's step bookkeeping, plus the on-device NaN flags of the observations and rewards."""
         for tensor in obs.values():
             self._nan_in[0] |= torch.isnan(tensor).any()
         self._nan_in[1] |= torch.isnan(rewards).any()
@@ -82,6 +85,7 @@ class SyncFreePPO(PPO):
         lr.copy_(new)
 
     def update(self) -> dict[str, float]:
+        """rsl-rl's PPO update (same mini-batches, losses, clipping and learning-rate rule), sync-free."""
         sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy
         generator = self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs)
         adaptive = self.desired_kl is not None and self.schedule == "adaptive"
@@ -146,6 +150,7 @@ class SyncFreePPO(PPO):
         return {"value": float(host[0]), "surrogate": float(host[1]), "entropy": float(host[2])}
 
     def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """rsl-rl's load, then the loaded learning rate back into the device tensor the optimizer reads."""
         loaded = super().load(loaded_dict, load_cfg, strict)
         # A checkpoint stores the learning rate as a number (rsl-rl's own PPO wrote it): back into the tensor.
         for group in self.optimizer.param_groups:

@@ -101,7 +101,8 @@ def _checkpoints(run_dir: Path) -> list[Path]:
 
 def _load_latest_readable(run_dir: Path) -> tuple[Path, dict]:
     """The newest checkpoint that loads. A process killed while rsl-rl was writing one leaves a truncated
-    file; that one is renamed to `*.pt.corrupt` (kept for inspection) and the one before it is used."""
+    file; that one is renamed to `*.pt.corrupt` (kept for inspection) and the one before it is used.
+    """
     for path in reversed(_checkpoints(run_dir)):
         try:
             return path, torch.load(path, map_location="cpu", weights_only=False)
@@ -195,7 +196,8 @@ class _ProgressLogger:
         """rsl-rl's per-step bookkeeping without its host sync: rsl-rl moves the returns and lengths of the
         episodes that ended to the host at every step (`nonzero` + `.cpu()`); here they stay on the device
         (NaN where no episode ended) and reach its 100-episode buffers in one copy per iteration, in the
-        same order, so the logged means are the same."""
+        same order, so the logged means are the same.
+        """
         inner = self.inner
         if not self.defer_episode_sync or intrinsic_rewards is not None or inner.writer is None:
             return inner.process_env_step(rewards, dones, extras, intrinsic_rewards)

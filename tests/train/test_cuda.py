@@ -55,6 +55,6 @@ def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
         cfg.train.device = device
         train(cfg, tmp_path / update)
         rows[update] = list(csv.DictReader((tmp_path / update / "metrics.csv").open()))
-    for ref, new in zip(rows["rsl_rl"], rows["sync_free"]):
+    for ref, new in zip(rows["rsl_rl"], rows["sync_free"], strict=True):
         for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key

@@ -39,7 +39,7 @@ def test_same_training_as_rsl_rl_ppo(tmp_path):
     assert all(r["mean_reward"] != "" and r["mean_episode_length"] != "" for r in rows["sync_free"])
     rates = [float(r["learning_rate"]) for r in rows["rsl_rl"]]
     assert len(set(rates)) > 1, "the adaptive schedule should have moved the learning rate"
-    for ref, new in zip(rows["rsl_rl"], rows["sync_free"]):
+    for ref, new in zip(rows["rsl_rl"], rows["sync_free"], strict=True):
         for key in ("Loss/value", "Loss/surrogate", "Loss/entropy", "learning_rate", "mean_reward",
                     "mean_episode_length", "Episode/gates_passed"):
             if ref.get(key, "") == "":
