@@ -68,8 +68,8 @@ def test_resume_across_update_loops(tmp_path):
     assert len(list(csv.DictReader((run / "metrics.csv").open()))) == 4
 
 
-def test_nan_from_the_environment_is_reported(tmp_path):
-    """The NaN check is deferred to the end of the rollout but still raises, naming what held the NaN."""
+def _tiny_parts():
+    """4 environments, 3-D observations, 2 actions, 2 steps per rollout: rsl-rl's models and storage."""
     from rsl_rl.models import MLPModel
     from rsl_rl.storage import RolloutStorage
 
@@ -79,6 +79,12 @@ def test_nan_from_the_environment_is_reported(tmp_path):
                      distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
     critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[8])
     storage = RolloutStorage("rl", 4, 2, obs, [2], "cpu")
+    return obs, actor, critic, storage
+
+
+def test_nan_from_the_environment_is_reported(tmp_path):
+    """The NaN check is deferred to the end of the rollout but still raises, naming what held the NaN."""
+    obs, actor, critic, storage = _tiny_parts()
     alg = SyncFreePPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=1)
     for step in range(2):
         alg.act(obs)
@@ -92,14 +98,6 @@ def test_nan_from_the_environment_is_reported(tmp_path):
 
 
 def test_rejects_what_it_does_not_implement():
-    from rsl_rl.models import MLPModel
-    from rsl_rl.storage import RolloutStorage
-
-    obs = TensorDict({"policy": torch.zeros(4, 3)}, batch_size=[4])
-    groups = {"actor": ["policy"], "critic": ["policy"]}
-    actor = MLPModel(obs, groups, "actor", 2, hidden_dims=[8],
-                     distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0})
-    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[8])
-    storage = RolloutStorage("rl", 4, 2, obs, [2], "cpu")
+    _, actor, critic, storage = _tiny_parts()
     with pytest.raises(ValueError, match="use ppo.update: rsl_rl"):
         SyncFreePPO(actor, critic, storage, optimizer="sgd")
