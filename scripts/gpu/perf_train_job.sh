@@ -4,8 +4,9 @@
 # in SEEDS, concurrently (each run is launch-bound, so they share the GPU well), then evaluated by the
 # flying, race and robust protocols. Resumes ~/runs/powerloop-s<seed> when an earlier call on the same warm
 # machine was cut off. Brings back: throughput.json, job.log and one powerloop-s<seed>.tar per seed
-# (policy.pt, config.yaml, metrics.csv, train.json, eval.json, the last checkpoint; with EVAL_INTERVAL
-# (default 100) also policy_best.pt and best.json, the best of the evaluations during training).
+# (scripts/gpu/pack_run.sh: policy.pt, config.yaml, metrics.csv, train.json, eval.json with the flown
+# trajectories, the last checkpoint; with EVAL_INTERVAL (default 100) also policy_best.pt and best.json, the
+# best of the evaluations during training). Evaluations by scripts/gpu/eval_run.sh. DEVICE (default cuda).
 # CONFIG=<experiment YAML> trains another experiment (default experiments/racing.yaml).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && SEEDS="0 1" bash scripts/gpu/perf_train_job.sh
 set -uo pipefail
@@ -22,9 +23,9 @@ for seed in ${SEEDS:-0}; do
   run=$HOME/runs/powerloop-s$seed
   if [ -f "$run/train.json" ]; then continue; fi
   if ls "$run"/model_*.pt >/dev/null 2>&1; then
-    args=(train --resume "$run" --device cuda)
+    args=(train --resume "$run" --device "${DEVICE:-cuda}")
   else
-    args=(train --config "${CONFIG:-experiments/racing.yaml}" --device cuda --seed "$seed" --run-dir "$run"
+    args=(train --config "${CONFIG:-experiments/racing.yaml}" --device "${DEVICE:-cuda}" --seed "$seed" --run-dir "$run"
           --eval-interval "${EVAL_INTERVAL:-100}")
   fi
   python3 -m racelab.cli "${args[@]}" > "$HOME/runs/train-s$seed.log" 2>&1 &
@@ -35,22 +36,9 @@ for seed in ${SEEDS:-0}; do
   grep -E "^it .*(000|500)/|resuming|Error|error" "$HOME/runs/train-s$seed.log" | tail -5 | sed "s/^/s$seed: /" | tee -a "$log"
   cp "$HOME/runs/train-s$seed.log" "$run/train.log" 2>/dev/null
   if [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
-    for p in flying race robust; do
-      python3 -m racelab.cli eval "$run" --protocol $p --device cuda --json > "$run/eval-$p.json" 2>>"$log"
-    done
-    python3 - "$run" <<'PY'
-import json, sys, pathlib
-run = pathlib.Path(sys.argv[1])
-ev = {p: json.loads((run / f"eval-{p}.json").read_text() or "{}") for p in ("flying", "race", "robust")}
-for r in ev.values():
-    r.pop("per_env_three_lap_s", None)
-(run / "eval.json").write_text(json.dumps(ev, indent=2))
-PY
+    bash scripts/gpu/eval_run.sh "$run" policy.pt >/dev/null
   fi
-  last=$(ls "$run"/model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
-  files=(); for f in policy.pt policy_best.pt best.json config.yaml metrics.csv train.json train.log eval.json; do [ -f "$run/$f" ] && files+=("$f"); done
-  [ -n "$last" ] && files+=("$(basename "$last")")
-  tar -C "$run" -cf "$out/powerloop-s$seed.tar" "${files[@]}"
+  bash scripts/gpu/pack_run.sh "$run" "$out/powerloop-s$seed.tar"
   python3 - "$run" "$seed" <<'PY' | tee -a "$log"
 import json, sys, pathlib
 run, seed = pathlib.Path(sys.argv[1]), sys.argv[2]
