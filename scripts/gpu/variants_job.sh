@@ -38,14 +38,19 @@ if [ ${#pids[@]} -gt 0 ]; then
   echo "TIME_LIMIT reached: stopping ${#pids[@]} training(s); the next call resumes them" | tee -a "$log"
   kill "${pids[@]}" 2>/dev/null; wait
 fi
+# Each variant's evaluations and tar run at the same time as the others' (an evaluation, like a training,
+# is launch-bound: run one after the other, six policies x three protocols took most of a call).
 for name in "${names[@]}"; do
   run=$HOME/runs/$name
   grep -E "^it .*(000|500)/|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
   cp "$run.log" "$run/train.log" 2>/dev/null
-  if [ -f "$run/train.json" ]; then
-    [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
-    [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
-      bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
-  fi
-  bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
+  (
+    if [ -f "$run/train.json" ]; then
+      [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
+      [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
+        bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
+    fi
+    bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
+  ) &
 done
+wait
