@@ -207,6 +207,7 @@ class _ProgressLogger:
         self.first_it: int | None = None
         self.env_steps = 0
         self.fieldnames: list[str] | None = None
+        self.purge_step: int | None = None  # set by resume_at
         self._ended: list[torch.Tensor] = []
         if self.csv_path.exists():
             with self.csv_path.open() as f:
@@ -220,6 +221,7 @@ class _ProgressLogger:
         last checkpoint are dropped, since those iterations are trained again, and the wall time and env
         steps go on from the last row kept, so both columns stay cumulative over the whole run.
         """
+        self.purge_step = iteration
         rows = self._read_rows()
         kept = [r for r in rows if int(r["iteration"]) < iteration]
         if len(kept) < len(rows):
@@ -227,6 +229,19 @@ class _ProgressLogger:
         if kept:
             self.wall_offset = float(kept[-1]["wall_s"] or 0.0)
             self.env_steps = int(float(kept[-1]["env_steps"] or 0))
+
+    def init_logging_writer(self) -> None:
+        """rsl-rl's writer; on a resume, a TensorBoard writer that purges the stopped run's events from the
+        resume iteration on, so that the iterations trained again are not shown twice (the same rule as
+        metrics.csv's in `resume_at`).
+        """
+        from torch.utils.tensorboard import SummaryWriter
+
+        inner = self.inner
+        inner.init_logging_writer()
+        if self.purge_step is not None and type(inner.writer) is SummaryWriter:
+            inner.writer.close()
+            inner.writer = SummaryWriter(log_dir=inner.log_dir, flush_secs=10, purge_step=self.purge_step)
 
     def process_env_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict,
                          intrinsic_rewards: torch.Tensor | None = None) -> None:

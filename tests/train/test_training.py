@@ -163,3 +163,10 @@ def test_resume_drops_the_rows_after_the_last_checkpoint(tmp_path):
     assert steps == [8 * 8 * (i + 1) for i in range(5)]
     walls = [float(r["wall_s"]) for r in rows]
     assert walls == sorted(walls)
+    # TensorBoard hides the stopped run's events from iteration 3 on (the purge of the resumed writer).
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run))
+    events.Reload()
+    loss_tag = next(tag for tag in events.Tags()["scalars"] if tag.startswith("Loss/"))
+    assert [e.step for e in events.Scalars(loss_tag)] == [0, 1, 2, 3, 4]
