@@ -23,7 +23,7 @@ import re
 import statistics
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -41,18 +41,27 @@ def seed_everything(seed: int) -> None:
         torch.cuda.manual_seed_all(seed)
 
 
-# ppo.update → (algorithm class, action distribution class, whether rsl-rl checks for NaN at every step).
+class _UpdateLoop(NamedTuple):
+    """What one `ppo.update` choice sets in rsl-rl-lib."""
+
+    algorithm: str  # the algorithm class
+    distribution: str  # the action distribution class
+    check_for_nan: bool  # whether rsl-rl checks the actions for NaN at every step (a host read each)
+    defer_episode_sync: bool  # whether _ProgressLogger reads the ended episodes once per iteration
+
+
 # SyncFreePPO checks for NaN on the device and reads the flag once per iteration.
 _UPDATE_LOOPS = {
-    "sync_free": ("racelab.train.ppo:SyncFreePPO", "racelab.train.ppo:SyncFreeGaussianDistribution", False),
-    "rsl_rl": ("PPO", "GaussianDistribution", True),
+    "sync_free": _UpdateLoop("racelab.train.ppo:SyncFreePPO", "racelab.train.ppo:SyncFreeGaussianDistribution",
+                             check_for_nan=False, defer_episode_sync=True),
+    "rsl_rl": _UpdateLoop("PPO", "GaussianDistribution", check_for_nan=True, defer_episode_sync=False),
 }
 
 
 def runner_config(cfg: RaceConfig) -> dict[str, Any]:
     """The rsl-rl-lib 5.x runner dictionary for `cfg` (a fresh dict: the runner edits it in place)."""
     p = cfg.ppo
-    algorithm, distribution, check_for_nan = _UPDATE_LOOPS[p.update]
+    loop = _UPDATE_LOOPS[p.update]
     critic_groups = ["policy", "privileged"] if cfg.env.privileged_critic else ["policy"]
     return {
         "num_steps_per_env": p.num_steps_per_env,
@@ -63,7 +72,7 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
             "hidden_dims": list(p.actor_hidden_dims),
             "activation": p.activation,
             "obs_normalization": p.obs_normalization,
-            "distribution_cfg": {"class_name": distribution, "init_std": p.init_noise_std},
+            "distribution_cfg": {"class_name": loop.distribution, "init_std": p.init_noise_std},
         },
         "critic": {
             "class_name": "MLPModel",
@@ -72,7 +81,7 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
             "obs_normalization": p.obs_normalization,
         },
         "algorithm": {
-            "class_name": algorithm,
+            "class_name": loop.algorithm,
             "learning_rate": p.learning_rate,
             "schedule": p.schedule,
             "desired_kl": p.desired_kl,
@@ -88,7 +97,7 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
         },
         "logger": "tensorboard",
         "run_name": cfg.name,
-        "check_for_nan": check_for_nan,
+        "check_for_nan": loop.check_for_nan,
     }
 
 
@@ -105,7 +114,7 @@ def make_runner(env: RacingEnv, cfg: RaceConfig, run_dir: Path, *, evaluate: boo
     runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
     evaluator = CheckpointEvaluator(runner, run_dir, cfg) if evaluate and cfg.train.eval_interval > 0 else None
     runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, evaluator,
-                                    defer_episode_sync=cfg.ppo.update == "sync_free")
+                                    defer_episode_sync=_UPDATE_LOOPS[cfg.ppo.update].defer_episode_sync)
     return runner
 
 
