@@ -114,12 +114,18 @@ def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: fl
 
 
 def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.Generator) -> None:
-    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place."""
+    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place.
+
+    The factors are drawn by `generator` on the CPU and then copied to the simulator's device: torch's CUDA
+    generator draws other numbers than its CPU generator from the same seed, and the same seed must give
+    the same vehicles on every device (a robust evaluation on the CPU reproduces the GPU's; the CUDA task
+    kernels are tested against the CPU's). It runs once per environment set, so the copy costs nothing.
+    """
     n, dev = sim.num_envs, sim.device
     v = sim.vehicle
 
     def factor(r) -> torch.Tensor:
-        return r.low + (r.high - r.low) * torch.rand(n, generator=generator, device=dev)
+        return (r.low + (r.high - r.low) * torch.rand(n, generator=generator)).to(dev)
 
     p = sim.params
     p.thrust_to_weight.copy_(v.thrust_to_weight * factor(cfg.thrust_to_weight))
@@ -160,14 +166,15 @@ class RacingTaskBase:
         self.device = self.sim.device  # cuda → cuda:N
         self.dt = self.sim.policy_dt
         self.max_episode_length = int(round(cfg.termination.episode_length_s / self.dt))
-        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)  # the torch task layer's resets
+        self.params_generator = torch.Generator().manual_seed(seed)  # on the CPU: see sample_env_params
         self.total_iterations = total_iterations
         self.num_steps_per_env = num_steps_per_env
         self.start_iteration = start_iteration
         self.race_starts_only = race_starts_only
         self.common_step_counter = 0
         if cfg.randomization.enabled:
-            sample_env_params(self.sim, cfg.randomization, self.generator)
+            sample_env_params(self.sim, cfg.randomization, self.params_generator)
 
         track = self.sim.track
         self.num_gates = track.num_gates

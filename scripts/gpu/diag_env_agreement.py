@@ -1,11 +1,15 @@
-"""Where the CUDA task kernels and the CPU's part (tests/train/test_cuda.py's first test, step by step):
-for each step, the environments whose observations differ beyond the test's tolerance, with their height,
+"""Where the CUDA task kernels and the CPU's part, step by step (tests/train/test_cuda.py's first test).
+
+For each step: the environments whose observations differ beyond the test's tolerance, with their height,
 ground contact, steps since reset and reset kind on the CPU, and the largest difference per observation
-block (velocity 0-2, attitude 3-11, current gate 12-23, next gate 24-35).
-    python3 scripts/gpu/diag_env_agreement.py
+block (velocity 0-2, attitude 3-11, current gate 12-23, next gate 24-35). `--no-randomization` turns the
+table-IV draws off (before sample_env_params drew on the CPU, they were the whole difference).
+    python3 scripts/gpu/diag_env_agreement.py [--no-randomization]
 """
 
 from __future__ import annotations
+
+import sys
 
 import torch
 
@@ -15,6 +19,7 @@ from racelab.tasks import RacingEnv
 cfg = RaceConfig().env
 cfg.num_envs = 512
 cfg.termination.episode_length_s = 0.2
+cfg.randomization.enabled = "--no-randomization" not in sys.argv
 envs = {d: RacingEnv(cfg, device=d, seed=3, total_iterations=100, start_iteration=60) for d in ("cpu", "cuda")}
 g = torch.Generator().manual_seed(0)
 blocks = {"vel": slice(0, 3), "att": slice(3, 12), "gate": slice(12, 24), "next": slice(24, 36)}
