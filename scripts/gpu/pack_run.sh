@@ -9,6 +9,7 @@ for f in policy.pt policy_best.pt best.json config.yaml metrics.csv train.json t
          eval.json eval-best.json eval-flying.npz eval-race.npz eval-best-flying.npz eval.err; do
   [ -f "$run/$f" ] && files+=("$f")
 done
-last=$(ls "$run"/model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
-[ -n "$last" ] && files+=("$(basename "$last")")
+# The highest iteration by number, on the file names alone (a run name may hold "_" too).
+last=$(cd "$run" && ls model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1)
+[ -n "$last" ] && files+=("$last")
 [ ${#files[@]} -gt 0 ] && tar -C "$run" -cf "$2" "${files[@]}"
