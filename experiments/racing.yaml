@@ -120,9 +120,10 @@ ppo:
   - 128
   activation: elu
   init_noise_std: 1.0
-  obs_normalization: true
+  obs_normalization: false
 train:
   iterations: 1500
   seed: 0
   device: cpu
   save_interval: 100
+  random_episode_clock: true

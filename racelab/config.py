@@ -198,7 +198,11 @@ class PPOConfig(_Model):
     critic_hidden_dims: list[int] = Field(default_factory=lambda: [512, 256, 128, 128])
     activation: str = "elu"
     init_noise_std: float = Field(1.0, gt=0)
-    obs_normalization: bool = Field(True, description="Running mean/std normaliser on observations.")
+    obs_normalization: bool = Field(
+        False, description="rsl-rl's running mean/std normaliser on the actor's and the critic's observations. "
+        "Off, as in the public runner configurations of the course's template (empirical_normalization = False); "
+        "table V does not name it. On: 20.30-20.78 s, off: 16.28-16.52 s (docs/RESULTS.md)."
+    )
     update: Literal["sync_free", "rsl_rl"] = Field(
         "sync_free", description="PPO update loop: sync_free = racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with "
         "the learning rate, losses and NaN check kept on the device: no host sync per mini-batch or step); "
@@ -221,7 +225,7 @@ class TrainConfig(_Model):
     eval_protocol: Literal["flying", "race", "robust"] = Field("robust", description="Protocol of those evaluations.")
     eval_envs: int = Field(64, ge=1, le=4096, description="Environments per evaluation during training.")
     random_episode_clock: bool = Field(
-        False, description="Start a fresh run's episode clocks at random values (rsl-rl's init_at_random_ep_len, "
+        True, description="Start a fresh run's episode clocks at random values (rsl-rl's init_at_random_ep_len, "
         "as Isaac Lab's train.py does) so that the first time-outs are not all in the same iteration. "
         "A resumed run always does this."
     )

@@ -1,12 +1,14 @@
-"""Plot a run's training curve (metrics.csv) into a PNG: gates per episode, death rate, mean reward.
+"""Plot training curves (metrics.csv) into a PNG: gates per episode, death rate, mean reward.
 
-Usage: python scripts/plot_training.py RUN/metrics.csv OUT.png
+Usage: python scripts/plot_training.py RUN/metrics.csv[=LABEL] [MORE/metrics.csv[=LABEL] ...] OUT.png
+(several runs share the axes, one colour each, labelled by LABEL or by their folder's name).
 """
 
 from __future__ import annotations
 
 import csv
 import sys
+from pathlib import Path
 
 import matplotlib
 
@@ -14,17 +16,28 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 
-def main(metrics: str, out: str) -> None:
-    """Read metrics.csv (the last row of each iteration wins: a resumed run repeats some) and plot."""
+def read_rows(metrics: str) -> dict[int, dict[str, str]]:
+    """metrics.csv by iteration (the last row of each iteration wins: a resumed run repeats some)."""
     rows: dict[int, dict[str, str]] = {}
-    for row in csv.DictReader(open(metrics)):
-        rows[int(row["iteration"])] = row
-    its = sorted(rows)
+    with open(metrics) as f:
+        for row in csv.DictReader(f):
+            rows[int(row["iteration"])] = row
+    return rows
 
-    def series(key: str) -> tuple[list[int], list[float]]:
-        pts = [(i, float(rows[i][key])) for i in its if rows[i].get(key) not in (None, "")]
-        return [p[0] for p in pts], [p[1] for p in pts]
 
+def series(rows: dict[int, dict[str, str]], key: str) -> tuple[list[int], list[float]]:
+    """The iterations that logged `key`, and its values."""
+    pts = [(i, float(rows[i][key])) for i in sorted(rows) if rows[i].get(key) not in (None, "")]
+    return [p[0] for p in pts], [p[1] for p in pts]
+
+
+def main(runs: list[str], out: str) -> None:
+    """Plot each RUN/metrics.csv[=LABEL] of `runs` on the same three axes."""
+    curves = []
+    for arg in runs:
+        path, _, label = arg.partition("=")
+        curves.append((label or Path(path).parent.name, read_rows(path)))
+    last = max(max(rows) for _, rows in curves)
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for ax, key, label in zip(
         axes,
@@ -32,19 +45,21 @@ def main(metrics: str, out: str) -> None:
         ("gates passed per episode", "death rate of ended episodes", "mean episode reward"),
         strict=True,
     ):
-        x, y = series(key)
-        ax.plot(x, y, lw=0.8)
+        for name, rows in curves:
+            ax.plot(*series(rows, key), lw=0.8, label=name if len(curves) > 1 else None)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     for ax in axes:
         for k, until in enumerate((0.05, 0.12, 0.25, 0.50)):
-            ax.axvline(until * max(its), color="grey", lw=0.5, ls="--", label="curriculum stage" if k == 0 else None)
-    axes[0].legend(loc="upper left")
+            ax.axvline(until * last, color="grey", lw=0.5, ls="--", label="curriculum stage" if k == 0 else None)
+    axes[0].legend(loc="lower right", fontsize=8)
     axes[-1].set_xlabel("PPO iteration")
-    fig.suptitle("powerloop, seed configuration (experiments/racing.yaml), 4096 envs")
+    fig.suptitle("powerloop, experiments/racing.yaml, 4096 envs")
     fig.tight_layout()
     fig.savefig(out, dpi=110)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], sys.argv[2])
+    if len(sys.argv) < 3:
+        sys.exit(__doc__)
+    main(sys.argv[1:-1], sys.argv[-1])

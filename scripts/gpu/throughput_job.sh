@@ -9,7 +9,7 @@
 #       evaluations during training so that train.json's wall time is the training alone), then evaluated
 #       by the flying, race and robust protocols. Resumes ~/runs/timed-s$SEED on a warm machine.
 # SKIP_TESTS=1, SKIP_PROFILE=1 and SKIP_FULL=1 leave parts out. TRAIN_ARGS adds `platform train` options
-# to a fresh full run (e.g. "--set train.random_episode_clock=true"; a resumed one keeps its config.yaml).
+# to a fresh full run (e.g. "--set env.reward.w_time=-0.15"; a resumed one keeps its config.yaml).
 # TIME_LIMIT (seconds from this script's start, default 480: staging before it and the evaluation after
 # the deadline need the rest of the call's 600 s) stops the full run in time for its evaluation and tar;
 # the next call on a warm machine resumes it. Its wall time is then in two parts: train.json has the last

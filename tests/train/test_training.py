@@ -126,7 +126,7 @@ def test_resume_skips_a_checkpoint_truncated_by_a_kill(tmp_path):
 
 def test_random_episode_clock_spreads_a_fresh_runs_clocks(tmp_path, monkeypatch):
     """train.random_episode_clock: the fresh run's episodes start at spread clock values (rsl-rl draws them
-    in learn()); by default a fresh run starts them all at zero."""
+    in learn()); switched off, a fresh run starts them all at zero."""
     from rsl_rl.runners import OnPolicyRunner
 
     clocks = []
@@ -140,6 +140,7 @@ def test_random_episode_clock_spreads_a_fresh_runs_clocks(tmp_path, monkeypatch)
     monkeypatch.setattr(OnPolicyRunner, "learn", learn)
     cfg = tiny(1)
     cfg.env.num_envs = 64
+    cfg.train.random_episode_clock = False
     train(cfg, tmp_path / "fixed")
     cfg.train.random_episode_clock = True
     train(cfg, tmp_path / "random")

@@ -121,9 +121,14 @@ ppo:
   - 128
   activation: elu
   init_noise_std: 1.0
-  obs_normalization: true
+  obs_normalization: false
+  update: sync_free
 train:
   iterations: 1500
   seed: 0
   device: cuda
-  save_interval: 100
+  save_interval: 50
+  eval_interval: 250
+  eval_protocol: robust
+  eval_envs: 64
+  random_episode_clock: true
