@@ -38,8 +38,12 @@ def summarise(prof, wall: float) -> dict:
     launches = sum(e.count for e in events if e.key in ("cudaLaunchKernel", "cuLaunchKernel", "cudaGraphLaunch",
                                                           "cuLaunchKernelEx", "cudaLaunchKernelExC"))
     syncs = sum(e.count for e in events if any(e.key.startswith(s) for s in SYNC_NAMES))
-    ops = sorted((e for e in events if e.key.startswith("aten::")), key=lambda e: -e.self_cpu_time_total)[:12]
+    aten = [e for e in events if e.key.startswith("aten::")]
+    ops = sorted(aten, key=lambda e: -e.self_cpu_time_total)[:12]
+    # aten calls (nested ones included) are what the host dispatches; on a CPU, where nothing is launched,
+    # their count is the device-independent part of the picture.
     return {"wall_ms": wall * 1e3, "gpu_kernel_ms": gpu_us / 1e3, "kernel_launches": launches, "host_syncs": syncs,
+            "aten_calls": sum(e.count for e in aten),
             "top_host_ops": [{"op": e.key, "count": e.count, "self_cpu_ms": e.self_cpu_time_total / 1e3}
                              for e in ops]}
 
@@ -101,7 +105,8 @@ def profile_phases(args, update: str) -> dict:
         out[phase] = summarise(prof, wall)
         s = out[phase]
         print(f"{phase:8s} wall {s['wall_ms']:7.1f} ms  GPU kernels {s['gpu_kernel_ms']:7.1f} ms  "
-              f"launches {s['kernel_launches']:6d}  host syncs {s['host_syncs']:5d}", flush=True)
+              f"launches {s['kernel_launches']:6d}  host syncs {s['host_syncs']:5d}  aten calls {s['aten_calls']:6d}",
+              flush=True)
         for op in s["top_host_ops"][:6]:
             print(f"    {op['op']:32s} ×{op['count']:5d}  {op['self_cpu_ms']:7.1f} ms host")
     return out
