@@ -1,12 +1,13 @@
 """Plot training curves (metrics.csv) into a PNG: gates per episode, death rate, mean reward.
 
-Usage: python scripts/plot_training.py RUN/metrics.csv[=LABEL] [MORE/metrics.csv[=LABEL] ...] OUT.png
+Usage: python scripts/plot_training.py RUN/metrics.csv[=LABEL] [MORE/metrics.csv[.gz][=LABEL] ...] OUT.png
 (several runs share the axes, one colour each, labelled by LABEL or by their folder's name).
 """
 
 from __future__ import annotations
 
 import csv
+import gzip
 import sys
 from pathlib import Path
 
@@ -19,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 def read_rows(metrics: str) -> dict[int, dict[str, str]]:
     """metrics.csv by iteration (the last row of each iteration wins: a resumed run repeats some)."""
     rows: dict[int, dict[str, str]] = {}
-    with open(metrics) as f:
+    with (gzip.open(metrics, "rt") if metrics.endswith(".gz") else open(metrics)) as f:
         for row in csv.DictReader(f):
             rows[int(row["iteration"])] = row
     return rows
