@@ -1,0 +1,43 @@
+"""scripts/plot_training.py: one run or several (plain and gzipped metrics.csv) into one PNG."""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _write_metrics(path: Path, gates: list[float]) -> None:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "wt", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["iteration", "Episode/gates_passed", "Episode/death_rate", "mean_reward"])
+        w.writeheader()
+        for i, g in enumerate(gates):
+            w.writerow({"iteration": i, "Episode/gates_passed": g, "Episode/death_rate": "", "mean_reward": 10 * g})
+        # a resumed run repeats an iteration: the last row wins
+        w.writerow({"iteration": 0, "Episode/gates_passed": 5.0, "Episode/death_rate": 0.5, "mean_reward": 1.0})
+
+
+def test_plots_several_runs_and_reads_the_last_row_of_each_iteration(tmp_path):
+    sys.path.insert(0, str(ROOT / "scripts"))
+    try:
+        import plot_training
+    finally:
+        sys.path.pop(0)
+    a, b = tmp_path / "a" / "metrics.csv", tmp_path / "b" / "metrics.csv.gz"
+    a.parent.mkdir(), b.parent.mkdir()
+    _write_metrics(a, [0.0, 1.0, 2.0])
+    _write_metrics(b, [0.0, 3.0])
+    rows = plot_training.read_rows(str(b))
+    assert plot_training.series(rows, "Episode/gates_passed") == ([0, 1], [5.0, 3.0])
+    assert plot_training.series(rows, "Episode/death_rate") == ([0], [0.5])  # empty cells are skipped
+    out = tmp_path / "curves.png"
+    subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training.py"), f"{a}=first run", str(b), str(out)],
+                   check=True, capture_output=True)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    usage = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training.py")], capture_output=True, text=True)
+    assert usage.returncode != 0 and "Usage" in usage.stderr
