@@ -68,6 +68,14 @@ class LapTimer:
         t = (self.pass_steps[:, self.laps_passes] - self.pass_steps[:, 0]).float() * self.dt
         return torch.where(done, t, torch.nan)
 
+    def lap_times(self) -> torch.Tensor:
+        """The three flying laps one by one per env [s], shape (num_envs, 3): from the pass of gate 0 to its
+        next pass; NaN where that lap was not completed. Their sum is `flying_times`.
+        """
+        marks = self.pass_steps[:, :: self.num_gates]  # passes 1, N+1, 2N+1, 3N+1: gate 0 each time
+        done = marks[:, 1:] >= 0
+        return torch.where(done, (marks[:, 1:] - marks[:, :-1]).float() * self.dt, torch.nan)
+
     def race_times(self) -> torch.Tensor:
         """Race from the start per env [s]: the step of pass 3N; NaN where not completed."""
         done = self.pass_steps[:, self.laps_passes - 1] >= 0
@@ -93,6 +101,7 @@ class EvalResult:
     device: str = "cpu"
     steps: int = 0
     trajectories: str | None = None
+    lap_times_s: list[float | None] = field(default_factory=list)  # laps 1-3, mean over the successful envs
     per_env_three_lap_s: list[float | None] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -172,6 +181,8 @@ def evaluate(
     race = timer.race_times()
     ok = ~torch.isnan(flying) & ~timer.died
     times = _finite(torch.where(ok, flying, torch.nan))
+    laps = timer.lap_times()[ok]
+    lap_means = [float(v) for v in laps.mean(dim=0).tolist()] if len(laps) else [None, None, None]
     result = EvalResult(
         protocol=protocol,
         three_lap_time_s=statistics.mean(times) if times else None,
@@ -187,6 +198,7 @@ def evaluate(
         policy=str(policy_path),
         device=str(env.device),
         steps=timer.step_index,
+        lap_times_s=lap_means,
         per_env_three_lap_s=[None if v != v else float(v) for v in flying.tolist()][:100],
     )
     if trajectory_path is not None:
@@ -215,6 +227,9 @@ def format_table(r: EvalResult) -> str:
     ]
     if r.num_envs > 1:
         rows += [("  median / best", f"{s(r.three_lap_time_median_s)} / {s(r.three_lap_time_best_s)}")]
+    if r.lap_times_s and None not in r.lap_times_s:
+        rows += [("  laps 1 / 2 / 3", " / ".join(f"{v:.2f}" for v in r.lap_times_s) + " s"
+                  + (" mean" if r.num_envs > 1 else ""))]
     rows += [
         ("race from the start", s(r.race_time_s)),
         ("success rate", f"{100 * r.success_rate:.1f} %"),

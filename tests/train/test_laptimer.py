@@ -32,6 +32,20 @@ def test_flying_and_race_times_of_a_scripted_flight():
     assert float(timer.flying_times()[0]) == pytest.approx(21 * 0.8)
     # Race from the start: the 21st pass at step 50 + 20·40 = 850.
     assert float(timer.race_times()[0]) == pytest.approx(850 * DT)
+    # Lap by lap: 7 intervals each, gate 0 to gate 0.
+    assert timer.lap_times()[0].tolist() == pytest.approx([7 * 0.8] * 3)
+
+
+def test_lap_times_of_uneven_laps_and_an_unfinished_one():
+    gates = 3
+    timer = LapTimer(2, gates, DT)
+    # env 0: gate-0 passes at steps 10, 40, 60, 100 (laps of 30, 20 and 40 steps); env 1 stops after two laps.
+    passes = ({10, 20, 30, 40, 50, 55, 60, 80, 90, 100}, {10, 20, 30, 40, 50, 55, 60, 70})
+    feed(timer, [([s in passes[0], s in passes[1]], [False, False], [False, False]) for s in range(1, 120)])
+    laps = timer.lap_times()
+    assert laps[0].tolist() == pytest.approx([30 * DT, 20 * DT, 40 * DT])
+    assert float(laps[0].sum()) == pytest.approx(float(timer.flying_times()[0]))
+    assert laps[1, :2].tolist() == pytest.approx([30 * DT, 20 * DT]) and math.isnan(float(laps[1, 2]))
 
 
 def test_incomplete_laps_are_nan_and_later_episodes_are_ignored():
