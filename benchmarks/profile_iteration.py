@@ -1,7 +1,7 @@
 """Where a training iteration's time goes: torch profiler over one rollout and one PPO update of rsl-rl's
 OnPolicyRunner on RacingEnv (the seed's configuration), after a few warm-up iterations.
 
-    python benchmarks/profile_iteration.py --device cuda --envs 4096 [--update sync_free,rsl_rl] [--json F]
+    python benchmarks/profile_iteration.py --device cuda --envs 4096 [--update cuda_graph,sync_free,rsl_rl] [--json F]
 
 The rollout here is the environment and the algorithm's own per-step work (`act`, `step`,
 `process_env_step`); the runner's logger and NaN check are left out. One profile per `--update` loop.
@@ -53,7 +53,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda")
     ap.add_argument("--envs", type=int, default=4096)
-    ap.add_argument("--update", default="sync_free,rsl_rl", help="ppo.update loops to profile, comma-separated")
+    ap.add_argument("--update", default="cuda_graph,sync_free,rsl_rl",
+                    help="ppo.update loops to profile, comma-separated")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     out = {"device_name": torch.cuda.get_device_name(args.device) if args.device.startswith("cuda") else "cpu",

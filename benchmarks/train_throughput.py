@@ -2,8 +2,9 @@
 
     python benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 30 [--baseline] [--json F]
 
-Variants: the Warp task kernels with the sync-free PPO update (`ppo.update: sync_free`, the default) and
-with rsl-rl's own update loop (`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
+Variants: the Warp task kernels with the mini-batch step replayed from a CUDA graph (`ppo.update:
+cuda_graph`), with the sync-free PPO update (`ppo.update: sync_free`) and with rsl-rl's own update loop
+(`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
 of commit b4040c5 with rsl-rl's update (the configuration before both changes).
 
 Each variant trains the seed's configuration (experiments/racing.yaml) for `--iterations` iterations with
@@ -70,7 +71,8 @@ def main() -> None:
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
     from racelab.tasks import RacingEnv
-    variants = {"warp_task_kernels+sync_free_update": (RacingEnv, "sync_free"),
+    variants = {"warp_task_kernels+cuda_graph_update": (RacingEnv, "cuda_graph"),
+                "warp_task_kernels+sync_free_update": (RacingEnv, "sync_free"),
                 "warp_task_kernels+rsl_rl_update": (RacingEnv, "rsl_rl")}
     if args.baseline:
         from torch_task_baseline import RacingEnv as TorchTaskEnv

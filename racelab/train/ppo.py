@@ -22,12 +22,15 @@ Select it with `ppo.update: sync_free` (the default) or keep rsl-rl's own loop w
 
 from __future__ import annotations
 
+import warnings
 from itertools import chain
 
 import torch
 import torch.nn as nn
 from rsl_rl.algorithms import PPO
 from rsl_rl.modules.distribution import GaussianDistribution
+from rsl_rl.storage import RolloutStorage
+from tensordict import TensorDict
 
 
 class SyncFreeGaussianDistribution(GaussianDistribution):
@@ -40,14 +43,19 @@ class SyncFreeGaussianDistribution(GaussianDistribution):
             return d.loc + d.scale * torch.randn_like(d.loc)
 
 
-def _adam(params: list, lr: torch.Tensor) -> torch.optim.Adam:
+def _adam(params: list, lr: torch.Tensor, capturable: bool = False) -> torch.optim.Adam:
     """Adam that takes its learning rate from a tensor on the parameters' device: one fused kernel where
     torch has it for the device, else the capturable multi-tensor version (which also accepts a tensor lr).
+    `capturable` marks it safe to step inside a CUDA graph (same arithmetic).
     """
     try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
+        return torch.optim.Adam(params, lr=lr, fused=True, capturable=capturable)
     except (RuntimeError, ValueError):
         return torch.optim.Adam(params, lr=lr, foreach=True, capturable=True)
+
+
+# How an Adam instance steps (not what it learned): kept when a checkpoint from another update loop loads.
+_ADAM_IMPLEMENTATION = ("fused", "foreach", "capturable", "differentiable")
 
 
 class SyncFreePPO(PPO):
@@ -65,8 +73,14 @@ class SyncFreePPO(PPO):
         if self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward models only; use ppo.update: rsl_rl")
         self._lr = torch.tensor(float(learning_rate), dtype=torch.float32, device=self.device)
-        self.optimizer = _adam(list(chain(self.actor.parameters(), self.critic.parameters())), self._lr)
+        self.optimizer = _adam(list(chain(self.actor.parameters(), self.critic.parameters())), self._lr,
+                               capturable=self._captures_graphs())
         self._nan_in = torch.zeros(2, dtype=torch.bool, device=self.device)  # observations, rewards
+        self._sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy of an update
+
+    def _captures_graphs(self) -> bool:
+        """Whether the mini-batch step runs inside a CUDA graph (GraphedPPO on a CUDA device)."""
+        return False
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
         """rsl-rl's step bookkeeping, plus the on-device NaN flags of the observations and rewards."""
@@ -84,52 +98,61 @@ class SyncFreePPO(PPO):
                           torch.where((kl_mean < self.desired_kl / 2.0) & (kl_mean > 0.0), up, lr))
         lr.copy_(new)
 
+    def _mini_batch_step(self, batch: RolloutStorage.Batch, adaptive: bool) -> None:
+        """One PPO step on one mini-batch (rsl-rl's losses, clipping and learning-rate rule), losses summed
+        into `self._sums`. Nothing in it reads back to the host, so `GraphedPPO` can capture it.
+        """
+        if self.normalize_advantage_per_mini_batch:
+            with torch.no_grad():
+                batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
+        with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
+                                dtype=torch.bfloat16):
+            self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
+                       stochastic_output=True)
+            actions_log_prob = self.actor.get_output_log_prob(batch.actions)
+            values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+            distribution_params = self.actor.output_distribution_params
+            entropy = self.actor.output_entropy
+
+            if adaptive:
+                with torch.no_grad():
+                    kl = self.actor.get_kl_divergence(batch.old_distribution_params, distribution_params)
+                    self._adapt_learning_rate(torch.mean(kl))
+
+            ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
+            advantages = torch.squeeze(batch.advantages)
+            surrogate = -advantages * ratio
+            surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
+            surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
+
+            if self.use_clipped_value_loss:
+                value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
+                value_losses = (values - batch.returns).pow(2)
+                value_losses_clipped = (value_clipped - batch.returns).pow(2)
+                value_loss = torch.max(value_losses, value_losses_clipped).mean()
+            else:
+                value_loss = (batch.returns - values).pow(2).mean()
+
+            entropy_mean = entropy.mean()
+            loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+
+        self.optimizer.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
+        self.optimizer.step()
+        self._sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_mean.detach()])
+
+    def _run_mini_batches(self, adaptive: bool) -> None:
+        """All epochs over rsl-rl's shuffled mini-batches of the rollout."""
+        for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
+            self._mini_batch_step(batch, adaptive)
+
     def update(self) -> dict[str, float]:
         """rsl-rl's PPO update (same mini-batches, losses, clipping and learning-rate rule), sync-free."""
-        sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy
-        generator = self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs)
-        adaptive = self.desired_kl is not None and self.schedule == "adaptive"
-        for batch in generator:
-            if self.normalize_advantage_per_mini_batch:
-                with torch.no_grad():
-                    batch.advantages = (batch.advantages - batch.advantages.mean()) / (batch.advantages.std() + 1e-8)
-            with torch.amp.autocast(device_type=torch.device(self.device).type, enabled=self.use_mixed_precision,
-                                    dtype=torch.bfloat16):
-                self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
-                           stochastic_output=True)
-                actions_log_prob = self.actor.get_output_log_prob(batch.actions)
-                values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
-                distribution_params = self.actor.output_distribution_params
-                entropy = self.actor.output_entropy
-
-                if adaptive:
-                    with torch.inference_mode():
-                        kl = self.actor.get_kl_divergence(batch.old_distribution_params, distribution_params)
-                        self._adapt_learning_rate(torch.mean(kl))
-
-                ratio = torch.exp(actions_log_prob - torch.squeeze(batch.old_actions_log_prob))
-                advantages = torch.squeeze(batch.advantages)
-                surrogate = -advantages * ratio
-                surrogate_clipped = -advantages * torch.clamp(ratio, 1.0 - self.clip_param, 1.0 + self.clip_param)
-                surrogate_loss = torch.max(surrogate, surrogate_clipped).mean()
-
-                if self.use_clipped_value_loss:
-                    value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
-                    value_losses = (values - batch.returns).pow(2)
-                    value_losses_clipped = (value_clipped - batch.returns).pow(2)
-                    value_loss = torch.max(value_losses, value_losses_clipped).mean()
-                else:
-                    value_loss = (batch.returns - values).pow(2).mean()
-
-                entropy_mean = entropy.mean()
-                loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
-
-            self.optimizer.zero_grad()
-            loss.backward()
-            nn.utils.clip_grad_norm_(self.actor.parameters(), self.max_grad_norm)
-            nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
-            self.optimizer.step()
-            sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_mean.detach()])
+        self._sums.zero_()  # value loss, surrogate loss, entropy
+        self._run_mini_batches(adaptive=self.desired_kl is not None and self.schedule == "adaptive")
+        sums = self._sums
 
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
@@ -150,7 +173,19 @@ class SyncFreePPO(PPO):
         return {"value": float(host[0]), "surrogate": float(host[1]), "entropy": float(host[2])}
 
     def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
-        """rsl-rl's load, then the loaded learning rate back into the device tensor the optimizer reads."""
+        """rsl-rl's load, then the loaded learning rate back into the device tensor the optimizer reads.
+
+        `Optimizer.load_state_dict` also takes the saved param groups' implementation flags (fused,
+        capturable, ...): a checkpoint of rsl-rl's loop (plain Adam) would turn this one into a multi-tensor
+        Adam that rejects a tensor learning rate on CUDA. The flags of this optimizer are kept instead, which
+        also puts the loaded step counters on the device where fused and capturable Adam need them.
+        """
+        flags = [{k: g[k] for k in _ADAM_IMPLEMENTATION if k in g} for g in self.optimizer.param_groups]
+        if (load_cfg is None or load_cfg.get("optimizer")) and "optimizer_state_dict" in loaded_dict:
+            state = dict(loaded_dict["optimizer_state_dict"])
+            state["param_groups"] = [{**saved, **own} for saved, own in zip(state["param_groups"], flags,
+                                                                            strict=True)]
+            loaded_dict = {**loaded_dict, "optimizer_state_dict": state}
         loaded = super().load(loaded_dict, load_cfg, strict)
         # A checkpoint stores the learning rate as a number (rsl-rl's own PPO wrote it): back into the tensor.
         for group in self.optimizer.param_groups:
@@ -158,4 +193,110 @@ class SyncFreePPO(PPO):
             self._lr.fill_(float(lr))
             group["lr"] = self._lr
         self.learning_rate = float(self._lr)
+        return loaded
+
+
+class _StaticRollout:
+    """Flat copies of one rollout's training data at fixed device addresses, so that a CUDA graph can read
+    each mini-batch from them: rsl-rl's storage re-creates its advantages tensor in every update.
+    """
+
+    def __init__(self, storage: RolloutStorage) -> None:
+        self.obs_keys = list(storage.observations.keys())
+        self.tensors = {k: v.clone() for k, v in self._flat(storage).items()}
+
+    def _flat(self, st: RolloutStorage) -> dict[str, torch.Tensor]:
+        flat = {f"obs/{k}": st.observations[k].flatten(0, 1) for k in self.obs_keys}
+        flat.update(actions=st.actions.flatten(0, 1), values=st.values.flatten(0, 1),
+                    returns=st.returns.flatten(0, 1), advantages=st.advantages.flatten(0, 1),
+                    old_actions_log_prob=st.actions_log_prob.flatten(0, 1))
+        flat.update({f"dist/{i}": p.flatten(0, 1) for i, p in enumerate(st.distribution_params)})
+        return flat
+
+    def refresh(self, storage: RolloutStorage) -> None:
+        """Copy this iteration's rollout in."""
+        for key, source in self._flat(storage).items():
+            self.tensors[key].copy_(source)
+
+    def batch(self, idx: torch.Tensor) -> RolloutStorage.Batch:
+        """The mini-batch at indices `idx`, as rsl-rl's `mini_batch_generator` builds it."""
+        t = self.tensors
+        obs = TensorDict({k: t[f"obs/{k}"][idx] for k in self.obs_keys}, batch_size=[idx.shape[0]],
+                         device=idx.device)
+        dist = tuple(t[k][idx] for k in sorted(k for k in t if k.startswith("dist/")))
+        return RolloutStorage.Batch(observations=obs, actions=t["actions"][idx], values=t["values"][idx],
+                                    advantages=t["advantages"][idx], returns=t["returns"][idx],
+                                    old_actions_log_prob=t["old_actions_log_prob"][idx],
+                                    old_distribution_params=dist)
+
+
+class GraphedPPO(SyncFreePPO):
+    """`SyncFreePPO` whose mini-batch step (gather, forward, losses, backward, clipping, Adam) is captured once
+    in a CUDA graph and replayed for every mini-batch after.
+
+    With a 128-128 actor the step is ~1000 small kernels whose launches, not their arithmetic, set the pace
+    (docs/PERFORMANCE.md): a replay launches them all in one call. Same mini-batches as rsl-rl's generator
+    (one `randperm` per update from the same generator, then consecutive slices) and the same step; the
+    first `WARMUP_STEPS` steps run eagerly on a side stream as CUDA graph capture requires (they initialise
+    Adam's state and the autograd streams), the next one is captured and every later one is replayed.
+    Learning rate, losses and the NaN flags already live on the device (SyncFreePPO), so nothing in the
+    step reads back to the host. On a CPU device it is SyncFreePPO.
+    """
+
+    WARMUP_STEPS = 2
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._graph: torch.cuda.CUDAGraph | None = None
+        self._rollout: _StaticRollout | None = None
+        self._idx: torch.Tensor | None = None
+        self._warmup_left = self.WARMUP_STEPS
+
+    def _captures_graphs(self) -> bool:
+        return torch.device(self.device).type == "cuda"
+
+    def _run_mini_batches(self, adaptive: bool) -> None:
+        if not self._captures_graphs():
+            super()._run_mini_batches(adaptive)
+            return
+        st = self.storage
+        mini_batch_size = st.num_envs * st.num_transitions_per_env // self.num_mini_batches
+        if self._rollout is None:
+            self._rollout = _StaticRollout(st)
+            self._idx = torch.empty(mini_batch_size, dtype=torch.long, device=self.device)
+        else:
+            self._rollout.refresh(st)
+        # The same call as rsl-rl's mini_batch_generator: one permutation for all epochs.
+        indices = torch.randperm(self.num_mini_batches * mini_batch_size, requires_grad=False, device=self.device)
+        for _ in range(self.num_learning_epochs):
+            for i in range(self.num_mini_batches):
+                self._idx.copy_(indices[i * mini_batch_size:(i + 1) * mini_batch_size])
+                self._graphed_step(adaptive)
+
+    def _graphed_step(self, adaptive: bool) -> None:
+        if self._graph is not None:
+            self._graph.replay()
+            return
+        if self._warmup_left > 0:
+            self._warmup_left -= 1
+            main = torch.cuda.current_stream(self.device)
+            side = torch.cuda.Stream(self.device)
+            side.wait_stream(main)
+            with torch.cuda.stream(side), warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="This instance was constructed with capturable=True")
+                self._mini_batch_step(self._rollout.batch(self._idx), adaptive)
+            main.wait_stream(side)
+            return
+        graph = torch.cuda.CUDAGraph()
+        self.optimizer.zero_grad(set_to_none=True)  # the captured backward allocates the gradients in its pool
+        with torch.cuda.graph(graph):
+            self._mini_batch_step(self._rollout.batch(self._idx), adaptive)
+        self._graph = graph
+        graph.replay()
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """SyncFreePPO's load; a graph captured before reads the old optimizer state, so capture again."""
+        loaded = super().load(loaded_dict, load_cfg, strict)
+        self._graph = None
+        self._warmup_left = self.WARMUP_STEPS
         return loaded

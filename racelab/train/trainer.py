@@ -54,6 +54,8 @@ class _UpdateLoop(NamedTuple):
 _UPDATE_LOOPS = {
     "sync_free": _UpdateLoop("racelab.train.ppo:SyncFreePPO", "racelab.train.ppo:SyncFreeGaussianDistribution",
                              check_for_nan=False, defer_episode_sync=True),
+    "cuda_graph": _UpdateLoop("racelab.train.ppo:GraphedPPO", "racelab.train.ppo:SyncFreeGaussianDistribution",
+                              check_for_nan=False, defer_episode_sync=True),
     "rsl_rl": _UpdateLoop("PPO", "GaussianDistribution", check_for_nan=True, defer_episode_sync=False),
 }
 

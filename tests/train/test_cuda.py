@@ -58,3 +58,79 @@ def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
     for ref, new in zip(rows["rsl_rl"], rows["sync_free"], strict=True):
         for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_cuda_graph_update_replays_the_sync_free_step(device):
+    """GraphedPPO (mini-batch step captured once, then replayed) against SyncFreePPO's eager steps from the
+    same weights, rollouts and generator state: same parameters, Adam moments, learning rate and losses."""
+    import copy
+
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+    from tensordict import TensorDict
+
+    from racelab.train.ppo import GraphedPPO, SyncFreePPO
+
+    n, steps = 64, 8
+    obs = TensorDict({"policy": torch.zeros(n, 5, device=device), "privileged": torch.zeros(n, 2, device=device)},
+                     batch_size=[n], device=device)
+    groups = {"actor": ["policy"], "critic": ["policy", "privileged"]}
+    torch.manual_seed(0)
+    actor = MLPModel(obs, groups, "actor", 3, hidden_dims=[16, 16], distribution_cfg={
+        "class_name": "racelab.train.ppo:SyncFreeGaussianDistribution", "init_std": 1.0}).to(device)
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[16]).to(device)
+    algs = {}
+    for cls in (SyncFreePPO, GraphedPPO):
+        storage = RolloutStorage("rl", n, steps, obs, [3], device)
+        algs[cls.__name__] = cls(copy.deepcopy(actor), copy.deepcopy(critic), storage, num_mini_batches=4,
+                                 num_learning_epochs=2, schedule="adaptive", desired_kl=0.001, device=device)
+    losses = {}
+    for name, alg in algs.items():
+        torch.manual_seed(1)
+        g = torch.Generator(device=device).manual_seed(2)
+        losses[name] = []
+        for _ in range(3):  # 3 updates x 8 mini-batches: 2 warm-up steps, 1 capture, 21 replays
+            for _ in range(steps):
+                o = TensorDict({k: torch.randn(n, v.shape[1], device=device, generator=g) for k, v in obs.items()},
+                               batch_size=[n], device=device)
+                alg.act(o)
+                alg.process_env_step(o, torch.randn(n, device=device, generator=g),
+                                     torch.rand(n, device=device, generator=g) < 0.1, {})
+            alg.compute_returns(o)
+            losses[name].append(alg.update())
+    graphed, eager = algs["GraphedPPO"], algs["SyncFreePPO"]
+    assert graphed._graph is not None
+    for ref, new in zip(losses["SyncFreePPO"], losses["GraphedPPO"], strict=True):
+        assert new == pytest.approx(ref, rel=1e-5, abs=1e-7)
+    assert graphed.learning_rate == pytest.approx(eager.learning_rate, rel=1e-6)
+    assert len({round(x["value"], 6) for x in losses["GraphedPPO"]}) == 3, "the updates should differ"
+    for (name, p), q in zip(eager.actor.named_parameters(), graphed.actor.parameters(), strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=name)
+    for p, q in zip(eager.critic.parameters(), graphed.critic.parameters(), strict=True):
+        torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(graphed.optimizer.state[q]["exp_avg_sq"], eager.optimizer.state[p]["exp_avg_sq"],
+                                   rtol=1e-5, atol=1e-9)
+
+
+@pytest.mark.parametrize("device", CUDA)
+def test_training_on_cuda_cuda_graph_matches_sync_free(device, tmp_path):
+    """The whole trainer with `ppo.update: cuda_graph` on the GPU: the sync-free run's logs and weights."""
+    rows, weights = {}, {}
+    for update in ("sync_free", "cuda_graph"):
+        cfg = RaceConfig()
+        cfg.env.num_envs = 256
+        cfg.env.termination.episode_length_s = 0.2
+        cfg.ppo.num_steps_per_env = 16
+        cfg.ppo.update = update
+        cfg.train.iterations = 3
+        cfg.train.save_interval = 1
+        cfg.train.device = device
+        train(cfg, tmp_path / update)
+        rows[update] = list(csv.DictReader((tmp_path / update / "metrics.csv").open()))
+        weights[update] = torch.load(tmp_path / update / "model_2.pt", weights_only=False)["actor_state_dict"]
+    for ref, new in zip(rows["sync_free"], rows["cuda_graph"], strict=True):
+        for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
+            assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-4, abs=1e-6), key
+    for name, tensor in weights["sync_free"].items():
+        torch.testing.assert_close(weights["cuda_graph"][name], tensor, rtol=1e-4, atol=1e-6, msg=name)

@@ -101,3 +101,50 @@ def test_rejects_what_it_does_not_implement():
     _, actor, critic, storage = _tiny_parts()
     with pytest.raises(ValueError, match="use ppo.update: rsl_rl"):
         SyncFreePPO(actor, critic, storage, optimizer="sgd")
+
+
+def test_cuda_graph_loop_on_the_cpu_is_the_sync_free_loop(tmp_path):
+    """`ppo.update: cuda_graph` trains on a CPU device too (no graph there): the same run as sync_free."""
+    runs = {u: tmp_path / u for u in ("sync_free", "cuda_graph")}
+    for update, run in runs.items():
+        train(tiny(update, 2), run)
+    rows = {u: list(csv.DictReader((run / "metrics.csv").open())) for u, run in runs.items()}
+    for ref, new in zip(rows["sync_free"], rows["cuda_graph"], strict=True):
+        for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
+            assert new[key] == ref[key], key
+
+
+def _rollout(alg, obs) -> None:
+    g = torch.Generator().manual_seed(3)
+    for _ in range(2):
+        alg.act(obs)
+        alg.process_env_step(obs, torch.randn(4, generator=g), torch.zeros(4), {})
+    alg.compute_returns(obs)
+
+
+def test_a_checkpoint_of_rsl_rl_keeps_this_optimizers_implementation():
+    """Loading rsl-rl's checkpoint (plain Adam, step counters on the CPU) must not turn the fused Adam with a
+    tensor learning rate into plain Adam: the loaded param groups' flags are this optimizer's own."""
+    from rsl_rl.algorithms import PPO
+
+    obs, actor, critic, storage = _tiny_parts()
+    ref = PPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=1)
+    _rollout(ref, obs)
+    ref.update()
+    saved = ref.save()
+    assert saved["optimizer_state_dict"]["param_groups"][0]["fused"] in (None, False)
+
+    obs, actor, critic, storage = _tiny_parts()
+    alg = SyncFreePPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=1)
+    own = {k: alg.optimizer.param_groups[0][k] for k in ("fused", "foreach", "capturable")}
+    alg.load(saved, None, strict=True)
+    group = alg.optimizer.param_groups[0]
+    assert {k: group[k] for k in own} == own
+    assert group["lr"] is alg._lr
+    steps = [alg.optimizer.state[p]["step"] for p in group["params"]]
+    assert all(s.dtype == torch.float32 and float(s) == 1.0 for s in steps)
+    if own["fused"]:
+        assert all(s.device == group["params"][0].device for s in steps)
+    _rollout(alg, obs)
+    alg.update()  # steps with the loaded moments
+    assert all(float(alg.optimizer.state[p]["step"]) == 2.0 for p in group["params"])
