@@ -250,6 +250,7 @@ class GraphedPPO(SyncFreePPO):
         self._graph: torch.cuda.CUDAGraph | None = None
         self._rollout: _StaticRollout | None = None
         self._idx: torch.Tensor | None = None
+        self._stream: torch.cuda.Stream | None = None
         self._warmup_left = self.WARMUP_STEPS
 
     def _captures_graphs(self) -> bool:
@@ -277,20 +278,27 @@ class GraphedPPO(SyncFreePPO):
         if self._graph is not None:
             self._graph.replay()
             return
+        # Warm-up and capture on one side stream: autograd runs each parameter's gradient accumulation on
+        # the stream where that parameter's node was made, and the captured backward must not touch another.
+        main = torch.cuda.current_stream(self.device)
+        if self._stream is None:
+            self._stream = torch.cuda.Stream(self.device)
+        self._stream.wait_stream(main)
         if self._warmup_left > 0:
             self._warmup_left -= 1
-            main = torch.cuda.current_stream(self.device)
-            side = torch.cuda.Stream(self.device)
-            side.wait_stream(main)
-            with torch.cuda.stream(side), warnings.catch_warnings():
+            with torch.cuda.stream(self._stream), warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message="This instance was constructed with capturable=True")
                 self._mini_batch_step(self._rollout.batch(self._idx), adaptive)
-            main.wait_stream(side)
+            main.wait_stream(self._stream)
             return
         graph = torch.cuda.CUDAGraph()
         self.optimizer.zero_grad(set_to_none=True)  # the captured backward allocates the gradients in its pool
-        with torch.cuda.graph(graph):
-            self._mini_batch_step(self._rollout.batch(self._idx), adaptive)
+        try:
+            with torch.cuda.graph(graph, stream=self._stream):
+                self._mini_batch_step(self._rollout.batch(self._idx), adaptive)
+        except RuntimeError as err:
+            raise RuntimeError("capturing the PPO mini-batch step in a CUDA graph failed (see above); "
+                               "train with ppo.update: sync_free instead") from err
         self._graph = graph
         graph.replay()
 

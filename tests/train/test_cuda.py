@@ -91,13 +91,14 @@ def test_cuda_graph_update_replays_the_sync_free_step(device):
         g = torch.Generator(device=device).manual_seed(2)
         losses[name] = []
         for _ in range(3):  # 3 updates x 8 mini-batches: 2 warm-up steps, 1 capture, 21 replays
-            for _ in range(steps):
-                o = TensorDict({k: torch.randn(n, v.shape[1], device=device, generator=g) for k, v in obs.items()},
-                               batch_size=[n], device=device)
-                alg.act(o)
-                alg.process_env_step(o, torch.randn(n, device=device, generator=g),
-                                     torch.rand(n, device=device, generator=g) < 0.1, {})
-            alg.compute_returns(o)
+            with torch.inference_mode():  # as rsl-rl's runner collects
+                for _ in range(steps):
+                    o = TensorDict({k: torch.randn(n, v.shape[1], device=device, generator=g)
+                                    for k, v in obs.items()}, batch_size=[n], device=device)
+                    alg.act(o)
+                    alg.process_env_step(o, torch.randn(n, device=device, generator=g),
+                                         torch.rand(n, device=device, generator=g) < 0.1, {})
+                alg.compute_returns(o)
             losses[name].append(alg.update())
     graphed, eager = algs["GraphedPPO"], algs["SyncFreePPO"]
     assert graphed._graph is not None
