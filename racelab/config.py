@@ -203,11 +203,12 @@ class PPOConfig(_Model):
         "Off, as in the public runner configurations of the course's template (empirical_normalization = False); "
         "table V does not name it. On: 20.30-20.78 s, off: 16.28-16.52 s (docs/RESULTS.md)."
     )
-    update: Literal["sync_free", "cuda_graph", "rsl_rl"] = Field(
-        "sync_free", description="PPO update loop: sync_free = racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with "
-        "the learning rate, losses and NaN check kept on the device: no host sync per mini-batch or step); "
-        "cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with each mini-batch step replayed from one "
-        "captured CUDA graph; on a CPU device the same as sync_free); rsl_rl = rsl_rl.algorithms.PPO as it is."
+    update: Literal["cuda_graph", "sync_free", "rsl_rl"] = Field(
+        "cuda_graph", description="PPO update loop: cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with "
+        "each mini-batch step replayed from one captured CUDA graph: 88 ms per iteration against 164 ms on an "
+        "H100, docs/PERFORMANCE.md; on a CPU device the same as sync_free); sync_free = "
+        "racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with the learning rate, losses and NaN check kept on the "
+        "device: no host sync per mini-batch or step); rsl_rl = rsl_rl.algorithms.PPO as it is."
     )
 
 

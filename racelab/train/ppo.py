@@ -17,7 +17,9 @@ checks it against rsl-rl's update step for step) with the bookkeeping kept on th
   `mean + std * randn_like(mean)` gives bit-identical samples from the same generator state, unchecked
   (rsl-rl's distribution clamps std to at least 1e-6 anyway).
 
-Select it with `ppo.update: sync_free` (the default) or keep rsl-rl's own loop with `ppo.update: rsl_rl`.
+Select it with `ppo.update: sync_free`, or keep rsl-rl's own loop with `ppo.update: rsl_rl`. The default,
+`ppo.update: cuda_graph`, is `GraphedPPO` below: this update with each mini-batch step replayed from one
+captured CUDA graph.
 """
 
 from __future__ import annotations
