@@ -168,11 +168,17 @@ def evaluate(
     timer = LapTimer(n, env.num_gates, env.dt, env.device)
     k = min(record_envs, n)
     traj = [env.sim.pos[:k].cpu().clone()]
+    vel = [env.sim.lin_vel[:k].cpu().clone()]
+    acts = []
     obs = env.get_observations()
     for _ in range(env.max_episode_length):
-        obs, _, dones, extras = env.step(policy(obs))
+        actions = policy(obs)
+        running = timer.active[:k, None]  # before this step: its action belongs to the first episode
+        acts.append(torch.where(running, actions[:k].clamp(-1.0, 1.0), torch.nan).cpu())
+        obs, _, dones, extras = env.step(actions)
         timer.update(extras["gate_passed"], dones & ~extras["time_outs"], dones)
         traj.append(torch.where(timer.active[:k, None], env.sim.pos[:k], torch.nan).cpu())
+        vel.append(torch.where(timer.active[:k, None], env.sim.lin_vel[:k], torch.nan).cpu())
         # Done once every environment has ended its first episode or completed the three flying laps.
         if not bool((timer.active & (timer.count <= timer.laps_passes)).any()):
             break
@@ -205,6 +211,8 @@ def evaluate(
         np.savez_compressed(
             trajectory_path,
             positions=torch.stack(traj).numpy(),  # (steps + 1, k, 3), NaN after the first episode ended
+            velocities=torch.stack(vel).numpy(),  # (steps + 1, k, 3) world frame, m/s
+            actions=torch.stack(acts).numpy(),  # (steps, k, 4) as applied (clamped to [-1, 1]); row t leads to t+1
             gate_positions=env.gate_pos.cpu().numpy(),
             gate_corners=env.gate_corners.cpu().numpy(),
             pass_steps=timer.pass_steps[:k].cpu().numpy(),

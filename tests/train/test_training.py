@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -49,7 +50,18 @@ def test_smoke_training_saves_reloads_and_resumes(tmp_path):
     for protocol, n in (("flying", 1), ("race", 1), ("robust", 4)):
         r = evaluate(run, protocol=protocol, num_envs=n, trajectory_path=tmp_path / f"{protocol}.npz")
         assert r.protocol == protocol and r.num_envs == n and 0.0 <= r.success_rate <= 1.0
-        assert (tmp_path / f"{protocol}.npz").is_file()
+        traj = np.load(tmp_path / f"{protocol}.npz")
+        steps = r.steps
+        assert traj["positions"].shape == traj["velocities"].shape == (steps + 1, n, 3)
+        assert traj["actions"].shape == (steps, n, 4)
+        acts = traj["actions"][~np.isnan(traj["actions"])]
+        assert acts.size > 0 and np.abs(acts).max() <= 1.0
+        # The recorded velocities are the ones the positions integrate (trapezoid over a 20 ms step).
+        pos, vel = traj["positions"][:, 0], traj["velocities"][:, 0]
+        ok = ~np.isnan(pos[1:, 0])
+        moved, trapezoid = (pos[1:] - pos[:-1])[ok], (0.01 * (vel[1:] + vel[:-1]))[ok]
+        assert np.nanmax(np.abs(vel)) > 0.05
+        assert np.median(np.abs(moved - trapezoid)) < 0.1 * np.median(np.abs(moved)) + 1e-5
 
 
 def test_config_errors_name_the_file_and_the_key(tmp_path):
