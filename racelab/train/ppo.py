@@ -145,6 +145,9 @@ class SyncFreePPO(PPO):
         self.optimizer.step()
         self._sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_mean.detach()])
 
+    def _after_normalization_update(self) -> None:
+        """Hook for GraphedPPO (the observation normalisers may have replaced their buffers)."""
+
     def _run_mini_batches(self, adaptive: bool) -> None:
         """All epochs over rsl-rl's shuffled mini-batches of the rollout."""
         for batch in self.storage.mini_batch_generator(self.num_mini_batches, self.num_learning_epochs):
@@ -159,6 +162,7 @@ class SyncFreePPO(PPO):
         obs = self.storage.observations.flatten(0, 1)
         self.actor.update_normalization(obs)
         self.critic.update_normalization(obs)
+        self._after_normalization_update()
 
         num_updates = self.num_learning_epochs * self.num_mini_batches
         # The one read-back of the iteration: losses, learning rate and the NaN flags of the rollout.
@@ -242,7 +246,10 @@ class GraphedPPO(SyncFreePPO):
     first `WARMUP_STEPS` steps run eagerly on a side stream as CUDA graph capture requires (they initialise
     Adam's state and the autograd streams), the next one is captured and every later one is replayed.
     Learning rate, losses and the NaN flags already live on the device (SyncFreePPO), so nothing in the
-    step reads back to the host. On a CPU device it is SyncFreePPO.
+    step reads back to the host. A graph reads tensors at the addresses it was captured with: the rollout is
+    copied into fixed buffers, and model buffers that get replaced between updates (rsl-rl's observation
+    normaliser assigns a new `_std`) are copied back into the captured ones. On a CPU device it is
+    SyncFreePPO.
     """
 
     WARMUP_STEPS = 2
@@ -253,6 +260,7 @@ class GraphedPPO(SyncFreePPO):
         self._rollout: _StaticRollout | None = None
         self._idx: torch.Tensor | None = None
         self._stream: torch.cuda.Stream | None = None
+        self._captured_buffers: list[tuple[nn.Module, str, torch.Tensor]] = []
         self._warmup_left = self.WARMUP_STEPS
 
     def _captures_graphs(self) -> bool:
@@ -302,11 +310,24 @@ class GraphedPPO(SyncFreePPO):
             raise RuntimeError("capturing the PPO mini-batch step in a CUDA graph failed (see above); "
                                "train with ppo.update: sync_free instead") from err
         self._graph = graph
+        # The graph reads the models' buffers at these addresses; rsl-rl's observation normaliser assigns a
+        # new `_std` tensor in every update, so its values are copied back here (_after_normalization_update).
+        self._captured_buffers = [(module, name, buf) for model in (self.actor, self.critic)
+                                  for module in model.modules() for name, buf in module._buffers.items()
+                                  if buf is not None]
         graph.replay()
+
+    def _after_normalization_update(self) -> None:
+        for module, name, captured in self._captured_buffers:
+            current = module._buffers[name]
+            if current is not captured:
+                captured.copy_(current)
+                module._buffers[name] = captured
 
     def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
         """SyncFreePPO's load; a graph captured before reads the old optimizer state, so capture again."""
         loaded = super().load(loaded_dict, load_cfg, strict)
         self._graph = None
+        self._captured_buffers = []
         self._warmup_left = self.WARMUP_STEPS
         return loaded

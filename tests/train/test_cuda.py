@@ -60,10 +60,13 @@ def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key
 
 
+@pytest.mark.parametrize("obs_normalization", [False, True])
 @pytest.mark.parametrize("device", CUDA)
-def test_cuda_graph_update_replays_the_sync_free_step(device):
+def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization):
     """GraphedPPO (mini-batch step captured once, then replayed) against SyncFreePPO's eager steps from the
-    same weights, rollouts and generator state: same parameters, Adam moments, learning rate and losses."""
+    same weights, rollouts and generator state: same parameters, Adam moments, learning rate and losses.
+    With observation normalisers too: rsl-rl's replaces its `_std` tensor at every update, which a graph
+    captured before would not see."""
     import copy
 
     from rsl_rl.models import MLPModel
@@ -77,9 +80,10 @@ def test_cuda_graph_update_replays_the_sync_free_step(device):
                      batch_size=[n], device=device)
     groups = {"actor": ["policy"], "critic": ["policy", "privileged"]}
     torch.manual_seed(0)
-    actor = MLPModel(obs, groups, "actor", 3, hidden_dims=[16, 16], distribution_cfg={
-        "class_name": "racelab.train.ppo:SyncFreeGaussianDistribution", "init_std": 1.0}).to(device)
-    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[16]).to(device)
+    actor = MLPModel(obs, groups, "actor", 3, hidden_dims=[16, 16], obs_normalization=obs_normalization,
+                     distribution_cfg={"class_name": "racelab.train.ppo:SyncFreeGaussianDistribution",
+                                       "init_std": 1.0}).to(device)
+    critic = MLPModel(obs, groups, "critic", 1, hidden_dims=[16], obs_normalization=obs_normalization).to(device)
     algs = {}
     for cls in (SyncFreePPO, GraphedPPO):
         storage = RolloutStorage("rl", n, steps, obs, [3], device)
@@ -108,6 +112,10 @@ def test_cuda_graph_update_replays_the_sync_free_step(device):
     assert len({round(x["value"], 6) for x in losses["GraphedPPO"]}) == 3, "the updates should differ"
     for (name, p), q in zip(eager.actor.named_parameters(), graphed.actor.parameters(), strict=True):
         torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6, msg=name)
+    if obs_normalization:
+        std = graphed.actor.obs_normalizer._std
+        torch.testing.assert_close(std, eager.actor.obs_normalizer._std)
+        assert any(std is buf for _, _, buf in graphed._captured_buffers), "the graph's own tensor holds the std"
     for p, q in zip(eager.critic.parameters(), graphed.critic.parameters(), strict=True):
         torch.testing.assert_close(q, p, rtol=1e-5, atol=1e-6)
         torch.testing.assert_close(graphed.optimizer.state[q]["exp_avg_sq"], eager.optimizer.state[p]["exp_avg_sq"],
