@@ -41,20 +41,24 @@ def test_racing_env_on_cuda_matches_cpu(device):
     assert ended >= cfg.num_envs
 
 
+def _train_briefly(update: str, device: str, run_dir) -> list[dict]:
+    """3 iterations of the real task, 256 envs, 16 steps each, checkpoint every iteration: metrics.csv rows."""
+    cfg = RaceConfig()
+    cfg.env.num_envs = 256
+    cfg.env.termination.episode_length_s = 0.2
+    cfg.ppo.num_steps_per_env = 16
+    cfg.ppo.update = update
+    cfg.train.iterations = 3
+    cfg.train.save_interval = 1
+    cfg.train.device = device
+    train(cfg, run_dir)
+    return list(csv.DictReader((run_dir / "metrics.csv").open()))
+
+
 @pytest.mark.parametrize("device", CUDA)
 def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
     """The sync-free update (fused Adam, learning rate on the device) against rsl-rl's loop on the GPU."""
-    rows = {}
-    for update in ("rsl_rl", "sync_free"):
-        cfg = RaceConfig()
-        cfg.env.num_envs = 256
-        cfg.env.termination.episode_length_s = 0.2
-        cfg.ppo.num_steps_per_env = 16
-        cfg.ppo.update = update
-        cfg.train.iterations = 3
-        cfg.train.device = device
-        train(cfg, tmp_path / update)
-        rows[update] = list(csv.DictReader((tmp_path / update / "metrics.csv").open()))
+    rows = {update: _train_briefly(update, device, tmp_path / update) for update in ("rsl_rl", "sync_free")}
     for ref, new in zip(rows["rsl_rl"], rows["sync_free"], strict=True):
         for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key
@@ -127,16 +131,7 @@ def test_training_on_cuda_cuda_graph_matches_sync_free(device, tmp_path):
     """The whole trainer with `ppo.update: cuda_graph` on the GPU: the sync-free run's logs and weights."""
     rows, weights = {}, {}
     for update in ("sync_free", "cuda_graph"):
-        cfg = RaceConfig()
-        cfg.env.num_envs = 256
-        cfg.env.termination.episode_length_s = 0.2
-        cfg.ppo.num_steps_per_env = 16
-        cfg.ppo.update = update
-        cfg.train.iterations = 3
-        cfg.train.save_interval = 1
-        cfg.train.device = device
-        train(cfg, tmp_path / update)
-        rows[update] = list(csv.DictReader((tmp_path / update / "metrics.csv").open()))
+        rows[update] = _train_briefly(update, device, tmp_path / update)
         weights[update] = torch.load(tmp_path / update / "model_2.pt", weights_only=False)["actor_state_dict"]
     for ref, new in zip(rows["sync_free"], rows["cuda_graph"], strict=True):
         for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
