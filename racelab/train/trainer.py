@@ -321,12 +321,15 @@ class _ProgressLogger:
         done = it + 1 - self.first_it
         remaining = self.total - it - 1
         eta = (time.time() - self.started) / done * remaining
-        gates = row.get("Episode/gates_passed", float("nan"))
-        death = row.get("Episode/death_rate", float("nan"))
-        reward = row["mean_reward"] if row["mean_reward"] != "" else float("nan")
+        # Episode statistics exist once an episode has ended: "-" until then (not "nan").
+        def stat(key: str, spec: str, width: int) -> str:
+            value = row.get(key, "")
+            return "-".rjust(width) if value == "" or value != value else format(value, spec)
+
         print(
-            f"it {it + 1:5d}/{self.total} | {row['steps_per_s']:9.0f} steps/s | reward {reward:8.2f} | "
-            f"gates/ep {gates:5.2f} | death {death:4.2f} | stage {int(row.get('Curriculum/stage', 0))} | "
+            f"it {it + 1:5d}/{self.total} | {row['steps_per_s']:9.0f} steps/s | "
+            f"reward {stat('mean_reward', '8.2f', 8)} | gates/ep {stat('Episode/gates_passed', '5.2f', 5)} | "
+            f"death {stat('Episode/death_rate', '4.2f', 4)} | stage {int(row.get('Curriculum/stage', 0))} | "
             f"ETA {int(eta) // 60}:{int(eta) % 60:02d}",
             flush=True,
         )

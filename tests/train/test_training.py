@@ -183,3 +183,15 @@ def test_resume_drops_the_rows_after_the_last_checkpoint(tmp_path):
     events.Reload()
     loss_tag = next(tag for tag in events.Tags()["scalars"] if tag.startswith("Loss/"))
     assert [e.step for e in events.Scalars(loss_tag)] == [0, 1, 2, 3, 4]
+
+
+def test_progress_lines_show_a_dash_until_an_episode_has_ended(tmp_path, capsys):
+    """Before any episode ends there are no episode statistics: the progress line says "-", not "nan"."""
+    cfg = tiny(2)
+    cfg.env.termination.episode_length_s = 0.3  # 15 steps: the first episodes end in iteration 2 (8 steps each)
+    cfg.train.random_episode_clock = False  # all clocks from zero, so none ends in iteration 1
+    train(cfg, tmp_path / "run")
+    lines = [line for line in capsys.readouterr().out.splitlines() if line.startswith("it ")]
+    assert len(lines) == 2 and "nan" not in "".join(lines)
+    assert "reward        - | gates/ep     - | death    -" in lines[0]
+    assert "gates/ep     -" not in lines[1] and "ETA" in lines[1]
