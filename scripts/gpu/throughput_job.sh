@@ -1,10 +1,10 @@
 #!/usr/bin/env bash
 # GPU job for issue 3's throughput goal, in one call:
 #   (1) the CUDA tests (simulator CPU-vs-CUDA agreement, task kernels CPU-vs-CUDA, sync-free PPO vs
-#       rsl-rl's loop on the GPU);
-#   (2) benchmarks/train_throughput.py: sync-free update vs rsl-rl's update (and with BASELINE=1 the torch
-#       task layer too), 25 iterations each, in one process;
-#   (3) benchmarks/profile_iteration.py: launches, syncs and GPU time per phase, both update loops;
+#       rsl-rl's loop, the CUDA-graph update vs the sync-free one, on the GPU);
+#   (2) benchmarks/train_throughput.py: the cuda_graph, sync-free and rsl-rl update loops (and with
+#       BASELINE=1 the torch task layer too), 25 iterations each, in one process;
+#   (3) benchmarks/profile_iteration.py: launches, syncs and GPU time per phase, the three update loops;
 #   (4) the seed's configuration trained alone for the full 1500 iterations (seed $SEED, default 2, no
 #       evaluations during training so that train.json's wall time is the training alone), then evaluated
 #       by the flying, race and robust protocols. Resumes ~/runs/timed-s$SEED on a warm machine.
