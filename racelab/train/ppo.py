@@ -229,7 +229,7 @@ class _StaticRollout:
         t = self.tensors
         obs = TensorDict({k: t[f"obs/{k}"][idx] for k in self.obs_keys}, batch_size=[idx.shape[0]],
                          device=idx.device)
-        dist = tuple(t[k][idx] for k in sorted(k for k in t if k.startswith("dist/")))
+        dist = tuple(t[f"dist/{i}"][idx] for i in range(sum(k.startswith("dist/") for k in t)))
         return RolloutStorage.Batch(observations=obs, actions=t["actions"][idx], values=t["values"][idx],
                                     advantages=t["advantages"][idx], returns=t["returns"][idx],
                                     old_actions_log_prob=t["old_actions_log_prob"][idx],
@@ -261,6 +261,7 @@ class GraphedPPO(SyncFreePPO):
         self._idx: torch.Tensor | None = None
         self._stream: torch.cuda.Stream | None = None
         self._captured_buffers: list[tuple[nn.Module, str, torch.Tensor]] = []
+        self._captured_distribution = None  # the actor's torch distribution made while capturing
         self._warmup_left = self.WARMUP_STEPS
 
     def _captures_graphs(self) -> bool:
@@ -283,6 +284,10 @@ class GraphedPPO(SyncFreePPO):
             for i in range(self.num_mini_batches):
                 self._idx.copy_(indices[i * mini_batch_size:(i + 1) * mini_batch_size])
                 self._graphed_step(adaptive)
+        if self._captured_distribution is not None:
+            # A replay runs no Python, so the actor still holds the rollout's distribution: hand it the one
+            # the graph rewrites, as an eager update would leave it (the runner logs its std).
+            self.actor.distribution._distribution = self._captured_distribution
 
     def _graphed_step(self, adaptive: bool) -> None:
         if self._graph is not None:
@@ -315,6 +320,8 @@ class GraphedPPO(SyncFreePPO):
         self._captured_buffers = [(module, name, buf) for model in (self.actor, self.critic)
                                   for module in model.modules() for name, buf in module._buffers.items()
                                   if buf is not None]
+        distribution = getattr(self.actor, "distribution", None)
+        self._captured_distribution = getattr(distribution, "_distribution", None)
         graph.replay()
 
     def _after_normalization_update(self) -> None:
@@ -329,5 +336,6 @@ class GraphedPPO(SyncFreePPO):
         loaded = super().load(loaded_dict, load_cfg, strict)
         self._graph = None
         self._captured_buffers = []
+        self._captured_distribution = None
         self._warmup_left = self.WARMUP_STEPS
         return loaded

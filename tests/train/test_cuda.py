@@ -108,6 +108,8 @@ def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization)
                                          torch.rand(n, device=device, generator=g) < 0.1, {})
                 alg.compute_returns(o)
             losses[name].append(alg.update())
+            # what the runner logs as the action std after an update
+            losses[name][-1]["action_std"] = float(alg.actor.output_std.mean())
     graphed, eager = algs["GraphedPPO"], algs["SyncFreePPO"]
     assert graphed._graph is not None
     for ref, new in zip(losses["SyncFreePPO"], losses["GraphedPPO"], strict=True):
@@ -134,7 +136,7 @@ def test_training_on_cuda_cuda_graph_matches_sync_free(device, tmp_path):
         rows[update] = _train_briefly(update, device, tmp_path / update)
         weights[update] = torch.load(tmp_path / update / "model_2.pt", weights_only=False)["actor_state_dict"]
     for ref, new in zip(rows["sync_free"], rows["cuda_graph"], strict=True):
-        for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward"):
+        for key in ("Loss/value", "Loss/surrogate", "learning_rate", "mean_reward", "action_std"):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-4, abs=1e-6), key
     for name, tensor in weights["sync_free"].items():
         torch.testing.assert_close(weights["cuda_graph"][name], tensor, rtol=1e-4, atol=1e-6, msg=name)
