@@ -18,8 +18,10 @@ import sys
 
 import numpy as np
 
+from racelab.sim.params import VehicleParams
+
 NAMES = ("thrust", "roll_rate", "pitch_rate", "yaw_rate")
-THRUST_TO_WEIGHT = 3.15  # REFERENCE §2
+THRUST_TO_WEIGHT = VehicleParams().thrust_to_weight  # the collective-thrust command scale, REFERENCE §2
 
 
 def usage(npz_path: str, env: int = 0) -> dict:

@@ -177,8 +177,9 @@ def evaluate(
         acts.append(torch.where(running, actions[:k].clamp(-1.0, 1.0), torch.nan).cpu())
         obs, _, dones, extras = env.step(actions)
         timer.update(extras["gate_passed"], dones & ~extras["time_outs"], dones)
-        traj.append(torch.where(timer.active[:k, None], env.sim.pos[:k], torch.nan).cpu())
-        vel.append(torch.where(timer.active[:k, None], env.sim.lin_vel[:k], torch.nan).cpu())
+        alive = timer.active[:k, None]
+        traj.append(torch.where(alive, env.sim.pos[:k], torch.nan).cpu())
+        vel.append(torch.where(alive, env.sim.lin_vel[:k], torch.nan).cpu())
         # Done once every environment has ended its first episode or completed the three flying laps.
         if not bool((timer.active & (timer.count <= timer.laps_passes)).any()):
             break

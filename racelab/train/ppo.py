@@ -209,6 +209,7 @@ class _StaticRollout:
 
     def __init__(self, storage: RolloutStorage) -> None:
         self.obs_keys = list(storage.observations.keys())
+        self.num_distribution_params = len(storage.distribution_params)
         self.tensors = {k: v.clone() for k, v in self._flat(storage).items()}
 
     def _flat(self, st: RolloutStorage) -> dict[str, torch.Tensor]:
@@ -229,7 +230,7 @@ class _StaticRollout:
         t = self.tensors
         obs = TensorDict({k: t[f"obs/{k}"][idx] for k in self.obs_keys}, batch_size=[idx.shape[0]],
                          device=idx.device)
-        dist = tuple(t[f"dist/{i}"][idx] for i in range(sum(k.startswith("dist/") for k in t)))
+        dist = tuple(t[f"dist/{i}"][idx] for i in range(self.num_distribution_params))
         return RolloutStorage.Batch(observations=obs, actions=t["actions"][idx], values=t["values"][idx],
                                     advantages=t["advantages"][idx], returns=t["returns"][idx],
                                     old_actions_log_prob=t["old_actions_log_prob"][idx],
