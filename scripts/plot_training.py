@@ -16,6 +16,8 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from racelab.config import RaceConfig  # noqa: E402
+
 
 def read_rows(metrics: str) -> dict[int, dict[str, str]]:
     """metrics.csv by iteration (the last row of each iteration wins: a resumed run repeats some)."""
@@ -51,7 +53,8 @@ def main(runs: list[str], out: str) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     for ax in axes:
-        for k, until in enumerate((0.05, 0.12, 0.25, 0.50)):
+        # the stage boundaries of the default curriculum (table III), in training progress ρ
+        for k, until in enumerate(stage.until for stage in RaceConfig().env.curriculum.stages[:-1]):
             ax.axvline(until * last, color="grey", lw=0.5, ls="--", label="curriculum stage" if k == 0 else None)
     axes[0].legend(loc="lower right", fontsize=8)
     axes[-1].set_xlabel("PPO iteration")
