@@ -28,7 +28,7 @@ done
 wait
 for seed in ${SEEDS:-0}; do
   run=$HOME/runs/powerloop-s$seed
-  grep -E "^it .*(000|500)/|resuming|Error|error" "$HOME/runs/train-s$seed.log" | tail -5 | sed "s/^/s$seed: /" | tee -a "$log"
+  grep -E "^it .*(000|500)/|^note:|resuming|Error|error" "$HOME/runs/train-s$seed.log" | tail -5 | sed "s/^/s$seed: /" | tee -a "$log"
   cp "$HOME/runs/train-s$seed.log" "$run/train.log" 2>/dev/null
   if [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
     bash scripts/gpu/eval_run.sh "$run" policy.pt >/dev/null

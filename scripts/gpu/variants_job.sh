@@ -42,7 +42,7 @@ fi
 # is launch-bound: run one after the other, six policies x three protocols took most of a call).
 for name in "${names[@]}"; do
   run=$HOME/runs/$name
-  grep -E "^it .*(000|500)/|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
+  grep -E "^it .*(000|500)/|^note:|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
   cp "$run.log" "$run/train.log" 2>/dev/null
   (
     if [ -f "$run/train.json" ]; then
