@@ -8,7 +8,8 @@
 # warm machine. TIME_LIMIT (seconds, default 480) stops the trainings still running by then (each keeps
 # its last checkpoint, every train.save_interval iterations) so that the evaluations and the tars still
 # come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
-# (one tar each, plus job.log, come back).
+# (one tar each, plus job.log, come back). EVAL=0 skips the GPU evaluations (the tars still carry the
+# policies: evaluate them off the GPU with `platform eval`, which saves device time when it is scarce).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
 set -uo pipefail
 out=${OUT:-gpu-out}
@@ -45,7 +46,7 @@ for name in "${names[@]}"; do
   grep -E "^it .*(000|500)/|^note:|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
   cp "$run.log" "$run/train.log" 2>/dev/null
   (
-    if [ -f "$run/train.json" ]; then
+    if [ "${EVAL:-1}" != 0 ] && [ -f "$run/train.json" ]; then
       [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
       [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
         bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
