@@ -103,11 +103,30 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
     }
 
 
+def check_rsl_rl_version(version: str | None = None) -> None:
+    """Refuse an rsl-rl-lib other than 5.x with a message that says what to install: the logger, PPO and
+    storage hooks here are written against 5.x (6.x calls the logger with other arguments and fails
+    mid-rollout with a bare TypeError).
+    """
+    if version is None:
+        from importlib.metadata import PackageNotFoundError
+        from importlib.metadata import version as installed
+
+        try:
+            version = installed("rsl-rl-lib")
+        except PackageNotFoundError:
+            return  # a source checkout of rsl_rl on the path: nothing to check against
+    if version.split(".")[0] != "5":
+        raise RuntimeError(f"rsl-rl-lib {version} is installed; racelab's trainer needs 5.x "
+                           "(pip install 'rsl-rl-lib>=5.5.1,<6')")
+
+
 def make_runner(env: RacingEnv, cfg: RaceConfig, run_dir: Path, *, evaluate: bool = False):
     """rsl-rl-lib's OnPolicyRunner for `cfg` on `env`, logging into `run_dir` through `_ProgressLogger`
     (console line, metrics.csv; with `evaluate`, the evaluations of `train.eval_interval`). With the
     sync-free update the episode bookkeeping is sync-free too; `ppo.update: rsl_rl` keeps rsl-rl's.
     """
+    check_rsl_rl_version()
     from rsl_rl.runners import OnPolicyRunner
 
     with contextlib.redirect_stdout(io.StringIO()):

@@ -13,7 +13,7 @@ import torch
 
 from racelab.config import ConfigError, RaceConfig, load_config
 from racelab.train.evaluate import evaluate
-from racelab.train.trainer import latest_checkpoint, train
+from racelab.train.trainer import check_rsl_rl_version, latest_checkpoint, train
 
 
 def tiny(iterations: int = 2) -> RaceConfig:
@@ -195,3 +195,10 @@ def test_progress_lines_show_a_dash_until_an_episode_has_ended(tmp_path, capsys)
     assert len(lines) == 2 and "nan" not in "".join(lines)
     assert "reward        - | gates/ep     - | death    -" in lines[0]
     assert "gates/ep     -" not in lines[1] and "ETA" in lines[1]
+
+
+def test_an_rsl_rl_lib_other_than_5x_is_refused_with_what_to_install():
+    check_rsl_rl_version("5.5.1")  # the pinned series passes
+    check_rsl_rl_version()  # and so does the installed one (pyproject pins <6)
+    with pytest.raises(RuntimeError, match=r"rsl-rl-lib 6\.1\.0 is installed.*<6"):
+        check_rsl_rl_version("6.1.0")
