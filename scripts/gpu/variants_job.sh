@@ -5,7 +5,10 @@
 # options, e.g.
 #   VARIANTS=$'time015 --seed 0 --set env.reward.w_time=-0.15\ntime025 --seed 0 --set env.reward.w_time=-0.25'
 # Runs live in ~/runs/<name> and resume from their last checkpoint when the next call comes on the same
-# warm machine. TIME_LIMIT (seconds, default 480) stops the trainings still running by then (each keeps
+# warm machine. On a fresh machine they resume from a carried copy instead: `bash scripts/gpu/unpack_runs.sh
+# FILES_AT` here puts each returned unfinished run's tar into gpu-runs/<name>/ (config, metrics, last
+# checkpoint: ~3 MiB), and a call that carries gpu-runs/<name> starts ~/runs/<name> from it, so a machine
+# taken back loses one call's training, not the run. TIME_LIMIT (seconds, default 480) stops the trainings still running by then (each keeps
 # its last checkpoint, every train.save_interval iterations) so that the evaluations and the tars still
 # come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
 # (one tar each, plus job.log, come back). EVAL=0 skips the GPU evaluations (the tars still carry the
@@ -23,6 +26,10 @@ while read -r name opts; do
   [ -z "$name" ] && continue
   names+=("$name")
   run=$HOME/runs/$name
+  if [ ! -e "$run" ] && ls "gpu-runs/$name"/model_*.pt >/dev/null 2>&1; then
+    cp -r "gpu-runs/$name" "$run" && echo "$name: starting from the carried gpu-runs/$name" | tee -a "$log"
+    [ -f "$run/train.log" ] && cp "$run/train.log" "$run.log"  # the log goes on where it stopped
+  fi
   [ -f "$run/train.json" ] && continue
   # shellcheck disable=SC2086
   bash scripts/gpu/train_run.sh "$run" --config "${CONFIG:-experiments/racing.yaml}" \
