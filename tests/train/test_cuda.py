@@ -8,8 +8,6 @@ import pytest
 import torch
 
 from racelab.config import RaceConfig
-from racelab.tasks import RacingEnv
-from racelab.train.trainer import train
 
 from ..conftest import cuda_devices
 
@@ -20,6 +18,8 @@ CUDA = cuda_devices() or [pytest.param("cuda", marks=pytest.mark.skip("no CUDA")
 def test_racing_env_on_cuda_matches_cpu(device):
     """Same seed, same actions: the curriculum resets (per-environment Warp RNG), observations, rewards and
     dones of the CUDA task kernels agree with the CPU's, up to float rounding."""
+    from racelab.tasks import RacingEnv  # here, not at the top: the PPO-only test below runs without warp
+
     cfg = RaceConfig().env
     cfg.num_envs = 512
     cfg.termination.episode_length_s = 0.2  # time-outs every 10 steps: the reset kernel runs twice
@@ -43,6 +43,8 @@ def test_racing_env_on_cuda_matches_cpu(device):
 
 def _train_briefly(update: str, device: str, run_dir) -> list[dict]:
     """3 iterations of the real task, 256 envs, 16 steps each, checkpoint every iteration: metrics.csv rows."""
+    from racelab.train.trainer import train
+
     cfg = RaceConfig()
     cfg.env.num_envs = 256
     cfg.env.termination.episode_length_s = 0.2
