@@ -9,13 +9,13 @@ src=${1:?usage: unpack_runs.sh FILES_AT (the folder a device call returned its f
 shopt -s nullglob
 tars=("$src"/*.tar)
 [ ${#tars[@]} -gt 0 ] || { echo "no .tar in $src" >&2; exit 1; }
+mkdir -p gpu-runs
 for t in "${tars[@]}"; do
   name=$(basename "$t" .tar)
   dest=gpu-runs/$name
-  mkdir -p gpu-runs
   tmp=$(mktemp -d gpu-runs/.unpack.XXXX)
   tar -C "$tmp" -xf "$t"
-  last=$(cd "$tmp" && ls model_*.pt 2>/dev/null | sort -t_ -k2 -n | tail -1 || true)
+  last=$(cd "$tmp" && ls model_*.pt 2>/dev/null || true)  # pack_run.sh packs the last checkpoint only
   chmod 755 "$tmp" && rm -rf "$dest" && mv "$tmp" "$dest"
   if [ -f "$dest/train.json" ]; then
     echo "$name: finished (train.json); no need to carry it"

@@ -8,9 +8,9 @@
 # warm machine. On a fresh machine they resume from a carried copy instead: `bash scripts/gpu/unpack_runs.sh
 # FILES_AT` here puts each returned unfinished run's tar into gpu-runs/<name>/ (config, metrics, last
 # checkpoint: ~3 MiB), and a call that carries gpu-runs/<name> starts ~/runs/<name> from it, so a machine
-# taken back loses one call's training, not the run. TIME_LIMIT (seconds, default 480) stops the trainings still running by then (each keeps
-# its last checkpoint, every train.save_interval iterations) so that the evaluations and the tars still
-# come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
+# taken back loses one call's training, not the run. TIME_LIMIT (seconds, default 480) stops the
+# trainings still running by then (each keeps its last checkpoint, every train.save_interval iterations)
+# so that the evaluations and the tars still come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
 # (one tar each, plus job.log, come back). EVAL=0 skips the GPU evaluations (the tars still carry the
 # policies: evaluate them off the GPU with `platform eval`, which saves device time when it is scarce).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
