@@ -55,6 +55,26 @@ def _owner(run: Run, db_url: str) -> str:
     return f"{db_url}|{run.id}|{created}"
 
 
+#: Thread-count variables a child's numerical libraries read at start-up (torch's intra-op pool is OpenMP).
+THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def child_environment(slots: int, base: dict[str, str] | None = None, cpus: int | None = None) -> dict[str, str]:
+    """The environment of a run process: `base` (default os.environ), unbuffered output, and, when several
+    runs share the machine and the user has set no thread count, an equal share of the CPU cores each.
+
+    Every torch process otherwise starts one thread per core: two trainings on two cores then run four
+    busy threads and each reached a third of its speed (3.7k against 8.4k env steps/s, docs/PERFORMANCE.md).
+    """
+    env = dict(os.environ if base is None else base)
+    env["PYTHONUNBUFFERED"] = "1"
+    if slots > 1 and not any(env.get(v) for v in THREAD_VARS):
+        share = str(max(1, (cpus or os.cpu_count() or 1) // slots))
+        for v in THREAD_VARS:
+            env[v] = share
+    return env
+
+
 def last_progress(run_dir: Path) -> dict | None:
     """The last row of the run's metrics.csv (iteration and a few statistics), if any."""
     path = run_dir / "metrics.csv"
@@ -77,7 +97,7 @@ class Worker:
 
     Args:
         store: The run store.
-        slots: Runs at a time.
+        slots: Runs at a time (each gets 1/slots of the CPU threads unless OMP_NUM_THREADS is set).
         device: Only claim runs for this device ("cpu", "cuda", …); None claims any.
         workspace: Folder of the run directories.
         heartbeat_s: Seconds between heartbeats.
@@ -131,7 +151,7 @@ class Worker:
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # its own process group: a kill reaches its helpers too
-            env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            env=child_environment(self.slots),
         )
         log.close()
         self.children[run.id] = _Child(run=run, run_dir=run_dir, proc=proc, log_path=log_path)

@@ -13,6 +13,7 @@ from sqlalchemy import update
 
 from racelab.config import RaceConfig
 from racelab.runs import RunStore, Worker
+from racelab.runs.executor import child_environment
 from racelab.runs.store import RunRow
 
 
@@ -185,3 +186,31 @@ def test_cancelling_a_running_run_stops_its_process(tmp_path, store):
     assert store.get(run.id).status == "cancelled"
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
+
+
+def test_runs_sharing_a_machine_share_its_cores():
+    env = child_environment(slots=3, base={"PATH": "/bin"}, cpus=16)
+    assert env["OMP_NUM_THREADS"] == env["MKL_NUM_THREADS"] == "5" and env["PATH"] == "/bin"
+    assert child_environment(slots=4, base={}, cpus=2)["OMP_NUM_THREADS"] == "1"  # never zero
+    assert "OMP_NUM_THREADS" not in child_environment(slots=1, base={}, cpus=16)  # one run: all cores
+    mine = child_environment(slots=3, base={"OMP_NUM_THREADS": "8"}, cpus=16)  # the user's choice stands
+    assert mine["OMP_NUM_THREADS"] == "8" and "MKL_NUM_THREADS" not in mine
+    assert child_environment(slots=1, base={})["PYTHONUNBUFFERED"] == "1"
+
+
+def test_a_worker_with_two_slots_starts_its_runs_with_half_the_threads(tmp_path, store, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    runs = [store.create_run(name=f"r{i}", config=tiny_config(iterations=400), seed=i) for i in range(2)]
+    w = Worker(store, slots=2, workspace=tmp_path / "ws", heartbeat_s=0.2)
+    w.poll()
+    try:
+        for run in runs:
+            pid = w.children[run.id].proc.pid
+            environ = open(f"/proc/{pid}/environ", "rb").read().split(b"\0")
+            want = max(1, (os.cpu_count() or 1) // 2)
+            assert f"OMP_NUM_THREADS={want}".encode() in environ
+    finally:
+        for run in runs:
+            store.request_cancel(run.id)
+        w.poll()
