@@ -59,17 +59,27 @@ def _owner(run: Run, db_url: str) -> str:
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
 
+def usable_cpus() -> int:
+    """Cores this process may run on: its CPU affinity where the OS has one, else all of the machine's."""
+    try:
+        return len(os.sched_getaffinity(0)) or 1
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def child_environment(slots: int, base: dict[str, str] | None = None, cpus: int | None = None) -> dict[str, str]:
     """The environment of a run process: `base` (default os.environ), unbuffered output, and, when several
     runs share the machine and the user has set no thread count, an equal share of the CPU cores each.
 
     Every torch process otherwise starts one thread per core: two trainings on two cores then run four
-    busy threads and each reached a third of its speed (3.7k against 8.4k env steps/s, docs/PERFORMANCE.md).
+    busy threads and each ran at 44 % of its speed (3.7k against 8.4k env steps/s, docs/PERFORMANCE.md).
+    The share is of the cores this process may use (a container's or taskset's CPU set), fixed by `slots`
+    rather than by how many runs are live.
     """
     env = dict(os.environ if base is None else base)
     env["PYTHONUNBUFFERED"] = "1"
     if slots > 1 and not any(env.get(v) for v in THREAD_VARS):
-        share = str(max(1, (cpus or os.cpu_count() or 1) // slots))
+        share = str(max(1, (cpus or usable_cpus()) // slots))
         for v in THREAD_VARS:
             env[v] = share
     return env
@@ -97,7 +107,8 @@ class Worker:
 
     Args:
         store: The run store.
-        slots: Runs at a time (each gets 1/slots of the CPU threads unless OMP_NUM_THREADS is set).
+        slots: Runs at a time (each gets 1/slots of the usable cores as its thread count unless OMP_NUM_THREADS or
+            MKL_NUM_THREADS is set).
         device: Only claim runs for this device ("cpu", "cuda", …); None claims any.
         workspace: Folder of the run directories.
         heartbeat_s: Seconds between heartbeats.

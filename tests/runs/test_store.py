@@ -13,7 +13,7 @@ from sqlalchemy import update
 
 from racelab.config import RaceConfig
 from racelab.runs import RunStore, Worker
-from racelab.runs.executor import child_environment
+from racelab.runs.executor import child_environment, usable_cpus
 from racelab.runs.store import RunRow
 
 
@@ -198,6 +198,7 @@ def test_runs_sharing_a_machine_share_its_cores():
     assert child_environment(slots=1, base={})["PYTHONUNBUFFERED"] == "1"
 
 
+@pytest.mark.skipif(not os.path.exists("/proc/self/environ"), reason="reads a child's environment from /proc")
 def test_a_worker_with_two_slots_starts_its_runs_with_half_the_threads(tmp_path, store, monkeypatch):
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
@@ -206,9 +207,10 @@ def test_a_worker_with_two_slots_starts_its_runs_with_half_the_threads(tmp_path,
     w.poll()
     try:
         for run in runs:
-            pid = w.children[run.id].proc.pid
-            environ = open(f"/proc/{pid}/environ", "rb").read().split(b"\0")
-            want = max(1, (os.cpu_count() or 1) // 2)
+            child = w.children[run.id]
+            environ = open(f"/proc/{child.proc.pid}/environ", "rb").read().split(b"\0")
+            assert child.proc.poll() is None, child.log_path.read_text()  # read while it was alive
+            want = max(1, usable_cpus() // 2)
             assert f"OMP_NUM_THREADS={want}".encode() in environ
     finally:
         for run in runs:
