@@ -76,6 +76,16 @@ class LapTimer:
         done = marks[:, 1:] >= 0
         return torch.where(done, (marks[:, 1:] - marks[:, :-1]).float() * self.dt, torch.nan)
 
+    def split_times(self) -> torch.Tensor:
+        """Gate-to-gate split times per env [s], shape (num_envs, N): column j is the flight from the pass
+        of gate j to the pass of gate j+1 (mod N), averaged over the three flying laps; NaN where the laps
+        were not completed. They sum to one mean lap.
+        """
+        steps = self.pass_steps.float()
+        gaps = (steps[:, 1:] - steps[:, :-1]) * self.dt  # pass k -> k+1; the target after pass k is gate k+1
+        complete = (self.pass_steps[:, self.laps_passes] >= 0)[:, None]
+        return torch.where(complete, gaps.view(-1, 3, self.num_gates).mean(dim=1), torch.nan)
+
     def race_times(self) -> torch.Tensor:
         """Race from the start per env [s]: the step of pass 3N; NaN where not completed."""
         done = self.pass_steps[:, self.laps_passes - 1] >= 0
@@ -102,6 +112,8 @@ class EvalResult:
     steps: int = 0
     trajectories: str | None = None
     lap_times_s: list[float | None] = field(default_factory=list)  # laps 1-3, mean over the successful envs
+    # gate j -> j+1 (mod N), mean of the three flying laps and of the successful envs: where a lap's time goes
+    split_times_s: list[float | None] = field(default_factory=list)
     per_env_three_lap_s: list[float | None] = field(default_factory=list)
 
     def to_dict(self) -> dict:
@@ -190,6 +202,8 @@ def evaluate(
     times = _finite(torch.where(ok, flying, torch.nan))
     laps = timer.lap_times()[ok]
     lap_means = [float(v) for v in laps.mean(dim=0).tolist()] if len(laps) else [None, None, None]
+    splits = timer.split_times()[ok]
+    split_means = [float(v) for v in splits.mean(dim=0).tolist()] if len(splits) else [None] * env.num_gates
     result = EvalResult(
         protocol=protocol,
         three_lap_time_s=statistics.mean(times) if times else None,
@@ -206,6 +220,7 @@ def evaluate(
         device=str(env.device),
         steps=timer.step_index,
         lap_times_s=lap_means,
+        split_times_s=split_means,
         per_env_three_lap_s=[None if v != v else float(v) for v in flying.tolist()][:100],
     )
     if trajectory_path is not None:
@@ -239,6 +254,9 @@ def format_table(r: EvalResult) -> str:
     if r.lap_times_s and None not in r.lap_times_s:
         rows += [("  laps 1 / 2 / 3", " / ".join(f"{v:.2f}" for v in r.lap_times_s) + " s"
                   + (" mean" if r.num_envs > 1 else ""))]
+    if r.split_times_s and None not in r.split_times_s:
+        n = len(r.split_times_s)
+        rows += [(f"  splits 0→1 … {n - 1}→0", " / ".join(f"{v:.2f}" for v in r.split_times_s) + " s")]
     rows += [
         ("race from the start", s(r.race_time_s)),
         ("success rate", f"{100 * r.success_rate:.1f} %"),

@@ -46,6 +46,11 @@ def test_lap_times_of_uneven_laps_and_an_unfinished_one():
     assert laps[0].tolist() == pytest.approx([30 * DT, 20 * DT, 40 * DT])
     assert float(laps[0].sum()) == pytest.approx(float(timer.flying_times()[0]))
     assert laps[1, :2].tolist() == pytest.approx([30 * DT, 20 * DT]) and math.isnan(float(laps[1, 2]))
+    # Splits gate 0->1, 1->2, 2->0 averaged over the laps: (10+10+20)/3, (10+5+10)/3, (10+5+10)/3 steps.
+    splits = timer.split_times()
+    assert splits[0].tolist() == pytest.approx([40 / 3 * DT, 25 / 3 * DT, 25 / 3 * DT])
+    assert float(splits[0].sum()) == pytest.approx(float(laps[0].mean()))
+    assert bool(torch.isnan(splits[1]).all())  # env 1 did not complete the three laps
 
 
 def test_incomplete_laps_are_nan_and_later_episodes_are_ignored():
