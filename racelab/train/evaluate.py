@@ -125,6 +125,11 @@ def _finite(values: torch.Tensor) -> list[float]:
     return [float(v) for v in values.tolist() if v == v]
 
 
+def _column_means(rows: torch.Tensor, width: int) -> list[float | None]:
+    """Per-column means of the successful environments' rows; `width` Nones where none succeeded."""
+    return [float(v) for v in rows.mean(dim=0).tolist()] if len(rows) else [None] * width
+
+
 class _Policy:
     """A TorchScript actor (observation normaliser included): 36-D policy observation → 4 actions."""
 
@@ -200,10 +205,8 @@ def evaluate(
     race = timer.race_times()
     ok = ~torch.isnan(flying) & ~timer.died
     times = _finite(torch.where(ok, flying, torch.nan))
-    laps = timer.lap_times()[ok]
-    lap_means = [float(v) for v in laps.mean(dim=0).tolist()] if len(laps) else [None, None, None]
-    splits = timer.split_times()[ok]
-    split_means = [float(v) for v in splits.mean(dim=0).tolist()] if len(splits) else [None] * env.num_gates
+    lap_means = _column_means(timer.lap_times()[ok], 3)
+    split_means = _column_means(timer.split_times()[ok], env.num_gates)
     result = EvalResult(
         protocol=protocol,
         three_lap_time_s=statistics.mean(times) if times else None,
