@@ -85,6 +85,10 @@ def train(
     seed: int = typer.Option(None, help="Seed (train.seed)."),
     run_dir: Path = typer.Option(None, help="Run directory (default runs/<name>-s<seed>)."),
     resume: Path = typer.Option(None, help="Resume the run in this directory from its last checkpoint."),
+    fork: Path = typer.Option(
+        None, help="Start a new run (--run-dir) from this run's last checkpoint, with its config.yaml changed "
+        "by --set/--iterations/... (e.g. settling: --set ppo.desired_kl=0.01 --iterations 1650)."
+    ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
     ),
@@ -95,13 +99,17 @@ def train(
 ) -> None:
     """Train a racing policy with rsl-rl-lib's PPO; checkpoints, metrics and TensorBoard logs in the run dir."""
     from racelab.config import ConfigError, load_config
+    from racelab.train.trainer import fork_run
     from racelab.train.trainer import train as run_training
 
     overrides = _overrides(device, envs, iterations, seed)
     if eval_interval is not None:
         overrides["train.eval_interval"] = eval_interval
     if set_ and resume is not None:
-        _fail("--set cannot change a run being resumed (its config.yaml is the run's record)")
+        _fail("--set cannot change a run being resumed (its config.yaml is the run's record); "
+              "--fork it into a new --run-dir instead")
+    if fork is not None and (resume is not None or run_dir is None):
+        _fail("--fork needs a new --run-dir for the forked run (and no --resume)")
     for item in set_ or []:
         key, eq, value = item.partition("=")
         if not eq or not key:
@@ -114,11 +122,16 @@ def train(
         if resume is not None:
             cfg = load_config(resume / "config.yaml", overrides)
             target = resume
+        elif fork is not None:
+            cfg = load_config(fork / "config.yaml", overrides)
+            record = fork_run(fork, run_dir, cfg)
+            typer.echo(f"forked {fork} at iteration {record['iteration'] + 1} into {run_dir}")
+            target = run_dir
         else:
             cfg = load_config(config, overrides)
             target = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
-        summary = run_training(cfg, target, resume=resume is not None)
-    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
+        summary = run_training(cfg, target, resume=resume is not None or fork is not None)
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
         _fail(str(exc))
     typer.echo(
         f"done: {summary['iterations']} iterations in {summary['wall_s']:.1f} s "

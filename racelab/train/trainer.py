@@ -10,6 +10,7 @@ A run directory holds:
     policy_best.pt   with train.eval_interval: the best actor of the evaluations during training,
     best.json        its iteration and evaluation
     train.json       summary: iterations, wall time, env steps, steps/s, device
+    fork.json        for a run forked from another (`fork_run`): the source run, its checkpoint, iteration
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ import io
 import json
 import random
 import re
+import shutil
 import statistics
 import time
 from pathlib import Path
@@ -389,6 +391,43 @@ class _ProgressLogger:
             writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
             writer.writeheader()
             writer.writerows(rows)
+
+
+def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[str, Any]:
+    """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
+    source's config.yaml with a few keys changed), and return what `fork.json` records.
+
+    The fork gets the source's newest readable checkpoint (actor, critic, optimiser, iteration) and its
+    metrics.csv up to that iteration, so that `train(cfg, run_dir, resume=True)` goes on from there and the
+    curve reads as one run. The source is not touched. This is how a run is settled: explore with a large
+    PPO step (ppo.desired_kl 0.03), then fork it with table V's 0.01 for the last iterations
+    (docs/RESULTS.md), where editing the source's own config.yaml would lose the record of its training.
+    """
+    source, run_dir = Path(source), Path(run_dir)
+    if not source.is_dir():
+        raise FileNotFoundError(f"--fork: {source} is not a run directory")
+    if run_dir.resolve() == source.resolve():
+        raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
+    if run_dir.exists() and any(run_dir.iterdir()):
+        raise FileExistsError(f"--fork: {run_dir} is not empty; a fork starts in a new directory")
+    if latest_checkpoint(source) is None:
+        raise FileNotFoundError(f"--fork: no model_<k>.pt checkpoint in {source}")
+    checkpoint, saved = _load_latest_readable(source)
+    iteration = int(saved["iter"])
+    del saved
+    if cfg.train.iterations <= iteration + 1:
+        raise ValueError(
+            f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
+            f"trained ({iteration + 1}); pass --iterations"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(checkpoint, run_dir / checkpoint.name)
+    if (source / "metrics.csv").is_file():
+        # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at).
+        shutil.copy2(source / "metrics.csv", run_dir / "metrics.csv")
+    record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
+    (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
+    return record
 
 
 def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:

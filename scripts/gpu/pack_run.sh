@@ -6,7 +6,7 @@ set -uo pipefail
 run=$1
 files=()
 for f in policy.pt policy_best.pt best.json config.yaml metrics.csv train.json train.log \
-         eval.json eval-best.json eval-flying.npz eval-race.npz eval-best-flying.npz eval.err; do
+         eval.json eval-best.json eval-flying.npz eval-race.npz eval-best-flying.npz eval.err fork.json; do
   [ -f "$run/$f" ] && files+=("$f")
 done
 # The highest iteration by number, on the file names alone (a run name may hold "_" too).

@@ -11,7 +11,10 @@
 # taken back loses one call's training, not the run. TIME_LIMIT (seconds, default 480) stops the
 # trainings still running by then (each keeps its last checkpoint, every train.save_interval iterations)
 # so that the evaluations and the tars still come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
-# (one tar each, plus job.log, come back). EVAL=0 skips the GPU evaluations (the tars still carry the
+# (one tar each, plus job.log, come back). SETTLE holds `platform train` options for a second part of each
+# variant: when its training is done it is forked (`platform train --fork`) into ~/runs/<name>-settle with
+# those changes and trained on, e.g. SETTLE="--iterations 1650 --set ppo.desired_kl=0.01" (docs/RESULTS.md:
+# explore with desired_kl 0.03, then settle with 0.01); <name>-settle comes back as its own tar. EVAL=0 skips the GPU evaluations (the tars still carry the
 # policies: evaluate them off the GPU with `platform eval`, which saves device time when it is scarce).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
 set -uo pipefail
@@ -26,14 +29,32 @@ while read -r name opts; do
   [ -z "$name" ] && continue
   names+=("$name")
   run=$HOME/runs/$name
-  if [ ! -e "$run" ] && ls "gpu-runs/$name"/model_*.pt >/dev/null 2>&1; then
-    cp -r "gpu-runs/$name" "$run" && echo "$name: starting from the carried gpu-runs/$name" | tee -a "$log"
-    [ -f "$run/train.log" ] && cp "$run/train.log" "$run.log"  # the log goes on where it stopped
-  fi
-  [ -f "$run/train.json" ] && continue
-  # shellcheck disable=SC2086
-  bash scripts/gpu/train_run.sh "$run" --config "${CONFIG:-experiments/racing.yaml}" \
-    --eval-interval "${EVAL_INTERVAL:-100}" $opts >> "$run.log" 2>&1 &
+  for part in "$name" "$name-settle"; do
+    if [ ! -e "$HOME/runs/$part" ] && ls "gpu-runs/$part"/model_*.pt >/dev/null 2>&1; then
+      cp -r "gpu-runs/$part" "$HOME/runs/$part" && echo "$part: starting from the carried gpu-runs/$part" | tee -a "$log"
+      # the log goes on where it stopped
+      [ -f "$HOME/runs/$part/train.log" ] && cp "$HOME/runs/$part/train.log" "$HOME/runs/$part.log"
+    fi
+  done
+  settle=$run-settle
+  [ -n "${SETTLE:-}" ] && names+=("$name-settle")
+  [ -f "$run/train.json" ] && { [ -z "${SETTLE:-}" ] || [ -f "$settle/train.json" ]; } && continue
+  (
+    if [ ! -f "$run/train.json" ]; then
+      # shellcheck disable=SC2086
+      bash scripts/gpu/train_run.sh "$run" --config "${CONFIG:-experiments/racing.yaml}" \
+        --eval-interval "${EVAL_INTERVAL:-100}" $opts >> "$run.log" 2>&1
+    fi
+    if [ -n "${SETTLE:-}" ] && [ -f "$run/train.json" ]; then
+      if [ -f "$settle/fork.json" ]; then  # a settling stopped by TIME_LIMIT: resume it
+        bash scripts/gpu/train_run.sh "$settle"
+      else
+        rm -rf "$settle"  # a fork killed before it wrote fork.json left at most a copied checkpoint
+        # shellcheck disable=SC2086
+        python3 -m racelab.cli train --fork "$run" --run-dir "$settle" --device "${DEVICE:-cuda}" $SETTLE
+      fi >> "$settle.log" 2>&1
+    fi
+  ) &
   pids+=($!)
 done <<< "${VARIANTS:?set VARIANTS (see the header)}"
 deadline=$((started + ${TIME_LIMIT:-480}))
@@ -44,7 +65,7 @@ while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
 done
 if [ ${#pids[@]} -gt 0 ]; then
   echo "TIME_LIMIT reached: stopping ${#pids[@]} training(s); the next call resumes them" | tee -a "$log"
-  kill "${pids[@]}" 2>/dev/null; wait
+  pkill -TERM -f "racelab.cli train" 2>/dev/null; kill "${pids[@]}" 2>/dev/null; wait
 fi
 # Each variant's evaluations and tar run at the same time as the others' (an evaluation, like a training,
 # is launch-bound: run one after the other, six policies x three protocols took most of a call).

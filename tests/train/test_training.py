@@ -202,3 +202,31 @@ def test_an_rsl_rl_lib_other_than_5x_is_refused_with_what_to_install():
     check_rsl_rl_version()  # and so does the installed one (pyproject pins <6)
     with pytest.raises(RuntimeError, match=r"rsl-rl-lib 6\.1\.0 is installed.*<6"):
         check_rsl_rl_version("6.1.0")
+
+
+def test_fork_continues_a_run_under_a_changed_config_and_leaves_the_source(tmp_path):
+    """Settling: a run forked at its last checkpoint trains on under another config in its own directory."""
+    from racelab.train.trainer import fork_run
+
+    source = tmp_path / "explore"
+    train(tiny(2), source)
+    before = sorted(p.name for p in source.iterdir())
+    cfg = load_config(source / "config.yaml", {"ppo.desired_kl": 0.005, "train.iterations": 4})
+    with pytest.raises(ValueError, match="must exceed"):
+        fork_run(source, tmp_path / "short", load_config(source / "config.yaml"))
+    with pytest.raises(FileExistsError):
+        fork_run(source, source, cfg)
+    settle = tmp_path / "settle"
+    record = fork_run(source, settle, cfg)
+    assert record["iteration"] == 1 and record["checkpoint"] == "model_1.pt"
+    summary = train(cfg, settle, resume=True)
+    assert summary["start_iteration"] == 2 and latest_checkpoint(settle).name == "model_3.pt"
+    assert load_config(settle / "config.yaml").ppo.desired_kl == 0.005
+    rows = list(csv.DictReader((settle / "metrics.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3]
+    assert float(rows[2]["wall_s"]) >= float(rows[1]["wall_s"])  # one cumulative clock over both parts
+    assert json.loads((settle / "fork.json").read_text())["source"] == str(source.resolve())
+    assert sorted(p.name for p in source.iterdir()) == before
+    assert load_config(source / "config.yaml").ppo.desired_kl == tiny().ppo.desired_kl
+    with pytest.raises(FileExistsError, match="not empty"):
+        fork_run(source, settle, cfg)
