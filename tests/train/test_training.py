@@ -96,6 +96,18 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     out = subprocess.run([*cmd, "train", "--config", str(cfg), "--set", "env.reward.w_tme=1"],
                          capture_output=True, text=True, timeout=600)
     assert out.returncode != 0 and "env.reward.w_tme: unknown key" in out.stderr
+    # Settling by fork: a new run from the last checkpoint with a changed key; errors name what is missing.
+    out = subprocess.run([*cmd, "train", "--fork", str(run), "--iterations", "3"], capture_output=True, text=True)
+    assert out.returncode != 0 and "--fork needs a new --run-dir" in out.stderr
+    out = subprocess.run([*cmd, "train", "--fork", str(run), "--run-dir", str(tmp_path / "same")],
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode != 0 and "must exceed" in out.stderr and "--iterations" in out.stderr
+    out = subprocess.run([*cmd, "train", "--fork", str(run), "--run-dir", str(tmp_path / "settle"), "--iterations",
+                          "3", "--set", "ppo.desired_kl=0.005"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr
+    assert "forked" in out.stdout and "it     3/3" in out.stdout and "done: 3 iterations" in out.stdout
+    settled = load_config(tmp_path / "settle" / "config.yaml")
+    assert settled.ppo.desired_kl == 0.005 and settled.env.reward.w_time == -0.25
     out = subprocess.run([*cmd, "eval", str(run), "--json"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
