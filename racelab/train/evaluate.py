@@ -62,11 +62,14 @@ class LapTimer:
         self.end_step = torch.where(ended, self.step_index, self.end_step)
         self.active &= ~done
 
+    def laps_completed(self) -> torch.Tensor:
+        """Per env: the three flying laps were flown (pass 3N+1, gate 0 for the fourth time, happened)."""
+        return self.pass_steps[:, self.laps_passes] >= 0
+
     def flying_times(self) -> torch.Tensor:
         """Three flying laps per env [s]: pass 3N+1 − pass 1; NaN where not completed."""
-        done = self.pass_steps[:, self.laps_passes] >= 0
         t = (self.pass_steps[:, self.laps_passes] - self.pass_steps[:, 0]).float() * self.dt
-        return torch.where(done, t, torch.nan)
+        return torch.where(self.laps_completed(), t, torch.nan)
 
     def lap_times(self) -> torch.Tensor:
         """The three flying laps one by one per env [s], shape (num_envs, 3): from the pass of gate 0 to its
@@ -83,8 +86,7 @@ class LapTimer:
         """
         steps = self.pass_steps.float()
         gaps = (steps[:, 1:] - steps[:, :-1]) * self.dt  # pass k -> k+1; the target after pass k is gate k+1
-        complete = (self.pass_steps[:, self.laps_passes] >= 0)[:, None]
-        return torch.where(complete, gaps.view(-1, 3, self.num_gates).mean(dim=1), torch.nan)
+        return torch.where(self.laps_completed()[:, None], gaps.view(-1, 3, self.num_gates).mean(dim=1), torch.nan)
 
     def race_times(self) -> torch.Tensor:
         """Race from the start per env [s]: the step of pass 3N; NaN where not completed."""
