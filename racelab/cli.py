@@ -87,7 +87,8 @@ def train(
     resume: Path = typer.Option(None, help="Resume the run in this directory from its last checkpoint."),
     fork: Path = typer.Option(
         None, help="Start a new run (--run-dir) from this run's last checkpoint, with its config.yaml changed "
-        "by --set/--iterations/... (e.g. settling: --set ppo.desired_kl=0.01 --iterations 1650)."
+        "by --set/--iterations/... (e.g. settling: --set ppo.desired_kl=0.01 --iterations 1650; the "
+        "curriculum's progress ratio then counts against the new iteration total)."
     ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
@@ -125,13 +126,14 @@ def train(
         elif fork is not None:
             cfg = load_config(fork / "config.yaml", overrides)
             record = fork_run(fork, run_dir, cfg)
-            typer.echo(f"forked {fork} at iteration {record['iteration'] + 1} into {run_dir}")
+            typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
+                       f"training goes on from iteration {record['iteration'] + 1}")
             target = run_dir
         else:
             cfg = load_config(config, overrides)
             target = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
         summary = run_training(cfg, target, resume=resume is not None or fork is not None)
-    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
         _fail(str(exc))
     typer.echo(
         f"done: {summary['iterations']} iterations in {summary['wall_s']:.1f} s "

@@ -30,7 +30,7 @@ from typing import Any, NamedTuple
 import numpy as np
 import torch
 
-from racelab.config import RaceConfig, dump_config
+from racelab.config import ConfigError, RaceConfig, dump_config
 from racelab.tasks import RacingEnv
 
 
@@ -154,19 +154,24 @@ def _checkpoints(run_dir: Path) -> list[Path]:
     return [p for _, p in sorted(found)]
 
 
-def _load_latest_readable(run_dir: Path) -> tuple[Path, dict]:
+def _load_latest_readable(run_dir: Path, *, option: str = "--resume") -> tuple[Path, dict]:
     """The newest checkpoint that loads. A process killed while rsl-rl was writing one leaves a truncated
-    file; that one is renamed to `*.pt.corrupt` (kept for inspection) and the one before it is used.
+    file; on a resume that one is renamed to `*.pt.corrupt` (kept for inspection) and the one before it is
+    used. A fork (`option` "--fork") only reads its source: it skips such a file and leaves it in place.
     """
     for path in reversed(_checkpoints(run_dir)):
         try:
             return path, torch.load(path, map_location="cpu", weights_only=False)
         except Exception as exc:  # noqa: BLE001 - any unreadable file: fall back to the previous one
+            if option == "--fork":
+                print(f"warning: {path.name} of {run_dir} is unreadable ({type(exc).__name__}: {exc}); "
+                      "forking from the checkpoint before it", flush=True)
+                continue
             bad = path.with_name(path.name + ".corrupt")
             path.replace(bad)
             print(f"warning: {path.name} is unreadable ({type(exc).__name__}: {exc}); moved to {bad.name}, "
                   "resuming from the checkpoint before it", flush=True)
-    raise FileNotFoundError(f"--resume: no readable model_<k>.pt checkpoint in {run_dir}")
+    raise FileNotFoundError(f"{option}: no readable model_<k>.pt checkpoint in {run_dir}")
 
 
 class CheckpointEvaluator:
@@ -402,29 +407,37 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[s
     curve reads as one run. The source is not touched. This is how a run is settled: explore with a large
     PPO step (ppo.desired_kl 0.03), then fork it with table V's 0.01 for the last iterations
     (docs/RESULTS.md), where editing the source's own config.yaml would lose the record of its training.
+
+    The curriculum's progress ratio ρ = iteration / train.iterations is computed with the fork's
+    train.iterations: forking a 1500-iteration run into 1650 moves ρ from 0.999 back to 0.909 at iteration
+    1500. With experiments/racing.yaml that changes nothing (the last stage runs from ρ 0.5 to 1.0 and the
+    mid-loop resets are at full share from 0.25 on); a curriculum with later boundaries would step back.
     """
     source, run_dir = Path(source), Path(run_dir)
     if not source.is_dir():
         raise FileNotFoundError(f"--fork: {source} is not a run directory")
     if run_dir.resolve() == source.resolve():
         raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
-    if run_dir.exists() and any(run_dir.iterdir()):
-        raise FileExistsError(f"--fork: {run_dir} is not empty; a fork starts in a new directory")
+    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+        raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
     if latest_checkpoint(source) is None:
         raise FileNotFoundError(f"--fork: no model_<k>.pt checkpoint in {source}")
-    checkpoint, saved = _load_latest_readable(source)
+    checkpoint, saved = _load_latest_readable(source, option="--fork")
     iteration = int(saved["iter"])
     del saved
     if cfg.train.iterations <= iteration + 1:
-        raise ValueError(
+        raise ConfigError(
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
             f"trained ({iteration + 1}); pass --iterations"
         )
     run_dir.mkdir(parents=True, exist_ok=True)
     shutil.copy2(checkpoint, run_dir / checkpoint.name)
     if (source / "metrics.csv").is_file():
-        # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at).
+        # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at). Without
+        # the file the fork's wall_s and env_steps columns start again at 0.
         shutil.copy2(source / "metrics.csv", run_dir / "metrics.csv")
+    # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
+    dump_config(cfg, run_dir / "config.yaml")
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
     return record

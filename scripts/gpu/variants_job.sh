@@ -10,8 +10,8 @@
 # checkpoint: ~3 MiB), and a call that carries gpu-runs/<name> starts ~/runs/<name> from it, so a machine
 # taken back loses one call's training, not the run. TIME_LIMIT (seconds, default 480) stops the
 # trainings still running by then (each keeps its last checkpoint, every train.save_interval iterations)
-# so that the evaluations and the tars still come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 variants
-# (one tar each, plus job.log, come back). SETTLE holds `platform train` options for a second part of each
+# so that the evaluations and the tars still come back inside the call's 600 s. EVAL_INTERVAL (default 100) keeps policy_best.pt. At most 7 tars
+# (one per variant, two with SETTLE: 7 variants, or 3 with SETTLE) plus job.log come back. SETTLE holds `platform train` options for a second part of each
 # variant: when its training is done it is forked (`platform train --fork`) into ~/runs/<name>-settle with
 # those changes and trained on, e.g. SETTLE="--iterations 1650 --set ppo.desired_kl=0.01" (docs/RESULTS.md:
 # explore with desired_kl 0.03, then settle with 0.01); <name>-settle comes back as its own tar. EVAL=0 skips the GPU evaluations (the tars still carry the
@@ -65,12 +65,22 @@ while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
 done
 if [ ${#pids[@]} -gt 0 ]; then
   echo "TIME_LIMIT reached: stopping ${#pids[@]} training(s); the next call resumes them" | tee -a "$log"
-  pkill -TERM -f "racelab.cli train" 2>/dev/null; kill "${pids[@]}" 2>/dev/null; wait
+  # Each variant is a subshell running its training (then its settling) as a child: stop the subshell
+  # first so that it cannot start the next part, then end its child and the subshell itself.
+  for p in "${pids[@]}"; do
+    kill -STOP "$p" 2>/dev/null
+    kids=$(grep -l "^PPid:[[:space:]]*$p\$" /proc/[0-9]*/status 2>/dev/null | cut -d/ -f3)  # its children
+    # shellcheck disable=SC2086
+    [ -n "$kids" ] && kill -TERM $kids 2>/dev/null
+    kill -TERM "$p" 2>/dev/null; kill -CONT "$p" 2>/dev/null
+  done
+  wait
 fi
 # Each variant's evaluations and tar run at the same time as the others' (an evaluation, like a training,
 # is launch-bound: run one after the other, six policies x three protocols took most of a call).
 for name in "${names[@]}"; do
   run=$HOME/runs/$name
+  [ -f "$run.log" ] || continue  # a settling whose first part did not finish in time
   grep -E "^it .*(000|500)/|^note:|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
   cp "$run.log" "$run/train.log" 2>/dev/null
   (

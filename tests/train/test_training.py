@@ -240,5 +240,13 @@ def test_fork_continues_a_run_under_a_changed_config_and_leaves_the_source(tmp_p
     assert json.loads((settle / "fork.json").read_text())["source"] == str(source.resolve())
     assert sorted(p.name for p in source.iterdir()) == before
     assert load_config(source / "config.yaml").ppo.desired_kl == tiny().ppo.desired_kl
-    with pytest.raises(FileExistsError, match="not empty"):
+    with pytest.raises(FileExistsError, match="not an empty directory"):
         fork_run(source, settle, cfg)
+    (tmp_path / "a-file").write_text("")
+    with pytest.raises(FileExistsError, match="not an empty directory"):
+        fork_run(source, tmp_path / "a-file", cfg)
+    # An unreadable newest checkpoint of the source is skipped, not renamed: the source stays as it was.
+    (source / "model_9.pt").write_bytes(b"truncated")
+    record = fork_run(source, tmp_path / "settle2", cfg)
+    assert record["checkpoint"] == "model_1.pt" and (source / "model_9.pt").is_file()
+    assert (tmp_path / "settle2" / "config.yaml").is_file()  # written before fork.json
