@@ -18,7 +18,7 @@ DIRS = sorted(d for d in POLICIES.iterdir() if (d / "policy.pt").is_file() and (
 
 
 def test_the_policies_are_there():
-    assert {d.name for d in DIRS} >= {"powerloop", "powerloop-kl02", "powerloop-kl02p25", "powerloop-kl03ft"}
+    assert {d.name for d in DIRS} >= {"powerloop", "powerloop-kl02", "powerloop-kl02p25", "powerloop-kl03ft8k"}
 
 
 @pytest.mark.parametrize("policy_dir", DIRS, ids=[d.name for d in DIRS])

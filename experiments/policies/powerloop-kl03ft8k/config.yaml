@@ -1,7 +1,7 @@
 name: racing
 env:
   track: powerloop
-  num_envs: 4096
+  num_envs: 8192
   privileged_critic: true
   reward:
     w_gate: 55.0
