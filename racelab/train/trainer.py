@@ -420,9 +420,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[s
         raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
-    if latest_checkpoint(source) is None:
-        raise FileNotFoundError(f"--fork: no model_<k>.pt checkpoint in {source}")
-    checkpoint, saved = _load_latest_readable(source, option="--fork")
+    checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
     del saved
     if cfg.train.iterations <= iteration + 1:
