@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# GPU job: several settlings (`platform train --fork`) of finished runs at the same time on one GPU, e.g.
+# other settling seeds or batch sizes for the best explore run of scripts/gpu/variants_job.sh. SETTLES holds
+# one settling per line: a new name, the source run's name (a directory under ~/runs, or a carried
+# gpu-runs/<source>), then `platform train` options for the fork:
+#   SETTLES=$'a-s1 a --seed 1 --envs 8192 --iterations 1650 --set ppo.desired_kl=0.01
+#   a-e16k a --envs 16384 --iterations 1650 --set ppo.desired_kl=0.01'
+# Each settling lives in ~/runs/<name>; one stopped by TIME_LIMIT (seconds, default 480) resumes from its last
+# checkpoint on the next call to the same warm machine. EVAL=1 (default) evaluates each finished one on the
+# GPU (flying, race, robust: scripts/gpu/eval_run.sh); EVAL=0 leaves that to `platform eval` off the GPU.
+# Each comes back as $OUT/<name>.tar (scripts/gpu/pack_run.sh; at most 7) plus settle.log.
+#   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && SETTLES=... bash scripts/gpu/settle_job.sh
+set -uo pipefail
+out=${OUT:-gpu-out}
+mkdir -p "$out" "$HOME/runs"
+log=$out/settle.log
+nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$log"
+names=()
+pids=()
+started=$(date +%s)
+while read -r name source opts; do
+  [ -z "$name" ] && continue
+  [ -z "$source" ] && { echo "$name: no source run named (line: name source options...)" | tee -a "$log"; continue; }
+  src=$HOME/runs/$source
+  if [ ! -e "$src" ] && [ -d "gpu-runs/$source" ]; then
+    cp -r "gpu-runs/$source" "$src" && echo "$source: copied from the carried gpu-runs/$source" | tee -a "$log"
+  fi
+  if ! ls "$src"/model_*.pt >/dev/null 2>&1; then
+    echo "$name: source $src has no checkpoint (model_*.pt); skipped" | tee -a "$log"
+    continue
+  fi
+  names+=("$name")
+  run=$HOME/runs/$name
+  [ -f "$run/train.json" ] && continue
+  (
+    if [ -f "$run/fork.json" ]; then  # stopped by TIME_LIMIT on an earlier call: resume it
+      bash scripts/gpu/train_run.sh "$run"
+    else
+      rm -rf "$run"  # a fork killed before it wrote fork.json left at most a copied checkpoint
+      # shellcheck disable=SC2086
+      exec python3 -m racelab.cli train --fork "$src" --run-dir "$run" --device "${DEVICE:-cuda}" $opts
+    fi >> "$run.log" 2>&1
+  ) &
+  pids+=($!)
+done <<< "${SETTLES:?set SETTLES (see the header)}"
+deadline=$((started + ${TIME_LIMIT:-480}))
+while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
+  alive=(); for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive+=("$p"); done
+  pids=("${alive[@]}")
+  [ ${#pids[@]} -gt 0 ] && sleep 5
+done
+if [ ${#pids[@]} -gt 0 ]; then
+  echo "TIME_LIMIT reached: stopping ${#pids[@]} settling(s); the next call resumes them" | tee -a "$log"
+  for p in "${pids[@]}"; do  # each is a subshell with at most one child (the training)
+    kill -STOP "$p" 2>/dev/null
+    kids=$(grep -l "^PPid:[[:space:]]*$p\$" /proc/[0-9]*/status 2>/dev/null | cut -d/ -f3)
+    # shellcheck disable=SC2086
+    [ -n "$kids" ] && kill -TERM $kids 2>/dev/null
+    kill -TERM "$p" 2>/dev/null; kill -CONT "$p" 2>/dev/null
+  done
+  wait
+fi
+for name in "${names[@]}"; do
+  run=$HOME/runs/$name
+  grep -E "^it .*(00|50)/|^note:|resuming|done:|Error|error" "$run.log" 2>/dev/null | tail -3 | sed "s/^/$name: /" | tee -a "$log"
+  cp "$run.log" "$run/train.log" 2>/dev/null
+  (
+    if [ "${EVAL:-1}" != 0 ] && [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
+      bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
+    fi
+    bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
+  ) &
+done
+wait
+echo "settle job done in $(($(date +%s) - started)) s" | tee -a "$log"
