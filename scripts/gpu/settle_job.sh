@@ -11,6 +11,7 @@
 # Each comes back as $OUT/<name>.tar (scripts/gpu/pack_run.sh; at most 7) plus settle.log.
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && SETTLES=... bash scripts/gpu/settle_job.sh
 set -uo pipefail
+source scripts/gpu/job_lib.sh
 out=${OUT:-gpu-out}
 mkdir -p "$out" "$HOME/runs"
 log=$out/settle.log
@@ -33,33 +34,12 @@ while read -r name source opts; do
   run=$HOME/runs/$name
   [ -f "$run/train.json" ] && continue
   (
-    if [ -f "$run/fork.json" ]; then  # stopped by TIME_LIMIT on an earlier call: resume it
-      bash scripts/gpu/train_run.sh "$run"
-    else
-      rm -rf "$run"  # a fork killed before it wrote fork.json left at most a copied checkpoint
-      # shellcheck disable=SC2086
-      exec python3 -m racelab.cli train --fork "$src" --run-dir "$run" --device "${DEVICE:-cuda}" $opts
-    fi >> "$run.log" 2>&1
+    # shellcheck disable=SC2086
+    fork_or_resume "$src" "$run" $opts >> "$run.log" 2>&1
   ) &
   pids+=($!)
 done <<< "${SETTLES:?set SETTLES (see the header)}"
-deadline=$((started + ${TIME_LIMIT:-480}))
-while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
-  alive=(); for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive+=("$p"); done
-  pids=("${alive[@]}")
-  [ ${#pids[@]} -gt 0 ] && sleep 5
-done
-if [ ${#pids[@]} -gt 0 ]; then
-  echo "TIME_LIMIT reached: stopping ${#pids[@]} settling(s); the next call resumes them" | tee -a "$log"
-  for p in "${pids[@]}"; do  # each is a subshell with at most one child (the training)
-    kill -STOP "$p" 2>/dev/null
-    kids=$(grep -l "^PPid:[[:space:]]*$p\$" /proc/[0-9]*/status 2>/dev/null | cut -d/ -f3)
-    # shellcheck disable=SC2086
-    [ -n "$kids" ] && kill -TERM $kids 2>/dev/null
-    kill -TERM "$p" 2>/dev/null; kill -CONT "$p" 2>/dev/null
-  done
-  wait
-fi
+wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "settling(s)" "${pids[@]}"
 for name in "${names[@]}"; do
   run=$HOME/runs/$name
   grep -E "^it .*(00|50)/|^note:|resuming|done:|Error|error" "$run.log" 2>/dev/null | tail -3 | sed "s/^/$name: /" | tee -a "$log"

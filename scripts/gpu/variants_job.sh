@@ -18,6 +18,7 @@
 # policies: evaluate them off the GPU with `platform eval`, which saves device time when it is scarce).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
 set -uo pipefail
+source scripts/gpu/job_lib.sh
 out=${OUT:-gpu-out}
 mkdir -p "$out" "$HOME/runs"
 log=$out/job.log
@@ -46,36 +47,13 @@ while read -r name opts; do
         --eval-interval "${EVAL_INTERVAL:-100}" $opts >> "$run.log" 2>&1
     fi
     if [ -n "${SETTLE:-}" ] && [ -f "$run/train.json" ]; then
-      if [ -f "$settle/fork.json" ]; then  # a settling stopped by TIME_LIMIT: resume it
-        bash scripts/gpu/train_run.sh "$settle"
-      else
-        rm -rf "$settle"  # a fork killed before it wrote fork.json left at most a copied checkpoint
-        # shellcheck disable=SC2086
-        python3 -m racelab.cli train --fork "$run" --run-dir "$settle" --device "${DEVICE:-cuda}" $SETTLE
-      fi >> "$settle.log" 2>&1
+      # shellcheck disable=SC2086
+      fork_or_resume "$run" "$settle" $SETTLE >> "$settle.log" 2>&1
     fi
   ) &
   pids+=($!)
 done <<< "${VARIANTS:?set VARIANTS (see the header)}"
-deadline=$((started + ${TIME_LIMIT:-480}))
-while [ ${#pids[@]} -gt 0 ] && [ "$(date +%s)" -lt $deadline ]; do
-  alive=(); for p in "${pids[@]}"; do kill -0 "$p" 2>/dev/null && alive+=("$p"); done
-  pids=("${alive[@]}")
-  [ ${#pids[@]} -gt 0 ] && sleep 5
-done
-if [ ${#pids[@]} -gt 0 ]; then
-  echo "TIME_LIMIT reached: stopping ${#pids[@]} training(s); the next call resumes them" | tee -a "$log"
-  # Each variant is a subshell running its training (then its settling) as a child: stop the subshell
-  # first so that it cannot start the next part, then end its child and the subshell itself.
-  for p in "${pids[@]}"; do
-    kill -STOP "$p" 2>/dev/null
-    kids=$(grep -l "^PPid:[[:space:]]*$p\$" /proc/[0-9]*/status 2>/dev/null | cut -d/ -f3)  # its children
-    # shellcheck disable=SC2086
-    [ -n "$kids" ] && kill -TERM $kids 2>/dev/null
-    kill -TERM "$p" 2>/dev/null; kill -CONT "$p" 2>/dev/null
-  done
-  wait
-fi
+wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "training(s)" "${pids[@]}"
 # Each variant's evaluations and tar run at the same time as the others' (an evaluation, like a training,
 # is launch-bound: run one after the other, six policies x three protocols took most of a call).
 for name in "${names[@]}"; do
