@@ -12,8 +12,11 @@ Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 f
 
 from __future__ import annotations
 
+import io
 import json
+import os
 import statistics
+import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -229,7 +232,7 @@ def evaluate(
         per_env_three_lap_s=[None if v != v else float(v) for v in flying.tolist()][:100],
     )
     if trajectory_path is not None:
-        np.savez_compressed(
+        save_npz_reproducibly(
             trajectory_path,
             positions=torch.stack(traj).numpy(),  # (steps + 1, k, 3), NaN after the first episode ended
             velocities=torch.stack(vel).numpy(),  # (steps + 1, k, 3) world frame, m/s
@@ -241,6 +244,32 @@ def evaluate(
         )
         result.trajectories = str(trajectory_path)
     return result
+
+
+def save_npz_reproducibly(path: str | Path, **arrays: object) -> None:
+    """`np.savez_compressed`, but the same arrays always give the same bytes, written atomically.
+
+    numpy stamps every member with the current time, so re-evaluating a committed policy folder
+    rewrote its eval-*.npz although nothing flown had changed; a fixed stamp and member order keep
+    such a check from modifying the tree. The temporary file + rename keeps a crash from leaving half
+    a file behind.
+    """
+    path = Path(path)
+    if path.suffix != ".npz":
+        path = path.with_name(path.name + ".npz")  # as numpy does
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, value in arrays.items():
+                buffer = io.BytesIO()
+                np.lib.format.write_array(buffer, np.asanyarray(value), allow_pickle=False)
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                info.external_attr = 0o644 << 16
+                zf.writestr(info, buffer.getvalue())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def format_table(r: EvalResult) -> str:

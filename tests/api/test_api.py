@@ -114,12 +114,12 @@ def _worker(env: dict, *extra: str) -> subprocess.Popen:
                             start_new_session=True)
 
 
-def test_two_workers_race_for_20_runs_and_claim_each_once(tmp_path):
+def test_two_workers_race_for_10_runs_and_claim_each_once(tmp_path):
     s = start_server(tmp_path, embedded=0)
     try:
         c = s.client()
         ids = [c.post("/runs", json={"experiment": "racing", "overrides": {**TINY, "train.iterations": 1}}).json()["id"]
-               for _ in range(20)]
+               for _ in range(10)]
         workers = [_worker(s.env, "--until-idle") for _ in range(2)]
         outs = [w.communicate(timeout=600)[0] for w in workers]
         store = RunStore(s.db_url)

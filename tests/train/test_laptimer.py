@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 import torch
@@ -72,3 +73,21 @@ def test_a_time_out_is_not_a_death():
     timer = LapTimer(1, 3, DT)
     feed(timer, [([False], [False], [s == 5]) for s in range(1, 8)])
     assert not bool(timer.died[0]) and not bool(timer.active[0])
+
+
+def test_trajectory_file_is_byte_identical_for_the_same_flight(tmp_path):
+    # re-evaluating a committed policy folder must not modify the tree when nothing flown changed
+    import numpy as np
+
+    from racelab.train.evaluate import save_npz_reproducibly
+
+    arrays = {"positions": np.arange(12.0).reshape(2, 2, 3), "pass_steps": np.array([3, -1]), "dt": 0.02}
+    save_npz_reproducibly(tmp_path / "a.npz", **arrays)
+    time.sleep(2.1)  # zip stamps have a 2-s resolution: a clock stamp would differ now
+    save_npz_reproducibly(tmp_path / "b", **arrays)  # numpy's rule: the suffix is added
+    assert (tmp_path / "a.npz").read_bytes() == (tmp_path / "b.npz").read_bytes()
+    loaded = np.load(tmp_path / "a.npz")
+    assert sorted(loaded.files) == ["dt", "pass_steps", "positions"]
+    np.testing.assert_array_equal(loaded["positions"], arrays["positions"])
+    assert float(loaded["dt"]) == 0.02
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
