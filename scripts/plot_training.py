@@ -17,6 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from racelab.config import RaceConfig  # noqa: E402
+from racelab.report.plots import png_bytes  # noqa: E402
 
 
 def read_rows(metrics: str) -> dict[int, dict[str, str]]:
@@ -60,7 +61,7 @@ def main(runs: list[str], out: str) -> None:
     axes[-1].set_xlabel("PPO iteration")
     fig.suptitle("powerloop, experiments/racing.yaml, 4096 envs")
     fig.tight_layout()
-    fig.savefig(out, dpi=110)
+    Path(out).write_bytes(png_bytes(fig, dpi=110))
 
 
 if __name__ == "__main__":

@@ -15,12 +15,30 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def png_bytes(fig, *, dpi: int = 90, **savefig_kwargs) -> bytes:
+    """Render a figure as a 256-colour palette PNG and close it.
+
+    A line plot needs few colours beyond its antialiasing, so the palette image looks the same at about
+    40 % of matplotlib's RGBA size (docs/img, and every report that inlines its plots, get lighter; the
+    repository's files travel with each GPU call, under a size budget).
+    """
+    from PIL import Image
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, **savefig_kwargs)
+    plt.close(fig)
+    buf.seek(0)
+    with Image.open(buf) as image:
+        palette = image.convert("RGB").quantize(colors=256, method=Image.Quantize.MEDIANCUT,
+                                                dither=Image.Dither.NONE)
+    out = io.BytesIO()
+    palette.save(out, format="png", optimize=True)
+    return out.getvalue()
+
+
 def to_data_uri(fig) -> str:
     """Render a figure as a PNG data URI and close it."""
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
-    plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+    return "data:image/png;base64," + base64.b64encode(png_bytes(fig, bbox_inches="tight")).decode()
 
 
 def read_metrics(run_dir: str | Path) -> dict[str, list[float]]:

@@ -41,3 +41,32 @@ def test_plots_several_runs_and_reads_the_last_row_of_each_iteration(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     usage = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training.py")], capture_output=True, text=True)
     assert usage.returncode != 0 and "Usage" in usage.stderr
+
+
+def test_plots_are_palette_pngs_that_look_like_matplotlibs(tmp_path):
+    import io
+
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from PIL import Image
+
+    from racelab.report.plots import png_bytes
+
+    def figure():
+        fig, ax = plt.subplots(figsize=(6, 4))
+        x = np.linspace(0, 10, 400)
+        for k in range(4):
+            ax.plot(x, np.sin(x + k) + 0.1 * np.cos(7 * x * (k + 1)), label=f"run {k}")
+        ax.legend()
+        return fig
+
+    plain = io.BytesIO()
+    fig = figure()
+    fig.savefig(plain, format="png", dpi=90)
+    plt.close(fig)
+    small = png_bytes(figure(), dpi=90)
+    ours, theirs = Image.open(io.BytesIO(small)), Image.open(io.BytesIO(plain.getvalue()))
+    assert ours.mode == "P" and ours.size == theirs.size
+    assert len(small) < 0.7 * len(plain.getvalue())
+    diff = np.abs(np.asarray(ours.convert("RGB"), dtype=int) - np.asarray(theirs.convert("RGB"), dtype=int))
+    assert diff.mean() < 1.0 and (diff.max(axis=2) > 24).mean() < 0.01  # a few antialiased pixels move
