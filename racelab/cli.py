@@ -88,7 +88,13 @@ def train(
     fork: Path = typer.Option(
         None, help="Start a new run (--run-dir) from this run's last checkpoint, with its config.yaml changed "
         "by --set/--iterations/... (e.g. settling: --set ppo.desired_kl=0.01 --iterations 1650; the "
-        "curriculum's progress ratio then counts against the new iteration total)."
+        "curriculum's progress ratio then counts against the new iteration total). A policy folder without "
+        "checkpoints (experiments/policies/NAME: policy.pt alone) is forked with a new critic, trained alone "
+        "for --critic-warmup iterations first."
+    ),
+    critic_warmup: int = typer.Option(
+        50, min=1, help="With --fork of a policy folder: iterations that train the new critic alone before the "
+        "actor learns again."
     ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
@@ -125,9 +131,11 @@ def train(
             target = resume
         elif fork is not None:
             cfg = load_config(fork / "config.yaml", overrides)
-            record = fork_run(fork, run_dir, cfg)
+            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup)
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
-                       f"training goes on from iteration {record['iteration'] + 1}")
+                       f"training goes on from iteration {record['iteration'] + 1}"
+                       + (f" with a new critic (action std {record['action_std']:.3g}, from "
+                          f"{record['action_std_from']})" if record.get("actor_only") else ""))
             target = run_dir
         else:
             cfg = load_config(config, overrides)

@@ -79,6 +79,43 @@ class SyncFreePPO(PPO):
                                capturable=self._captures_graphs())
         self._nan_in = torch.zeros(2, dtype=torch.bool, device=self.device)  # observations, rewards
         self._sums = torch.zeros(3, device=self.device)  # value loss, surrogate loss, entropy of an update
+        # 1 while the actor learns; 0 while it is held (`hold_actor`): a device tensor, so a captured graph
+        # reads it too. Multiplying by 1.0 is exact, so the update is bit-identical to rsl-rl's otherwise.
+        self._actor_loss_scale = torch.ones((), device=self.device)
+        self._held_updates = 0
+        self._release_lr: float | None = None
+
+    def hold_actor(self, updates: int, release_lr: float) -> None:
+        """Train only the critic for the next `updates` updates, then release the actor at `release_lr`.
+
+        For a run started from an actor alone (a committed policy.pt, `trainer.fork_run`): its critic is
+        new, and advantages from an untrained value function would push a converged actor off its line.
+        While held, the actor's loss terms are scaled by 0: its gradients are exactly zero, so Adam (whose
+        moments for it stay zero) leaves it unchanged, and the learning rate stays fixed (the KL-adaptive
+        rule reads a KL of a policy that does not move). On release, the actor's Adam state is zeroed, as
+        if it had not been stepped, and the learning rate set to `release_lr` (the source run's last).
+        """
+        self._held_updates = max(int(updates), 0)
+        self._release_lr = float(release_lr)
+        self._actor_loss_scale.fill_(0.0 if self._held_updates else 1.0)
+
+    @property
+    def actor_held(self) -> bool:
+        """Whether the next update leaves the actor unchanged (`hold_actor`)."""
+        return self._held_updates > 0
+
+    def _release_actor(self) -> None:
+        self._actor_loss_scale.fill_(1.0)
+        for param in self.actor.parameters():
+            for value in self.optimizer.state.get(param, {}).values():
+                if torch.is_tensor(value):
+                    value.zero_()  # exp_avg, exp_avg_sq and the step count, in place (a graph may hold them)
+        if self._release_lr is not None:
+            self._lr.fill_(self._release_lr)  # `learning_rate` (the log's) follows at the next update
+        self._after_actor_release()
+
+    def _after_actor_release(self) -> None:
+        """Hook for GraphedPPO (its captured step was made with the adaptive rule off)."""
 
     def _captures_graphs(self) -> bool:
         """Whether the mini-batch step runs inside a CUDA graph (GraphedPPO on a CUDA device)."""
@@ -136,7 +173,9 @@ class SyncFreePPO(PPO):
                 value_loss = (batch.returns - values).pow(2).mean()
 
             entropy_mean = entropy.mean()
-            loss = surrogate_loss + self.value_loss_coef * value_loss - self.entropy_coef * entropy_mean
+            scale = self._actor_loss_scale
+            loss = (scale * surrogate_loss + self.value_loss_coef * value_loss
+                    - scale * (self.entropy_coef * entropy_mean))
 
         self.optimizer.zero_grad()
         loss.backward()
@@ -156,7 +195,8 @@ class SyncFreePPO(PPO):
     def update(self) -> dict[str, float]:
         """rsl-rl's PPO update (same mini-batches, losses, clipping and learning-rate rule), sync-free."""
         self._sums.zero_()  # value loss, surrogate loss, entropy
-        self._run_mini_batches(adaptive=self.desired_kl is not None and self.schedule == "adaptive")
+        adaptive = self.desired_kl is not None and self.schedule == "adaptive" and not self.actor_held
+        self._run_mini_batches(adaptive=adaptive)
         sums = self._sums
 
         obs = self.storage.observations.flatten(0, 1)
@@ -176,6 +216,10 @@ class SyncFreePPO(PPO):
             raise ValueError("The rewards returned by the environment contain NaN values. This usually indicates "
                              "a bug in the environment's reward computation.")
         self.learning_rate = float(host[3])
+        if self._held_updates > 0:
+            self._held_updates -= 1
+            if self._held_updates == 0:
+                self._release_actor()
         return {"value": float(host[0]), "surrogate": float(host[1]), "entropy": float(host[2])}
 
     def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
@@ -332,11 +376,17 @@ class GraphedPPO(SyncFreePPO):
                 captured.copy_(current)
                 module._buffers[name] = captured
 
-    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
-        """SyncFreePPO's load; a graph captured before reads the old optimizer state, so capture again."""
-        loaded = super().load(loaded_dict, load_cfg, strict)
+    def _drop_graph(self) -> None:
         self._graph = None
         self._captured_buffers = []
         self._captured_distribution = None
         self._warmup_left = self.WARMUP_STEPS
+
+    def _after_actor_release(self) -> None:
+        self._drop_graph()  # the step was captured with the adaptive rule off: capture it again with it on
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """SyncFreePPO's load; a graph captured before reads the old optimizer state, so capture again."""
+        loaded = super().load(loaded_dict, load_cfg, strict)
+        self._drop_graph()
         return loaded

@@ -10,7 +10,8 @@ A run directory holds:
     policy_best.pt   with train.eval_interval: the best actor of the evaluations during training,
     best.json        its iteration and evaluation
     train.json       summary: iterations, wall time, env steps, steps/s, device
-    fork.json        for a run forked from another (`fork_run`): the source run, its checkpoint, iteration
+    fork.json        for a run forked from another (`fork_run`): the source run, its checkpoint, iteration;
+                     for a fork of an actor alone (a policy folder) also the critic warm-up and the std used
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
+import yaml
 
 from racelab.config import ConfigError, RaceConfig, dump_config
 from racelab.tasks import RacingEnv
@@ -398,7 +400,8 @@ class _ProgressLogger:
             writer.writerows(rows)
 
 
-def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[str, Any]:
+def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
+             critic_warmup: int = 50) -> dict[str, Any]:
     """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
     source's config.yaml with a few keys changed), and return what `fork.json` records.
 
@@ -412,6 +415,11 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[s
     train.iterations: forking a 1500-iteration run into 1650 moves ρ from 0.999 back to 0.909 at iteration
     1500. With experiments/racing.yaml that changes nothing (the last stage runs from ρ 0.5 to 1.0 and the
     mid-loop resets are at full share from 0.25 on); a curriculum with later boundaries would step back.
+
+    A source without checkpoints but with a `policy.pt` (a committed policy folder such as
+    experiments/policies/powerloop-kl03ft8k: the actor alone) is forked by `_fork_actor`: the actor comes
+    from the policy, the critic and the optimiser are new, and the first `critic_warmup` iterations train
+    the critic alone (`SyncFreePPO.hold_actor`) before the actor learns again.
     """
     source, run_dir = Path(source), Path(run_dir)
     if not source.is_dir():
@@ -420,6 +428,8 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[s
         raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
+    if not _checkpoints(source) and (source / "policy.pt").is_file():
+        return _fork_actor(source, run_dir, cfg, critic_warmup)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
     del saved
@@ -437,6 +447,81 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig) -> dict[s
     # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
     dump_config(cfg, run_dir / "config.yaml")
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
+    (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
+    return record
+
+
+def _last_logged(source: Path, column: str) -> float | None:
+    """The last value of `column` in the source's metrics.csv (or the metrics-summary.csv.gz of a committed
+    policy folder), if it has one.
+    """
+    import gzip
+
+    for name, opener in (("metrics.csv", open), ("metrics.csv.gz", gzip.open), ("metrics-summary.csv.gz", gzip.open)):
+        path = source / name
+        if not path.is_file():
+            continue
+        with opener(path, "rt", newline="") as f:
+            value = None
+            for row in csv.DictReader(f):
+                if row.get(column):
+                    value = float(row[column])
+        if value is not None:
+            return value
+    return None
+
+
+def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int) -> dict[str, Any]:
+    """`fork_run` for a source that holds an actor alone (policy.pt, TorchScript, as `platform train` exports
+    and experiments/policies/ commits): writes a partial checkpoint (the actor's weights, its observation
+    normaliser, an action std) that `train` completes with a new critic and optimiser.
+
+    The fork goes on from the iteration the source ended at (its train.json, else its config's
+    train.iterations), so that the curriculum stays at the stage the policy was trained for. The action
+    std (not part of policy.pt) and the learning rate the actor resumes with are the source's last logged
+    ones (its metrics), else the fork's ppo.init_noise_std and ppo.learning_rate.
+    """
+    if critic_warmup < 1:
+        raise ConfigError(f"--critic-warmup must be at least 1 for a fork of {source}/policy.pt (an actor "
+                          f"without its critic); got {critic_warmup}")
+    if cfg.ppo.update == "rsl_rl":
+        raise ConfigError("a fork of an actor alone needs the critic warm-up of ppo.update sync_free or "
+                          "cuda_graph (not rsl_rl)")
+    try:
+        policy = torch.jit.load(str(source / "policy.pt"), map_location="cpu")
+    except Exception as exc:  # noqa: BLE001 - a file that is not a TorchScript policy
+        raise FileNotFoundError(f"--fork: {source}/policy.pt is not a TorchScript policy ({exc})") from exc
+    actor = {k: v.clone() for k, v in policy.state_dict().items()}
+    trained = None
+    if (source / "train.json").is_file():
+        trained = json.loads((source / "train.json").read_text()).get("iterations")
+    if trained is None and (source / "config.yaml").is_file():
+        trained = (yaml.safe_load((source / "config.yaml").read_text()) or {}).get("train", {}).get("iterations")
+    if not isinstance(trained, int) or trained < 1:
+        raise FileNotFoundError(f"--fork: {source} says neither in train.json nor in config.yaml how many "
+                                "iterations its policy was trained for")
+    iteration = trained - 1
+    if cfg.train.iterations <= trained + critic_warmup:
+        raise ConfigError(
+            f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source}'s policy "
+            f"was trained for ({trained}) plus the critic warm-up ({critic_warmup}); pass --iterations"
+        )
+    std = _last_logged(source, "action_std")
+    lr = _last_logged(source, "learning_rate")
+    num_actions = actor["mlp.4.weight"].shape[0] if "mlp.4.weight" in actor else 4
+    actor["distribution.std_param"] = torch.full((num_actions,), std if std is not None else cfg.ppo.init_noise_std)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint = run_dir / f"model_{iteration}.pt"
+    torch.save({"actor_state_dict": actor, "iter": iteration, "infos": None}, checkpoint)
+    dump_config(cfg, run_dir / "config.yaml")
+    record = {
+        "source": str(source.resolve()), "checkpoint": "policy.pt", "iteration": iteration, "actor_only": True,
+        "action_std": float(actor["distribution.std_param"][0]),
+        "action_std_from": "the source's metrics" if std is not None else "ppo.init_noise_std",
+        "learning_rate": lr if lr is not None else cfg.ppo.learning_rate,
+        "learning_rate_from": "the source's metrics" if lr is not None else "ppo.learning_rate",
+        "critic_warmup_until": trained + critic_warmup,
+    }
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
     return record
 
@@ -461,10 +546,13 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         torch.set_flush_denormal(True)
 
     start_iteration = 0
+    actor_only = False
     if checkpoint is not None:
         checkpoint, saved = _load_latest_readable(run_dir)
         start_iteration = int(saved["iter"]) + 1
+        actor_only = "critic_state_dict" not in saved  # the partial checkpoint of `_fork_actor`
         del saved
+    fork = json.loads((run_dir / "fork.json").read_text()) if (run_dir / "fork.json").is_file() else {}
     env = RacingEnv(
         cfg.env,
         device=device,
@@ -475,10 +563,19 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
     )
     runner = make_runner(env, cfg, run_dir, evaluate=True)
     if checkpoint is not None:
-        runner.load(str(checkpoint), map_location=device)
+        load_cfg = {"actor": True, "iteration": True} if actor_only else None
+        try:
+            runner.load(str(checkpoint), load_cfg=load_cfg, map_location=device)
+        except RuntimeError as exc:  # a policy of another architecture than the config's ppo.actor_hidden_dims
+            raise RuntimeError(f"{checkpoint} does not fit the configured actor: {exc}") from exc
         runner.current_learning_iteration = start_iteration
         runner.logger.resume_at(start_iteration)
         print(f"resuming {run_dir} from {checkpoint.name} at iteration {start_iteration}", flush=True)
+    held = int(fork.get("critic_warmup_until", 0)) - start_iteration
+    if held > 0:
+        runner.alg.hold_actor(held, release_lr=float(fork["learning_rate"]))
+        print(f"critic warm-up: the actor is held for {held} iterations (to iteration "
+              f"{fork['critic_warmup_until']}), then learns from lr {fork['learning_rate']:.3g}", flush=True)
     remaining = cfg.train.iterations - start_iteration
     started = time.time()
     if remaining > 0:

@@ -2,7 +2,8 @@
 # GPU job: several settlings (`platform train --fork`) of finished runs at the same time on one GPU, e.g.
 # other settling seeds or batch sizes for the best explore run of scripts/gpu/variants_job.sh. SETTLES holds
 # one settling per line: a new name, the source run's name (a directory under ~/runs, or a carried
-# gpu-runs/<source>), then `platform train` options for the fork:
+# gpu-runs/<source>, or a path with a slash such as experiments/policies/powerloop-kl03ft8k: a committed
+# policy folder, forked with a new critic), then `platform train` options for the fork:
 #   SETTLES=$'a-s1 a --seed 1 --envs 8192 --iterations 1650 --set ppo.desired_kl=0.01
 #   a-e16k a --envs 16384 --iterations 1650 --set ppo.desired_kl=0.01'
 # Each settling lives in ~/runs/<name>; one stopped by TIME_LIMIT (seconds, default 480) resumes from its last
@@ -23,11 +24,13 @@ while read -r name source opts; do
   [ -z "$name" ] && continue
   [ -z "$source" ] && { echo "$name: no source run named (line: name source options...)" | tee -a "$log"; continue; }
   src=$HOME/runs/$source
+  case $source in */*) src=$source ;; esac  # a path: e.g. a committed experiments/policies/<name> folder
   if [ ! -e "$src" ] && [ -d "gpu-runs/$source" ]; then
     cp -r "gpu-runs/$source" "$src" && echo "$source: copied from the carried gpu-runs/$source" | tee -a "$log"
   fi
-  if ! ls "$src"/model_*.pt >/dev/null 2>&1; then
-    echo "$name: source $src has no checkpoint (model_*.pt); skipped" | tee -a "$log"
+  # A policy folder (policy.pt, no checkpoint) is forked with a new critic (platform train --critic-warmup).
+  if ! ls "$src"/model_*.pt >/dev/null 2>&1 && [ ! -f "$src/policy.pt" ]; then
+    echo "$name: source $src has neither a checkpoint (model_*.pt) nor a policy.pt; skipped" | tee -a "$log"
     continue
   fi
   names+=("$name")

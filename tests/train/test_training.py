@@ -250,3 +250,52 @@ def test_fork_continues_a_run_under_a_changed_config_and_leaves_the_source(tmp_p
     record = fork_run(source, tmp_path / "settle2", cfg)
     assert record["checkpoint"] == "model_1.pt" and (source / "model_9.pt").is_file()
     assert (tmp_path / "settle2" / "config.yaml").is_file()  # written before fork.json
+
+
+def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_until_then(tmp_path):
+    """A committed policy folder holds the actor alone (policy.pt): its fork gets a new critic, trained alone
+    for the warm-up iterations, during which the actor stays exactly the policy's; then the actor learns."""
+    import shutil
+
+    from racelab.train.trainer import fork_run
+
+    source = tmp_path / "explore"
+    train(tiny(2), source)
+    folder = tmp_path / "policy-folder"  # what experiments/policies/NAME holds: no model_<k>.pt
+    folder.mkdir()
+    for name in ("policy.pt", "config.yaml", "train.json", "metrics.csv"):
+        shutil.copy2(source / name, folder / name)
+    rows = list(csv.DictReader((source / "metrics.csv").open()))
+    cfg = load_config(folder / "config.yaml", {"train.iterations": 5})
+    with pytest.raises(ConfigError, match="must exceed"):
+        fork_run(folder, tmp_path / "short", load_config(folder / "config.yaml", {"train.iterations": 4}),
+                 critic_warmup=2)
+    with pytest.raises(ConfigError, match="at least 1"):
+        fork_run(folder, tmp_path / "no-warmup", cfg, critic_warmup=0)
+    with pytest.raises(ConfigError, match="sync_free or cuda_graph"):
+        fork_run(folder, tmp_path / "rsl", load_config(folder / "config.yaml", {"train.iterations": 5,
+                                                                                "ppo.update": "rsl_rl"}),
+                 critic_warmup=2)
+
+    run = tmp_path / "fork"
+    record = fork_run(folder, run, cfg, critic_warmup=2)
+    assert record["actor_only"] and record["iteration"] == 1 and record["critic_warmup_until"] == 4
+    assert record["action_std"] == pytest.approx(float(rows[-1]["action_std"]), rel=1e-6)
+    assert record["learning_rate"] == pytest.approx(float(rows[-1]["learning_rate"]))
+    # Stopped after one warm-up iteration and resumed: the hold goes on for the one left.
+    train(load_config(run / "config.yaml", {"train.iterations": 3}), run, resume=True)
+    summary = train(cfg, run, resume=True)
+    assert summary["start_iteration"] == 3 and latest_checkpoint(run).name == "model_4.pt"
+
+    policy = torch.jit.load(str(folder / "policy.pt")).state_dict()
+    saved = {k: torch.load(run / f"model_{k}.pt", weights_only=False) for k in (2, 3, 4)}
+    for k in (2, 3):  # held: the actor's weights are the policy's, bit for bit; the critic learns
+        actor = saved[k]["actor_state_dict"]
+        assert all(torch.equal(actor[name], policy[name]) for name in policy)
+        assert float(actor["distribution.std_param"][0]) == pytest.approx(record["action_std"])
+    critic = [saved[k]["critic_state_dict"]["mlp.0.weight"] for k in (2, 3)]
+    assert not torch.equal(critic[0], critic[1])
+    assert not torch.equal(saved[4]["actor_state_dict"]["mlp.0.weight"], policy["mlp.0.weight"])
+    lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((run / "metrics.csv").open())}
+    assert lrs[2] == lrs[3] == pytest.approx(cfg.ppo.learning_rate)  # fixed while the actor is held
+    assert json.loads((run / "fork.json").read_text())["checkpoint"] == "policy.pt"
