@@ -66,13 +66,14 @@ def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key
 
 
-@pytest.mark.parametrize("obs_normalization", [False, True])
+@pytest.mark.parametrize(("obs_normalization", "held"), [(False, 0), (True, 0), (False, 2)])
 @pytest.mark.parametrize("device", CUDA)
-def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization):
+def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization, held):
     """GraphedPPO (mini-batch step captured once, then replayed) against SyncFreePPO's eager steps from the
     same weights, rollouts and generator state: same parameters, Adam moments, learning rate and losses.
     With observation normalisers too: rsl-rl's replaces its `_std` tensor at every update, which a graph
-    captured before would not see."""
+    captured before would not see. With `held`, the first updates train the critic alone (`hold_actor`, a
+    fork of a policy folder): the actor stays as it was, and the graph is captured again on release."""
     import copy
 
     from rsl_rl.models import MLPModel
@@ -96,11 +97,14 @@ def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization)
         algs[cls.__name__] = cls(copy.deepcopy(actor), copy.deepcopy(critic), storage, num_mini_batches=4,
                                  num_learning_epochs=2, schedule="adaptive", desired_kl=0.001, device=device)
     losses = {}
+    start = [p.detach().clone() for p in actor.parameters()]
     for name, alg in algs.items():
         torch.manual_seed(1)
         g = torch.Generator(device=device).manual_seed(2)
         losses[name] = []
-        for _ in range(3):  # 3 updates x 8 mini-batches: 2 warm-up steps, 1 capture, 21 replays
+        if held:
+            alg.hold_actor(held, release_lr=5e-4)
+        for update in range(3):  # 3 updates x 8 mini-batches: 2 warm-up steps, 1 capture, 21 replays
             with torch.inference_mode():  # as rsl-rl's runner collects
                 for _ in range(steps):
                     o = TensorDict({k: torch.randn(n, v.shape[1], device=device, generator=g)
@@ -112,6 +116,11 @@ def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization)
             losses[name].append(alg.update())
             # what the runner logs as the action std after an update
             losses[name][-1]["action_std"] = float(alg.actor.output_std.mean())
+            if update < held:
+                assert all(torch.equal(p, q) for p, q in zip(alg.actor.parameters(), start, strict=True))
+                assert alg.actor_held == (update + 1 < held)
+        if held:
+            assert not torch.equal(next(alg.actor.parameters()), start[0]), "released: the actor learns"
     graphed, eager = algs["GraphedPPO"], algs["SyncFreePPO"]
     assert graphed._graph is not None
     for ref, new in zip(losses["SyncFreePPO"], losses["GraphedPPO"], strict=True):
