@@ -6,6 +6,8 @@
 - ``race``: the same runs, timed from t = 0 at the race start to the 3·N-th gate pass.
 - ``robust``: many environments (default 1000), each with table-IV dynamics and its own race start;
   success = three flying laps without death inside the 30 s episode; mean, median and best times.
+  The ranges are table IV's whatever the run trained with (`protocol_env_config`), so that a policy
+  trained on narrower ranges is not graded on them.
 
 Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 fired).
 """
@@ -24,7 +26,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from racelab.config import RaceConfig, load_config
+from racelab.config import EnvConfig, RaceConfig, RandomizationConfig, load_config
 from racelab.tasks import RacingEnv
 
 Protocol = Literal["flying", "race", "robust"]
@@ -163,6 +165,18 @@ def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
     return policy, cfg
 
 
+def protocol_env_config(env: EnvConfig, protocol: Protocol, num_envs: int) -> EnvConfig:
+    """The run's task configuration as `protocol` flies it: `num_envs` environments, dynamics nominal
+    (flying, race) or drawn from table IV's ranges (robust: REFERENCE §7, not the run's own
+    env.randomization, which a fine-tune may have narrowed), and no wrong-way termination.
+    """
+    env_cfg = env.model_copy(deep=True)
+    env_cfg.num_envs = num_envs
+    env_cfg.randomization = RandomizationConfig(enabled=protocol == "robust")
+    env_cfg.termination.wrong_way = False  # a training aid, not part of the race rules
+    return env_cfg
+
+
 def evaluate(
     path: str | Path,
     *,
@@ -178,10 +192,7 @@ def evaluate(
         raise ValueError(f"unknown protocol {protocol!r}; choose one of {', '.join(PROTOCOLS)}")
     policy_path, cfg = resolve_policy(path)
     n = num_envs or DEFAULT_ENVS[protocol]
-    env_cfg = cfg.env.model_copy(deep=True)
-    env_cfg.num_envs = n
-    env_cfg.randomization.enabled = protocol == "robust"
-    env_cfg.termination.wrong_way = False  # a training aid, not part of the race rules
+    env_cfg = protocol_env_config(cfg.env, protocol, n)
     torch.manual_seed(seed)
     if device == "cpu":
         torch.set_flush_denormal(True)

@@ -91,3 +91,25 @@ def test_trajectory_file_is_byte_identical_for_the_same_flight(tmp_path):
     np.testing.assert_array_equal(loaded["positions"], arrays["positions"])
     assert float(loaded["dt"]) == 0.02
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no temporary left
+
+
+def test_each_protocol_flies_its_own_dynamics_not_the_runs():
+    """Robust draws from table IV's ranges (REFERENCE §7) even for a run that trained on narrower ones or
+    without randomisation; flying and race are nominal; the wrong-way training aid is off in all three."""
+    from racelab.config import RaceConfig, RandomizationConfig
+    from racelab.train.evaluate import protocol_env_config
+
+    run = RaceConfig().env
+    run.randomization.enabled = False
+    run.randomization.drag_xy.low, run.randomization.drag_xy.high = 0.9, 1.1
+    run.randomization.kd_roll_pitch.high = 1.0
+    run.termination.wrong_way = True
+    table_iv = RandomizationConfig().model_dump()
+    assert table_iv["drag_xy"] == {"low": 0.5, "high": 2.0} and table_iv["kd_roll_pitch"] == {"low": 0.7, "high": 1.3}
+    robust = protocol_env_config(run, "robust", 1000)
+    assert robust.num_envs == 1000 and robust.randomization.model_dump() == table_iv
+    for protocol in ("flying", "race"):
+        nominal = protocol_env_config(run, protocol, 1)
+        assert not nominal.randomization.enabled and not nominal.termination.wrong_way
+    assert not robust.termination.wrong_way
+    assert run.randomization.drag_xy.low == 0.9 and run.termination.wrong_way  # the run's own left alone
