@@ -508,7 +508,10 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         )
     std = _last_logged(source, "action_std")
     lr = _last_logged(source, "learning_rate")
-    num_actions = actor["mlp.4.weight"].shape[0] if "mlp.4.weight" in actor else 4
+    layers = sorted((int(m.group(1)), k) for k in actor if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
+    if not layers:
+        raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
+    num_actions = actor[layers[-1][1]].shape[0]  # the output layer's rows
     actor["distribution.std_param"] = torch.full((num_actions,), std if std is not None else cfg.ppo.init_noise_std)
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = run_dir / f"model_{iteration}.pt"
