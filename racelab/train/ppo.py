@@ -83,7 +83,7 @@ class SyncFreePPO(PPO):
         # reads it too. Multiplying by 1.0 is exact, so the update is bit-identical to rsl-rl's otherwise.
         self._actor_loss_scale = torch.ones((), device=self.device)
         self._held_updates = 0
-        self._release_lr: float | None = None
+        self._release_lr = float(learning_rate)  # set by hold_actor
 
     def hold_actor(self, updates: int, release_lr: float) -> None:
         """Train only the critic for the next `updates` updates, then release the actor at `release_lr`.
@@ -110,8 +110,7 @@ class SyncFreePPO(PPO):
             for value in self.optimizer.state.get(param, {}).values():
                 if torch.is_tensor(value):
                     value.zero_()  # exp_avg, exp_avg_sq and the step count, in place (a graph may hold them)
-        if self._release_lr is not None:
-            self._lr.fill_(self._release_lr)  # `learning_rate` (the log's) follows at the next update
+        self._lr.fill_(self._release_lr)  # `learning_rate` (the log's) follows at the next update
         self._after_actor_release()
 
     def _after_actor_release(self) -> None:

@@ -30,9 +30,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 import torch
-import yaml
 
-from racelab.config import ConfigError, RaceConfig, dump_config
+from racelab.config import ConfigError, RaceConfig, dump_config, load_config
 from racelab.tasks import RacingEnv
 
 
@@ -451,24 +450,27 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     return record
 
 
-def _last_logged(source: Path, column: str) -> float | None:
-    """The last value of `column` in the source's metrics.csv (or the metrics-summary.csv.gz of a committed
-    policy folder), if it has one.
+def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
+    """The last logged value of each of `columns` in the source's metrics: its metrics.csv, else the
+    metrics.csv.gz or metrics-summary.csv.gz a committed policy folder keeps (the first file that has a
+    column wins; each file is read once). Columns none of them has are left out.
     """
     import gzip
 
+    found: dict[str, float] = {}
     for name, opener in (("metrics.csv", open), ("metrics.csv.gz", gzip.open), ("metrics-summary.csv.gz", gzip.open)):
         path = source / name
-        if not path.is_file():
+        missing = [c for c in columns if c not in found]
+        if not missing or not path.is_file():
             continue
+        last: dict[str, float] = {}
         with opener(path, "rt", newline="") as f:
-            value = None
             for row in csv.DictReader(f):
-                if row.get(column):
-                    value = float(row[column])
-        if value is not None:
-            return value
-    return None
+                for column in missing:
+                    if row.get(column):
+                        last[column] = float(row[column])
+        found.update(last)
+    return found
 
 
 def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int) -> dict[str, Any]:
@@ -496,7 +498,7 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     if (source / "train.json").is_file():
         trained = json.loads((source / "train.json").read_text()).get("iterations")
     if trained is None and (source / "config.yaml").is_file():
-        trained = (yaml.safe_load((source / "config.yaml").read_text()) or {}).get("train", {}).get("iterations")
+        trained = load_config(source / "config.yaml").train.iterations
     if not isinstance(trained, int) or trained < 1:
         raise FileNotFoundError(f"--fork: {source} says neither in train.json nor in config.yaml how many "
                                 "iterations its policy was trained for")
@@ -506,8 +508,8 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source}'s policy "
             f"was trained for ({trained}) plus the critic warm-up ({critic_warmup}); pass --iterations"
         )
-    std = _last_logged(source, "action_std")
-    lr = _last_logged(source, "learning_rate")
+    logged = _last_logged(source, ("action_std", "learning_rate"))
+    std, lr = logged.get("action_std"), logged.get("learning_rate")
     layers = sorted((int(m.group(1)), k) for k in actor if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
     if not layers:
         raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
