@@ -82,6 +82,9 @@ class SyncFreePPO(PPO):
         # 1 while the actor learns; 0 while it is held (`hold_actor`): a device tensor, so a captured graph
         # reads it too. Multiplying by 1.0 is exact, so the update is bit-identical to rsl-rl's otherwise.
         self._actor_loss_scale = torch.ones((), device=self.device)
+        # False while the actor is held: the new critic then fits the returns without rsl-rl's value clipping
+        # (`_mini_batch_step`). A device flag for the same reason; `torch.where` picks exactly either loss.
+        self._clip_value_loss = torch.ones((), dtype=torch.bool, device=self.device)
         self._held_updates = 0
         self._release_lr = float(learning_rate)  # set by hold_actor
 
@@ -92,12 +95,18 @@ class SyncFreePPO(PPO):
         new, and advantages from an untrained value function would push a converged actor off its line.
         While held, the actor's loss terms are scaled by 0: its gradients are exactly zero, so Adam (whose
         moments for it stay zero) leaves it unchanged, and the learning rate stays fixed (the KL-adaptive
-        rule reads a KL of a policy that does not move). On release, the actor's Adam state is zeroed, as
-        if it had not been stepped, and the learning rate set to `release_lr` (the source run's last).
+        rule reads a KL of a policy that does not move). While held, the value loss is not clipped: rsl-rl's
+        clipped loss lets a prediction move at most clip_param (0.2) from the rollout's per update, a trust
+        region for a critic that already fits, but a throttle for a new one whose errors are tens of reward
+        units (with it, a fork's value loss was still ~450 after 20 held updates and took ~300 more to
+        fall to ~25: the actor was released onto advantages of an unfitted critic). On release, the actor's
+        Adam state is zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the
+        source run's last) and the value clipping restored.
         """
         self._held_updates = max(int(updates), 0)
         self._release_lr = float(release_lr)
         self._actor_loss_scale.fill_(0.0 if self._held_updates else 1.0)
+        self._clip_value_loss.fill_(not self._held_updates)
 
     @property
     def actor_held(self) -> bool:
@@ -106,6 +115,7 @@ class SyncFreePPO(PPO):
 
     def _release_actor(self) -> None:
         self._actor_loss_scale.fill_(1.0)
+        self._clip_value_loss.fill_(True)
         for param in self.actor.parameters():
             for value in self.optimizer.state.get(param, {}).values():
                 if torch.is_tensor(value):
@@ -167,7 +177,8 @@ class SyncFreePPO(PPO):
                 value_clipped = batch.values + (values - batch.values).clamp(-self.clip_param, self.clip_param)
                 value_losses = (values - batch.returns).pow(2)
                 value_losses_clipped = (value_clipped - batch.returns).pow(2)
-                value_loss = torch.max(value_losses, value_losses_clipped).mean()
+                value_loss = torch.where(self._clip_value_loss, torch.max(value_losses, value_losses_clipped).mean(),
+                                         value_losses.mean())
             else:
                 value_loss = (batch.returns - values).pow(2).mean()
 

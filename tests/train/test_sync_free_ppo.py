@@ -148,3 +148,39 @@ def test_a_checkpoint_of_rsl_rl_keeps_this_optimizers_implementation():
     _rollout(alg, obs)
     alg.update()  # steps with the loaded moments
     assert all(float(alg.optimizer.state[p]["step"]) == 2.0 for p in group["params"])
+
+
+
+def _critic_moves(held: int, rewards: tuple[float, ...]) -> list[float]:
+    """How far the (input-independent) value prediction moves in each update, one update per reward level:
+    returns equal the rewards (γ = 0), 100 epochs at lr 3e-2 on them; the actor held for `held` updates."""
+    torch.manual_seed(0)
+    obs, actor, critic, storage = _tiny_parts()
+    alg = SyncFreePPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=100, learning_rate=3e-2,
+                      schedule="fixed", gamma=0.0, lam=0.0)
+    if held:
+        alg.hold_actor(held, release_lr=3e-2)
+    moves = []
+    for reward in rewards:
+        before = float(critic(obs).mean())
+        for _ in range(2):
+            alg.act(obs)
+            alg.process_env_step(obs, torch.full((4,), reward), torch.zeros(4), {})
+        alg.compute_returns(obs)
+        alg.update()
+        moves.append(float(critic(obs).mean()) - before)
+    assert not alg.actor_held
+    return moves
+
+
+def test_a_held_actors_critic_fits_without_value_clipping():
+    """While the actor is held (a fork's new critic), the value loss is unclipped: rsl-rl's clipped loss
+    lets the critic move only about clip_param (0.2; Adam's momentum carries it a little past) from the
+    rollout's predictions per update, far too little for returns 50 units away. On release the clipping
+    is back."""
+    (clipped,) = _critic_moves(held=0, rewards=(50.0,))
+    assert 0.0 < clipped < 2.0
+    fitted, after_release = _critic_moves(held=1, rewards=(50.0, 100.0))
+    _, still_held = _critic_moves(held=2, rewards=(50.0, 100.0))
+    assert fitted > 20.0 and still_held > 20.0
+    assert 0.0 < after_release < still_held / 4
