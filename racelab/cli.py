@@ -94,7 +94,8 @@ def train(
     ),
     critic_warmup: int = typer.Option(
         50, min=1, help="With --fork of a policy folder: iterations that train the new critic alone before the "
-        "actor learns again."
+        "actor learns again (on the powerloop track the restarted episodes take ~65 iterations to reach their "
+        "steady length: docs/RESULTS.md)."
     ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."

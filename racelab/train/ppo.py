@@ -98,8 +98,9 @@ class SyncFreePPO(PPO):
         rule reads a KL of a policy that does not move). While held, the value loss is not clipped: rsl-rl's
         clipped loss lets a prediction move at most clip_param (0.2) from the rollout's per update, a trust
         region for a critic that already fits, but a throttle for a new one whose errors are tens of reward
-        units (with it, a fork's value loss was still ~450 after 20 held updates and took ~300 more to
-        fall to ~25: the actor was released onto advantages of an unfitted critic). On release, the actor's
+        units (with it, a fork's value loss rose from ~125 to ~450 over 20 held updates, and another fork's
+        took ~240 updates after its release to fall to ~25: the actor learnt from advantages of an unfitted
+        critic; unclipped, it is ~25 after 20 held updates, docs/RESULTS.md). On release, the actor's
         Adam state is zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the
         source run's last) and the value clipping restored.
         """
