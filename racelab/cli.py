@@ -97,6 +97,10 @@ def train(
         "actor learns again (on the powerloop track the restarted episodes take ~65 iterations to reach their "
         "steady length: docs/RESULTS.md)."
     ),
+    fork_lr: float = typer.Option(
+        None, help="With --fork: the learning rate the fork goes on with instead of the source's last (with "
+        "--set ppo.schedule=fixed it stays there; e.g. 5e-5 to polish a settled run)."
+    ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
     ),
@@ -116,6 +120,8 @@ def train(
     if set_ and resume is not None:
         _fail("--set cannot change a run being resumed (its config.yaml is the run's record); "
               "--fork it into a new --run-dir instead")
+    if fork_lr is not None and fork is None:
+        _fail("--fork-lr applies to --fork only")
     if fork is not None and (resume is not None or run_dir is None):
         _fail("--fork needs a new --run-dir for the forked run (and no --resume)")
     for item in set_ or []:
@@ -132,7 +138,7 @@ def train(
             target = resume
         elif fork is not None:
             cfg = load_config(fork / "config.yaml", overrides)
-            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup)
+            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr)
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
                        f"training goes on from iteration {record['iteration'] + 1}"
                        + (f" with a new critic (action std {record['action_std']:.3g}, from "

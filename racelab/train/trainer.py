@@ -400,7 +400,7 @@ class _ProgressLogger:
 
 
 def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
-             critic_warmup: int = 50) -> dict[str, Any]:
+             critic_warmup: int = 50, learning_rate: float | None = None) -> dict[str, Any]:
     """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
     source's config.yaml with a few keys changed), and return what `fork.json` records.
 
@@ -419,7 +419,14 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     experiments/policies/powerloop-kl03ft8k: the actor alone) is forked by `_fork_actor`: the actor comes
     from the policy, the critic and the optimiser are new, and the first `critic_warmup` iterations train
     the critic alone (`SyncFreePPO.hold_actor`) before the actor learns again.
+
+    `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
+    last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
+    sixteenth session: 5e-5 for 100 iterations); ppo.learning_rate alone would not do it, since a
+    checkpoint brings its own rate.
     """
+    if learning_rate is not None and not learning_rate > 0:
+        raise ConfigError(f"--fork-lr must be positive; got {learning_rate}")
     source, run_dir = Path(source), Path(run_dir)
     if not source.is_dir():
         raise FileNotFoundError(f"--fork: {source} is not a run directory")
@@ -428,7 +435,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
     if not _checkpoints(source) and (source / "policy.pt").is_file():
-        return _fork_actor(source, run_dir, cfg, critic_warmup)
+        return _fork_actor(source, run_dir, cfg, critic_warmup, learning_rate)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
     del saved
@@ -438,7 +445,14 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
             f"trained ({iteration + 1}); pass --iterations"
         )
     run_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copy2(checkpoint, run_dir / checkpoint.name)
+    if learning_rate is None:
+        shutil.copy2(checkpoint, run_dir / checkpoint.name)
+    else:  # the copy carries the new rate: `SyncFreePPO.load` takes the optimiser's
+        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        for group in saved.get("optimizer_state_dict", {}).get("param_groups", []):
+            group["lr"] = float(learning_rate)
+        torch.save(saved, run_dir / checkpoint.name)
+        del saved
     if (source / "metrics.csv").is_file():
         # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at). Without
         # the file the fork's wall_s and env_steps columns start again at 0.
@@ -446,6 +460,8 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
     dump_config(cfg, run_dir / "config.yaml")
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
+    if learning_rate is not None:
+        record["learning_rate"] = float(learning_rate)
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
     return record
 
@@ -473,7 +489,8 @@ def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
     return found
 
 
-def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int) -> dict[str, Any]:
+def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int,
+                learning_rate: float | None = None) -> dict[str, Any]:
     """`fork_run` for a source that holds an actor alone (policy.pt, TorchScript, as `platform train` exports
     and experiments/policies/ commits): writes a partial checkpoint (the actor's weights, its observation
     normaliser, an action std) that `train` completes with a new critic and optimiser.
@@ -510,6 +527,8 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         )
     logged = _last_logged(source, ("action_std", "learning_rate"))
     std, lr = logged.get("action_std"), logged.get("learning_rate")
+    lr_from = "--fork-lr" if learning_rate is not None else "the source's metrics"
+    lr = learning_rate if learning_rate is not None else lr
     layers = sorted((int(m.group(1)), k) for k in actor if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
     if not layers:
         raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
@@ -524,7 +543,7 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         "action_std": float(actor["distribution.std_param"][0]),
         "action_std_from": "the source's metrics" if std is not None else "ppo.init_noise_std",
         "learning_rate": lr if lr is not None else cfg.ppo.learning_rate,
-        "learning_rate_from": "the source's metrics" if lr is not None else "ppo.learning_rate",
+        "learning_rate_from": lr_from if lr is not None else "ppo.learning_rate",
         "critic_warmup_until": trained + critic_warmup,
     }
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))

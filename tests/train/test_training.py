@@ -252,6 +252,34 @@ def test_fork_continues_a_run_under_a_changed_config_and_leaves_the_source(tmp_p
     assert (tmp_path / "settle2" / "config.yaml").is_file()  # written before fork.json
 
 
+def test_fork_lr_sets_the_rate_a_fork_goes_on_with(tmp_path):
+    """--fork-lr (polishing a settled run): the forked checkpoint carries the new rate, which a fixed
+    schedule keeps; the source's checkpoint is untouched. An actor-only fork records it for the release."""
+    import shutil
+
+    from racelab.train.trainer import fork_run
+
+    source = tmp_path / "settled"
+    train(tiny(2), source)
+    cfg = load_config(source / "config.yaml", {"ppo.schedule": "fixed", "train.iterations": 4})
+    with pytest.raises(ConfigError, match="positive"):
+        fork_run(source, tmp_path / "bad", cfg, learning_rate=0.0)
+    record = fork_run(source, tmp_path / "polish", cfg, learning_rate=2e-5)
+    assert record["learning_rate"] == 2e-5
+    train(cfg, tmp_path / "polish", resume=True)
+    rows = list(csv.DictReader((tmp_path / "polish" / "metrics.csv").open()))
+    assert [float(r["learning_rate"]) for r in rows[2:]] == [pytest.approx(2e-5)] * 2
+    saved = torch.load(source / "model_1.pt", weights_only=False)
+    assert saved["optimizer_state_dict"]["param_groups"][0]["lr"] != pytest.approx(2e-5)
+
+    folder = tmp_path / "policy-folder"
+    folder.mkdir()
+    for name in ("policy.pt", "config.yaml", "train.json", "metrics.csv"):
+        shutil.copy2(source / name, folder / name)
+    record = fork_run(folder, tmp_path / "actor-fork", cfg, critic_warmup=1, learning_rate=3e-5)
+    assert record["learning_rate"] == 3e-5 and record["learning_rate_from"] == "--fork-lr"
+
+
 def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_until_then(tmp_path):
     """A committed policy folder holds the actor alone (policy.pt): its fork gets a new critic, trained alone
     for the warm-up iterations, during which the actor stays exactly the policy's; then the actor learns."""
