@@ -162,13 +162,13 @@ def _critic_moves(held: int, rewards: tuple[float, ...]) -> list[float]:
         alg.hold_actor(held, release_lr=3e-2)
     moves = []
     for reward in rewards:
-        before = float(critic(obs).mean())
+        before = float(critic(obs).mean().detach())
         for _ in range(2):
             alg.act(obs)
             alg.process_env_step(obs, torch.full((4,), reward), torch.zeros(4), {})
         alg.compute_returns(obs)
         alg.update()
-        moves.append(float(critic(obs).mean()) - before)
+        moves.append(float(critic(obs).mean().detach()) - before)
     assert not alg.actor_held
     return moves
 
