@@ -438,7 +438,6 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
         return _fork_actor(source, run_dir, cfg, critic_warmup, learning_rate)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
-    del saved
     if cfg.train.iterations <= iteration + 1:
         raise ConfigError(
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
@@ -448,11 +447,10 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     if learning_rate is None:
         shutil.copy2(checkpoint, run_dir / checkpoint.name)
     else:  # the copy carries the new rate: `SyncFreePPO.load` takes the optimiser's
-        saved = torch.load(checkpoint, map_location="cpu", weights_only=False)
         for group in saved.get("optimizer_state_dict", {}).get("param_groups", []):
             group["lr"] = float(learning_rate)
         torch.save(saved, run_dir / checkpoint.name)
-        del saved
+    del saved
     if (source / "metrics.csv").is_file():
         # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at). Without
         # the file the fork's wall_s and env_steps columns start again at 0.
@@ -527,8 +525,12 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         )
     logged = _last_logged(source, ("action_std", "learning_rate"))
     std, lr = logged.get("action_std"), logged.get("learning_rate")
-    lr_from = "--fork-lr" if learning_rate is not None else "the source's metrics"
-    lr = learning_rate if learning_rate is not None else lr
+    if learning_rate is not None:
+        lr, lr_from = learning_rate, "--fork-lr"
+    elif lr is not None:
+        lr_from = "the source's metrics"
+    else:
+        lr, lr_from = cfg.ppo.learning_rate, "ppo.learning_rate"
     layers = sorted((int(m.group(1)), k) for k in actor if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
     if not layers:
         raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
@@ -542,8 +544,8 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         "source": str(source.resolve()), "checkpoint": "policy.pt", "iteration": iteration, "actor_only": True,
         "action_std": float(actor["distribution.std_param"][0]),
         "action_std_from": "the source's metrics" if std is not None else "ppo.init_noise_std",
-        "learning_rate": lr if lr is not None else cfg.ppo.learning_rate,
-        "learning_rate_from": lr_from if lr is not None else "ppo.learning_rate",
+        "learning_rate": lr,
+        "learning_rate_from": lr_from,
         "critic_warmup_until": trained + critic_warmup,
     }
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))

@@ -150,7 +150,6 @@ def test_a_checkpoint_of_rsl_rl_keeps_this_optimizers_implementation():
     assert all(float(alg.optimizer.state[p]["step"]) == 2.0 for p in group["params"])
 
 
-
 def _critic_moves(held: int, rewards: tuple[float, ...]) -> list[float]:
     """How far the (input-independent) value prediction moves in each update, one update per reward level:
     returns equal the rewards (γ = 0), 100 epochs at lr 3e-2 on them; the actor held for `held` updates."""
