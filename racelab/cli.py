@@ -141,8 +141,9 @@ def train(
             record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr)
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
                        f"training goes on from iteration {record['iteration'] + 1}"
-                       + (f" with a new critic (action std {record['action_std']:.3g}, from "
-                          f"{record['action_std_from']})" if record.get("actor_only") else ""))
+                       + (" with a new critic (action std "
+                          + " ".join(f"{v:.3g}" for v in record["action_std"])
+                          + f", from {record['action_std_from']})" if record.get("actor_only") else ""))
             target = run_dir
         else:
             cfg = load_config(config, overrides)

@@ -495,8 +495,9 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
 
     The fork goes on from the iteration the source ended at (its train.json, else its config's
     train.iterations), so that the curriculum stays at the stage the policy was trained for. The action
-    std (not part of policy.pt) and the learning rate the actor resumes with are the source's last logged
-    ones (its metrics), else the fork's ppo.init_noise_std and ppo.learning_rate.
+    std (not part of policy.pt) is the per-action one train.json records (`train` writes it), else the
+    last logged mean std of the source's metrics for every action, else ppo.init_noise_std; the learning
+    rate the actor resumes with is --fork-lr, else the source's last logged one, else ppo.learning_rate.
     """
     if critic_warmup < 1:
         raise ConfigError(f"--critic-warmup must be at least 1 for a fork of {source}/policy.pt (an actor "
@@ -509,9 +510,10 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     except Exception as exc:  # noqa: BLE001 - a file that is not a TorchScript policy
         raise FileNotFoundError(f"--fork: {source}/policy.pt is not a TorchScript policy ({exc})") from exc
     actor = {k: v.clone() for k, v in policy.state_dict().items()}
-    trained = None
+    trained, saved_std = None, None
     if (source / "train.json").is_file():
-        trained = json.loads((source / "train.json").read_text()).get("iterations")
+        summary = json.loads((source / "train.json").read_text())
+        trained, saved_std = summary.get("iterations"), summary.get("action_std")
     if trained is None and (source / "config.yaml").is_file():
         trained = load_config(source / "config.yaml").train.iterations
     if not isinstance(trained, int) or trained < 1:
@@ -535,15 +537,24 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     if not layers:
         raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
     num_actions = actor[layers[-1][1]].shape[0]  # the output layer's rows
-    actor["distribution.std_param"] = torch.full((num_actions,), std if std is not None else cfg.ppo.init_noise_std)
+    if isinstance(saved_std, list) and len(saved_std) == num_actions and all(
+            isinstance(v, (int, float)) and v > 0 for v in saved_std):
+        actor["distribution.std_param"] = torch.tensor(saved_std, dtype=torch.float32)
+        std_from = "the source's train.json (per action)"
+    elif std is not None:  # a folder from before train.json kept it: the mean of the four, logged
+        actor["distribution.std_param"] = torch.full((num_actions,), std)
+        std_from = "the source's metrics (the logged mean, for every action)"
+    else:
+        actor["distribution.std_param"] = torch.full((num_actions,), cfg.ppo.init_noise_std)
+        std_from = "ppo.init_noise_std"
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = run_dir / f"model_{iteration}.pt"
     torch.save({"actor_state_dict": actor, "iter": iteration, "infos": None}, checkpoint)
     dump_config(cfg, run_dir / "config.yaml")
     record = {
         "source": str(source.resolve()), "checkpoint": "policy.pt", "iteration": iteration, "actor_only": True,
-        "action_std": float(actor["distribution.std_param"][0]),
-        "action_std_from": "the source's metrics" if std is not None else "ppo.init_noise_std",
+        "action_std": [float(v) for v in actor["distribution.std_param"]],
+        "action_std_from": std_from,
         "learning_rate": lr,
         "learning_rate_from": lr_from,
         "critic_warmup_until": trained + critic_warmup,
@@ -622,5 +633,8 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         "num_envs": cfg.env.num_envs,
         "seed": cfg.train.seed,
     }
+    std = runner.alg.actor.state_dict().get("distribution.std_param")
+    if std is not None:  # per action; policy.pt leaves it out, and a fork of the folder needs it
+        summary["action_std"] = [float(v) for v in std.flatten()]
     (run_dir / "train.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -305,10 +305,24 @@ def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_u
                                                                                 "ppo.update": "rsl_rl"}),
                  critic_warmup=2)
 
+    # The per-action std train.json records is the one the fork starts from; a folder whose train.json
+    # predates it gets the logged mean for every action.
+    final_std = torch.load(source / "model_1.pt", weights_only=False)["actor_state_dict"]["distribution.std_param"]
+    summary = json.loads((folder / "train.json").read_text())
+    assert summary["action_std"] == pytest.approx(final_std.tolist())
+    old_style = tmp_path / "old-folder"
+    shutil.copytree(folder, old_style)
+    del summary["action_std"]
+    (old_style / "train.json").write_text(json.dumps(summary))
+    record = fork_run(old_style, tmp_path / "old-fork", cfg, critic_warmup=2)
+    assert record["action_std"] == pytest.approx([float(rows[-1]["action_std"])] * 4, rel=1e-6)
+    assert record["action_std_from"].startswith("the source's metrics")
+
     run = tmp_path / "fork"
     record = fork_run(folder, run, cfg, critic_warmup=2)
     assert record["actor_only"] and record["iteration"] == 1 and record["critic_warmup_until"] == 4
-    assert record["action_std"] == pytest.approx(float(rows[-1]["action_std"]), rel=1e-6)
+    assert record["action_std"] == pytest.approx(final_std.tolist())
+    assert record["action_std_from"] == "the source's train.json (per action)"
     assert record["learning_rate"] == pytest.approx(float(rows[-1]["learning_rate"]))
     # Stopped after one warm-up iteration and resumed: the hold goes on for the one left.
     train(load_config(run / "config.yaml", {"train.iterations": 3}), run, resume=True)
@@ -320,7 +334,7 @@ def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_u
     for k in (2, 3):  # held: the actor's weights are the policy's, bit for bit; the critic learns
         actor = saved[k]["actor_state_dict"]
         assert all(torch.equal(actor[name], policy[name]) for name in policy)
-        assert float(actor["distribution.std_param"][0]) == pytest.approx(record["action_std"])
+        assert actor["distribution.std_param"].tolist() == pytest.approx(record["action_std"])
     critic = [saved[k]["critic_state_dict"]["mlp.0.weight"] for k in (2, 3)]
     assert not torch.equal(critic[0], critic[1])
     assert not torch.equal(saved[4]["actor_state_dict"]["mlp.0.weight"], policy["mlp.0.weight"])
