@@ -93,9 +93,15 @@ def train(
         "for --critic-warmup iterations first."
     ),
     critic_warmup: int = typer.Option(
-        50, min=1, help="With --fork of a policy folder: iterations that train the new critic alone before the "
-        "actor learns again (on the powerloop track the restarted episodes take ~65 iterations to reach their "
-        "steady length: docs/RESULTS.md)."
+        None, min=0, help="With --fork: iterations that train the critic alone before the actor learns again. "
+        "A policy folder's new critic gets 50 by default (on the powerloop track the restarted episodes take "
+        "~65 iterations to reach their steady length: docs/RESULTS.md); a checkpoint's critic none unless "
+        "given (e.g. after a change of reward weights)."
+    ),
+    critic_warmup_lr: float = typer.Option(
+        None, help="With --fork: the learning rate of the --critic-warmup iterations (default: the rate the fork "
+        "starts with; ppo.learning_rate for a policy folder's new critic). E.g. the --fork-lr the actor resumes "
+        "with, so that the critic is fitted as finely as it will be trained."
     ),
     fork_lr: float = typer.Option(
         None, help="With --fork: the learning rate the fork goes on with instead of the source's last (with "
@@ -120,8 +126,10 @@ def train(
     if set_ and resume is not None:
         _fail("--set cannot change a run being resumed (its config.yaml is the run's record); "
               "--fork it into a new --run-dir instead")
-    if fork_lr is not None and fork is None:
-        _fail("--fork-lr applies to --fork only")
+    for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
+                        ("--critic-warmup-lr", critic_warmup_lr)):
+        if value is not None and fork is None:
+            _fail(f"{name} applies to --fork only")
     if fork is not None and (resume is not None or run_dir is None):
         _fail("--fork needs a new --run-dir for the forked run (and no --resume)")
     for item in set_ or []:
@@ -138,7 +146,8 @@ def train(
             target = resume
         elif fork is not None:
             cfg = load_config(fork / "config.yaml", overrides)
-            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr)
+            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr,
+                              critic_warmup_lr=critic_warmup_lr)
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
                        f"training goes on from iteration {record['iteration'] + 1}"
                        + (" with a new critic (action std "

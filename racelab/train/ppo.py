@@ -88,24 +88,34 @@ class SyncFreePPO(PPO):
         self._held_updates = 0
         self._release_lr = float(learning_rate)  # set by hold_actor
 
-    def hold_actor(self, updates: int, release_lr: float) -> None:
-        """Train only the critic for the next `updates` updates, then release the actor at `release_lr`.
+    def hold_actor(self, updates: int, release_lr: float, critic_lr: float | None = None) -> None:
+        """Train only the critic for the next `updates` updates (at `critic_lr`, else at the current rate),
+        then release the actor at `release_lr`.
 
-        For a run started from an actor alone (a committed policy.pt, `trainer.fork_run`): its critic is
-        new, and advantages from an untrained value function would push a converged actor off its line.
-        While held, the actor's loss terms are scaled by 0: its gradients are exactly zero, so Adam (whose
-        moments for it stay zero) leaves it unchanged, and the learning rate stays fixed (the KL-adaptive
+        For a run started from an actor alone (a committed policy.pt, `trainer.fork_run`): its critic is new,
+        and advantages from an untrained value function would push a converged actor off its line. While held,
+        the actor's loss terms are scaled by 0: its gradients are exactly zero, so Adam (whose moments for it
+        are zeroed here and stay zero) leaves it unchanged, and the learning rate stays fixed (the KL-adaptive
         rule reads a KL of a policy that does not move). While held, the value loss is not clipped: rsl-rl's
         clipped loss lets a prediction move at most clip_param (0.2) from the rollout's per update, a trust
         region for a critic that already fits, but a throttle for a new one whose errors are tens of reward
-        units (with it, a fork's value loss rose from ~125 to ~450 over 20 held updates, and another fork's
-        took ~240 updates after its release to fall to ~25: the actor learnt from advantages of an unfitted
-        critic; unclipped, it is ~25 after 20 held updates, docs/RESULTS.md). On release, the actor's
-        Adam state is zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the
-        source run's last) and the value clipping restored.
+        units (with it, a fork's value loss rose from ~125 to ~450 over 20 held updates, and another fork's took
+        ~240 updates after its release to fall to ~25: the actor learnt from advantages of an unfitted critic;
+        unclipped, it is ~25 after 20 held updates, docs/RESULTS.md). On release, the actor's Adam state is
+        zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the source run's last) and
+        the value clipping restored. `critic_lr`: the rate the held updates train the critic at; a policy
+        folder's fork otherwise starts at ppo.learning_rate (3e-4), at which a new critic's value loss stayed at
+        32-44 where the trained one's was ~17 at 5e-5 (docs/RESULTS.md, seventeenth session).
         """
+        if critic_lr is not None and not critic_lr > 0:
+            raise ValueError(f"critic_lr must be positive; got {critic_lr}")
         self._held_updates = max(int(updates), 0)
         self._release_lr = float(release_lr)
+        if self._held_updates:
+            # A checkpoint's Adam moments would go on moving the actor with zero gradients.
+            self._zero_actor_moments()
+            if critic_lr is not None:
+                self._lr.fill_(float(critic_lr))
         self._actor_loss_scale.fill_(0.0 if self._held_updates else 1.0)
         self._clip_value_loss.fill_(not self._held_updates)
 
@@ -114,13 +124,16 @@ class SyncFreePPO(PPO):
         """Whether the next update leaves the actor unchanged (`hold_actor`)."""
         return self._held_updates > 0
 
-    def _release_actor(self) -> None:
-        self._actor_loss_scale.fill_(1.0)
-        self._clip_value_loss.fill_(True)
+    def _zero_actor_moments(self) -> None:
         for param in self.actor.parameters():
             for value in self.optimizer.state.get(param, {}).values():
                 if torch.is_tensor(value):
                     value.zero_()  # exp_avg, exp_avg_sq and the step count, in place (a graph may hold them)
+
+    def _release_actor(self) -> None:
+        self._actor_loss_scale.fill_(1.0)
+        self._clip_value_loss.fill_(True)
+        self._zero_actor_moments()
         self._lr.fill_(self._release_lr)  # `learning_rate` (the log's) follows at the next update
         self._after_actor_release()
 

@@ -399,8 +399,8 @@ class _ProgressLogger:
             writer.writerows(rows)
 
 
-def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
-             critic_warmup: int = 50, learning_rate: float | None = None) -> dict[str, Any]:
+def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic_warmup: int | None = None,
+             learning_rate: float | None = None, critic_warmup_lr: float | None = None) -> dict[str, Any]:
     """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
     source's config.yaml with a few keys changed), and return what `fork.json` records.
 
@@ -418,7 +418,11 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     A source without checkpoints but with a `policy.pt` (a committed policy folder such as
     experiments/policies/powerloop-kl03ft8k: the actor alone) is forked by `_fork_actor`: the actor comes
     from the policy, the critic and the optimiser are new, and the first `critic_warmup` iterations train
-    the critic alone (`SyncFreePPO.hold_actor`) before the actor learns again.
+    the critic alone (`SyncFreePPO.hold_actor`) before the actor learns again (default 50). A fork of a
+    checkpoint holds its actor only when `critic_warmup` is given (e.g. after a change of reward weights,
+    whose returns the checkpoint's critic does not know). `critic_warmup_lr` is the rate the held
+    iterations train the critic at (default: the rate the fork starts with, ppo.learning_rate for an actor
+    alone); the actor is released at `learning_rate` (else the source's last).
 
     `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
     last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
@@ -427,6 +431,10 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     """
     if learning_rate is not None and not learning_rate > 0:
         raise ConfigError(f"--fork-lr must be positive; got {learning_rate}")
+    if critic_warmup_lr is not None and not critic_warmup_lr > 0:
+        raise ConfigError(f"--critic-warmup-lr must be positive; got {critic_warmup_lr}")
+    if critic_warmup is not None and critic_warmup < 0:
+        raise ConfigError(f"--critic-warmup must not be negative; got {critic_warmup}")
     source, run_dir = Path(source), Path(run_dir)
     if not source.is_dir():
         raise FileNotFoundError(f"--fork: {source} is not a run directory")
@@ -435,14 +443,23 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
     if not _checkpoints(source) and (source / "policy.pt").is_file():
-        return _fork_actor(source, run_dir, cfg, critic_warmup, learning_rate)
+        return _fork_actor(source, run_dir, cfg, 50 if critic_warmup is None else critic_warmup, learning_rate,
+                           critic_warmup_lr)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
-    if cfg.train.iterations <= iteration + 1:
+    held = critic_warmup or 0
+    if held and cfg.ppo.update == "rsl_rl":
+        raise ConfigError("--critic-warmup needs ppo.update sync_free or cuda_graph (not rsl_rl)")
+    if critic_warmup_lr is not None and not held:
+        raise ConfigError("--critic-warmup-lr applies to the held iterations: pass --critic-warmup N too")
+    if cfg.train.iterations <= iteration + 1 + held:
         raise ConfigError(
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
-            f"trained ({iteration + 1}); pass --iterations"
+            f"trained ({iteration + 1})" + (f" plus the critic warm-up ({held})" if held else "")
+            + "; pass --iterations"
         )
+    groups = saved.get("optimizer_state_dict", {}).get("param_groups", [])
+    source_lr = float(groups[0]["lr"]) if groups else cfg.ppo.learning_rate
     run_dir.mkdir(parents=True, exist_ok=True)
     if learning_rate is None:
         shutil.copy2(checkpoint, run_dir / checkpoint.name)
@@ -460,6 +477,11 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *,
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
     if learning_rate is not None:
         record["learning_rate"] = float(learning_rate)
+    if held:
+        record["learning_rate"] = float(learning_rate if learning_rate is not None else source_lr)
+        record["critic_warmup_until"] = iteration + 1 + held
+        if critic_warmup_lr is not None:
+            record["critic_warmup_lr"] = float(critic_warmup_lr)
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
     return record
 
@@ -488,7 +510,7 @@ def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
 
 
 def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int,
-                learning_rate: float | None = None) -> dict[str, Any]:
+                learning_rate: float | None = None, critic_warmup_lr: float | None = None) -> dict[str, Any]:
     """`fork_run` for a source that holds an actor alone (policy.pt, TorchScript, as `platform train` exports
     and experiments/policies/ commits): writes a partial checkpoint (the actor's weights, its observation
     normaliser, an action std) that `train` completes with a new critic and optimiser.
@@ -559,6 +581,8 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         "learning_rate_from": lr_from,
         "critic_warmup_until": trained + critic_warmup,
     }
+    if critic_warmup_lr is not None:
+        record["critic_warmup_lr"] = float(critic_warmup_lr)
     (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
     return record
 
@@ -610,9 +634,12 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         print(f"resuming {run_dir} from {checkpoint.name} at iteration {start_iteration}", flush=True)
     held = int(fork.get("critic_warmup_until", 0)) - start_iteration
     if held > 0:
-        runner.alg.hold_actor(held, release_lr=float(fork["learning_rate"]))
+        critic_lr = fork.get("critic_warmup_lr")
+        runner.alg.hold_actor(held, release_lr=float(fork["learning_rate"]),
+                              critic_lr=None if critic_lr is None else float(critic_lr))
         print(f"critic warm-up: the actor is held for {held} iterations (to iteration "
-              f"{fork['critic_warmup_until']}), then learns from lr {fork['learning_rate']:.3g}", flush=True)
+              f"{fork['critic_warmup_until']}" + ("" if critic_lr is None else f", the critic at lr {critic_lr:.3g}")
+              + f"), then learns from lr {fork['learning_rate']:.3g}", flush=True)
     remaining = cfg.train.iterations - start_iteration
     started = time.time()
     if remaining > 0:

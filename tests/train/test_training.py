@@ -341,3 +341,48 @@ def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_u
     lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((run / "metrics.csv").open())}
     assert lrs[2] == lrs[3] == pytest.approx(cfg.ppo.learning_rate)  # fixed while the actor is held
     assert json.loads((run / "fork.json").read_text())["checkpoint"] == "policy.pt"
+
+
+def test_a_checkpoint_fork_can_hold_its_actor_and_warm_the_critic_at_its_own_rate(tmp_path):
+    """--critic-warmup on a checkpoint fork (e.g. after a change of reward weights): the actor stays the
+    checkpoint's for the held iterations while the critic trains at --critic-warmup-lr, then the actor
+    learns at --fork-lr (else the checkpoint's rate). Without --critic-warmup nothing is held."""
+    from racelab.train.trainer import fork_run
+
+    source = tmp_path / "settled"
+    train(tiny(2), source)
+    cfg = load_config(source / "config.yaml", {"ppo.schedule": "fixed", "train.iterations": 5})
+    with pytest.raises(ConfigError, match="pass --critic-warmup N too"):
+        fork_run(source, tmp_path / "lr-alone", cfg, critic_warmup_lr=1e-5)
+    with pytest.raises(ConfigError, match="plus the critic warm-up"):
+        fork_run(source, tmp_path / "short", cfg, critic_warmup=3)
+    with pytest.raises(ConfigError, match="positive"):
+        fork_run(source, tmp_path / "bad-lr", cfg, critic_warmup=2, critic_warmup_lr=-1.0)
+    assert "critic_warmup_until" not in fork_run(source, tmp_path / "plain", cfg)
+
+    run = tmp_path / "held"
+    record = fork_run(source, run, cfg, critic_warmup=2, critic_warmup_lr=1e-5, learning_rate=4e-5)
+    assert record["critic_warmup_until"] == 4 and record["critic_warmup_lr"] == 1e-5
+    train(cfg, run, resume=True)
+    start = torch.load(source / "model_1.pt", weights_only=False)
+    saved = {k: torch.load(run / f"model_{k}.pt", weights_only=False) for k in (2, 3, 4)}
+    for k in (2, 3):
+        assert all(torch.equal(saved[k]["actor_state_dict"][n], v) for n, v in start["actor_state_dict"].items())
+    assert not torch.equal(saved[2]["critic_state_dict"]["mlp.0.weight"], start["critic_state_dict"]["mlp.0.weight"])
+    assert not torch.equal(saved[4]["actor_state_dict"]["mlp.0.weight"], start["actor_state_dict"]["mlp.0.weight"])
+    lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((run / "metrics.csv").open())}
+    assert [lrs[k] for k in (2, 3, 4)] == [pytest.approx(1e-5), pytest.approx(1e-5), pytest.approx(4e-5)]
+
+    # A policy folder's fork takes the warm-up rate too; without --fork-lr it is released at the
+    # source's last logged rate.
+    import shutil
+    folder = tmp_path / "policy-folder"
+    folder.mkdir()
+    for name in ("policy.pt", "config.yaml", "train.json", "metrics.csv"):
+        shutil.copy2(source / name, folder / name)
+    actor_run = tmp_path / "actor-fork"
+    record = fork_run(folder, actor_run, cfg, critic_warmup=2, critic_warmup_lr=2e-5)
+    assert record["critic_warmup_lr"] == 2e-5 and record["critic_warmup_until"] == 4
+    train(cfg, actor_run, resume=True)
+    lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((actor_run / "metrics.csv").open())}
+    assert lrs[2] == lrs[3] == pytest.approx(2e-5) and lrs[4] == pytest.approx(record["learning_rate"])
