@@ -107,6 +107,10 @@ def train(
         None, help="With --fork: the learning rate the fork goes on with instead of the source's last (with "
         "--set ppo.schedule=fixed it stays there; e.g. 5e-5 to polish a settled run)."
     ),
+    fork_std_scale: float = typer.Option(
+        None, help="With --fork: multiply the action std the fork starts from (each action's) by this, e.g. 0.5 "
+        "to train on with less exploration noise."
+    ),
     eval_interval: int = typer.Option(
         None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
     ),
@@ -127,7 +131,7 @@ def train(
         _fail("--set cannot change a run being resumed (its config.yaml is the run's record); "
               "--fork it into a new --run-dir instead")
     for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
-                        ("--critic-warmup-lr", critic_warmup_lr)):
+                        ("--critic-warmup-lr", critic_warmup_lr), ("--fork-std-scale", fork_std_scale)):
         if value is not None and fork is None:
             _fail(f"{name} applies to --fork only")
     if fork is not None and (resume is not None or run_dir is None):
@@ -147,12 +151,14 @@ def train(
         elif fork is not None:
             cfg = load_config(fork / "config.yaml", overrides)
             record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr,
-                              critic_warmup_lr=critic_warmup_lr)
+                              critic_warmup_lr=critic_warmup_lr, std_scale=fork_std_scale)
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
                        f"training goes on from iteration {record['iteration'] + 1}"
                        + (" with a new critic (action std "
                           + " ".join(f"{v:.3g}" for v in record["action_std"])
-                          + f", from {record['action_std_from']})" if record.get("actor_only") else ""))
+                          + f", from {record['action_std_from']})" if record.get("actor_only") else "")
+                       + (" with action std " + " ".join(f"{v:.3g}" for v in record["action_std"])
+                          if "action_std_scale" in record and not record.get("actor_only") else ""))
             target = run_dir
         else:
             cfg = load_config(config, overrides)

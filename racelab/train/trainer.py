@@ -400,7 +400,8 @@ class _ProgressLogger:
 
 
 def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic_warmup: int | None = None,
-             learning_rate: float | None = None, critic_warmup_lr: float | None = None) -> dict[str, Any]:
+             learning_rate: float | None = None, critic_warmup_lr: float | None = None,
+             std_scale: float | None = None) -> dict[str, Any]:
     """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
     source's config.yaml with a few keys changed), and return what `fork.json` records.
 
@@ -422,7 +423,9 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     checkpoint holds its actor only when `critic_warmup` is given (e.g. after a change of reward weights,
     whose returns the checkpoint's critic does not know). `critic_warmup_lr` is the rate the held
     iterations train the critic at (default: the rate the fork starts with, ppo.learning_rate for an actor
-    alone); the actor is released at `learning_rate` (else the source's last).
+    alone); the actor is released at `learning_rate` (else the source's last). `std_scale` multiplies the
+    action std the fork starts from (each action's): the exploration noise a policy is trained under is
+    noise it learns to keep its margins against, and the evaluation flies the mean action without it.
 
     `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
     last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
@@ -435,6 +438,8 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise ConfigError(f"--critic-warmup-lr must be positive; got {critic_warmup_lr}")
     if critic_warmup is not None and critic_warmup < 0:
         raise ConfigError(f"--critic-warmup must not be negative; got {critic_warmup}")
+    if std_scale is not None and not std_scale > 0:
+        raise ConfigError(f"--fork-std-scale must be positive; got {std_scale}")
     source, run_dir = Path(source), Path(run_dir)
     if not source.is_dir():
         raise FileNotFoundError(f"--fork: {source} is not a run directory")
@@ -444,7 +449,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
     if not _checkpoints(source) and (source / "policy.pt").is_file():
         return _fork_actor(source, run_dir, cfg, 50 if critic_warmup is None else critic_warmup, learning_rate,
-                           critic_warmup_lr)
+                           critic_warmup_lr, std_scale)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
     held = critic_warmup or 0
@@ -460,12 +465,17 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         )
     groups = saved.get("optimizer_state_dict", {}).get("param_groups", [])
     source_lr = float(groups[0]["lr"]) if groups else cfg.ppo.learning_rate
+    std = saved.get("actor_state_dict", {}).get("distribution.std_param")
+    if std_scale is not None and std is None:
+        raise ConfigError(f"--fork-std-scale: {checkpoint} holds no action std (distribution.std_param)")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if learning_rate is None:
+    if learning_rate is None and std_scale is None:
         shutil.copy2(checkpoint, run_dir / checkpoint.name)
-    else:  # the copy carries the new rate: `SyncFreePPO.load` takes the optimiser's
-        for group in saved.get("optimizer_state_dict", {}).get("param_groups", []):
+    else:  # the copy carries the new rate (`SyncFreePPO.load` takes the optimiser's) and std
+        for group in groups if learning_rate is not None else []:
             group["lr"] = float(learning_rate)
+        if std_scale is not None:
+            std.mul_(float(std_scale))
         torch.save(saved, run_dir / checkpoint.name)
     del saved
     if (source / "metrics.csv").is_file():
@@ -477,6 +487,9 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
     if learning_rate is not None:
         record["learning_rate"] = float(learning_rate)
+    if std_scale is not None:
+        record["action_std"] = [float(v) for v in std.flatten()]
+        record["action_std_scale"] = float(std_scale)
     if held:
         record["learning_rate"] = float(learning_rate if learning_rate is not None else source_lr)
         record["critic_warmup_until"] = iteration + 1 + held
@@ -510,7 +523,8 @@ def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
 
 
 def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int,
-                learning_rate: float | None = None, critic_warmup_lr: float | None = None) -> dict[str, Any]:
+                learning_rate: float | None = None, critic_warmup_lr: float | None = None,
+                std_scale: float | None = None) -> dict[str, Any]:
     """`fork_run` for a source that holds an actor alone (policy.pt, TorchScript, as `platform train` exports
     and experiments/policies/ commits): writes a partial checkpoint (the actor's weights, its observation
     normaliser, an action std) that `train` completes with a new critic and optimiser.
@@ -569,6 +583,9 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     else:
         actor["distribution.std_param"] = torch.full((num_actions,), cfg.ppo.init_noise_std)
         std_from = "ppo.init_noise_std"
+    if std_scale is not None:
+        actor["distribution.std_param"] = actor["distribution.std_param"] * float(std_scale)
+        std_from += f", times --fork-std-scale {std_scale:g}"
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint = run_dir / f"model_{iteration}.pt"
     torch.save({"actor_state_dict": actor, "iter": iteration, "infos": None}, checkpoint)

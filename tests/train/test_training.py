@@ -343,7 +343,7 @@ def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_u
     assert json.loads((run / "fork.json").read_text())["checkpoint"] == "policy.pt"
 
 
-def test_a_checkpoint_fork_can_hold_its_actor_and_warm_the_critic_at_its_own_rate(tmp_path):
+def test_a_checkpoint_fork_can_hold_its_actor_warm_the_critic_at_its_own_rate_and_scale_the_std(tmp_path):
     """--critic-warmup on a checkpoint fork (e.g. after a change of reward weights): the actor stays the
     checkpoint's for the held iterations while the critic trains at --critic-warmup-lr, then the actor
     learns at --fork-lr (else the checkpoint's rate). Without --critic-warmup nothing is held."""
@@ -373,16 +373,29 @@ def test_a_checkpoint_fork_can_hold_its_actor_and_warm_the_critic_at_its_own_rat
     lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((run / "metrics.csv").open())}
     assert [lrs[k] for k in (2, 3, 4)] == [pytest.approx(1e-5), pytest.approx(1e-5), pytest.approx(4e-5)]
 
-    # A policy folder's fork takes the warm-up rate too; without --fork-lr it is released at the
-    # source's last logged rate.
+    # --fork-std-scale: the fork trains on from the source's std times the scale (each action's).
+    with pytest.raises(ConfigError, match="positive"):
+        fork_run(source, tmp_path / "bad-std", cfg, std_scale=0.0)
+    record = fork_run(source, tmp_path / "narrow", cfg, std_scale=0.5)
+    source_std = start["actor_state_dict"]["distribution.std_param"]
+    assert record["action_std"] == pytest.approx((source_std * 0.5).tolist()) and record["action_std_scale"] == 0.5
+    narrow = torch.load(tmp_path / "narrow" / "model_1.pt", weights_only=False)["actor_state_dict"]
+    assert torch.allclose(narrow["distribution.std_param"], source_std * 0.5)
+    assert torch.equal(torch.load(source / "model_1.pt", weights_only=False)["actor_state_dict"][
+        "distribution.std_param"], source_std)  # the source is untouched
+
+    # A policy folder's fork takes the warm-up rate and the std scale too; without --fork-lr it is
+    # released at the source's last logged rate.
     import shutil
     folder = tmp_path / "policy-folder"
     folder.mkdir()
     for name in ("policy.pt", "config.yaml", "train.json", "metrics.csv"):
         shutil.copy2(source / name, folder / name)
     actor_run = tmp_path / "actor-fork"
-    record = fork_run(folder, actor_run, cfg, critic_warmup=2, critic_warmup_lr=2e-5)
+    record = fork_run(folder, actor_run, cfg, critic_warmup=2, critic_warmup_lr=2e-5, std_scale=2.0)
     assert record["critic_warmup_lr"] == 2e-5 and record["critic_warmup_until"] == 4
+    assert record["action_std"] == pytest.approx((source_std * 2.0).tolist())
+    assert record["action_std_from"].endswith("times --fork-std-scale 2")
     train(cfg, actor_run, resume=True)
     lrs = {int(r["iteration"]): float(r["learning_rate"]) for r in csv.DictReader((actor_run / "metrics.csv").open())}
     assert lrs[2] == lrs[3] == pytest.approx(2e-5) and lrs[4] == pytest.approx(record["learning_rate"])
