@@ -174,7 +174,8 @@ def train(
 
 @app.command("eval")
 def eval_policy(
-    path: Path = typer.Argument(..., help="Run directory, policy folder or policy .pt file."),
+    path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file or a run's training "
+                                "checkpoint (model_<k>.pt: its actor, built as the run's config.yaml says)."),
     protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
     envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
     seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
@@ -196,7 +197,7 @@ def eval_policy(
     try:
         result = evaluate(path, protocol=protocol, num_envs=envs, seed=seed, device=device,
                           trajectory_path=trajectories)
-    except (ConfigError, FileNotFoundError) as exc:
+    except (ConfigError, FileNotFoundError, RuntimeError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
 

@@ -138,15 +138,52 @@ def _column_means(rows: torch.Tensor, width: int) -> list[float | None]:
 
 
 class _Policy:
-    """A TorchScript actor (observation normaliser included): 36-D policy observation → 4 actions."""
+    """A TorchScript actor (observation normaliser included): 36-D policy observation → 4 actions; or the
+    actor of an rsl-rl checkpoint (model_<k>.pt), made into the same TorchScript as `platform train`
+    exports (`checkpoint_actor`).
+    """
 
-    def __init__(self, path: Path, device: torch.device) -> None:
-        self.module = torch.jit.load(str(path), map_location=device)
+    def __init__(self, path: Path, device: torch.device, cfg: RaceConfig) -> None:
+        try:
+            self.module = torch.jit.load(str(path), map_location=device)
+        except RuntimeError:  # not TorchScript: a training checkpoint?
+            self.module = checkpoint_actor(path, cfg).to(device)
         self.module.eval()
 
     def __call__(self, obs) -> torch.Tensor:
         with torch.inference_mode():
             return self.module(obs["policy"])
+
+
+def checkpoint_actor(path: str | Path, cfg: RaceConfig) -> torch.jit.ScriptModule:
+    """The deterministic actor of the rsl-rl checkpoint at `path` (a run's model_<k>.pt) as TorchScript,
+    built as `cfg` (the run's config.yaml) describes it: what `platform train` exports as policy.pt at the
+    end of a run, for any saved iteration.
+    """
+    from rsl_rl.models import MLPModel
+    from tensordict import TensorDict
+
+    try:  # weights only: tensors and plain containers, no code from the file is run
+        saved = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - neither TorchScript nor a torch.save file of weights
+        raise FileNotFoundError(f"{path} is neither a TorchScript policy nor a training checkpoint ({exc})") from exc
+    state = saved.get("actor_state_dict") if isinstance(saved, dict) else None
+    if state is None or "mlp.0.weight" not in state:
+        raise FileNotFoundError(f"{path} is neither a TorchScript policy nor a training checkpoint with an MLP "
+                                "actor (actor_state_dict)")
+    layers = sorted(int(k.split(".")[1]) for k in state if k.startswith("mlp.") and k.endswith(".weight"))
+    obs = TensorDict({"policy": torch.zeros(1, state["mlp.0.weight"].shape[1])}, batch_size=[1])
+    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", state[f"mlp.{layers[-1]}.weight"].shape[0],
+                     hidden_dims=list(cfg.ppo.actor_hidden_dims), activation=cfg.ppo.activation,
+                     obs_normalization=cfg.ppo.obs_normalization)
+    # The action distribution's std is not part of the deterministic policy (policy.pt leaves it out too).
+    weights = {k: v for k, v in state.items() if not k.startswith("distribution.")}
+    try:
+        actor.load_state_dict(weights, strict=True)
+    except RuntimeError as exc:
+        raise RuntimeError(f"{path} does not fit the actor of its config.yaml (ppo.actor_hidden_dims, "
+                           f"ppo.activation, ppo.obs_normalization): {exc}") from exc
+    return torch.jit.script(actor.as_jit())
 
 
 def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
@@ -197,7 +234,7 @@ def evaluate(
     if device == "cpu":
         torch.set_flush_denormal(True)
     env = RacingEnv(env_cfg, device=device, seed=seed, race_starts_only=True)
-    policy = _Policy(policy_path, env.device)
+    policy = _Policy(policy_path, env.device, cfg)
     timer = LapTimer(n, env.num_gates, env.dt, env.device)
     k = min(record_envs, n)
     traj = [env.sim.pos[:k].cpu().clone()]

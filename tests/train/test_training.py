@@ -64,6 +64,30 @@ def test_smoke_training_saves_reloads_and_resumes(tmp_path):
         assert np.median(np.abs(moved - trapezoid)) < 0.1 * np.median(np.abs(moved)) + 1e-5
 
 
+def test_a_training_checkpoint_evaluates_as_the_policy_exported_from_it(tmp_path):
+    """`platform eval RUN/model_<k>.pt`: the checkpoint's actor, built from the run's config, is the policy
+    `train` exports (same outputs, same flight); a file that is neither is refused by name."""
+    from racelab.train.evaluate import checkpoint_actor
+
+    run = tmp_path / "run"
+    train(tiny(2), run)
+    exported = torch.jit.load(str(run / "policy.pt"))
+    rebuilt = checkpoint_actor(run / "model_1.pt", load_config(run / "config.yaml"))
+    obs = torch.randn(64, 36)
+    assert torch.equal(rebuilt(obs), exported(obs))
+    by_file = evaluate(run / "model_1.pt", protocol="race", trajectory_path=tmp_path / "a.npz")
+    by_policy = evaluate(run, protocol="race", trajectory_path=tmp_path / "b.npz")
+    assert by_file.steps == by_policy.steps and by_file.gates_passed_mean == by_policy.gates_passed_mean
+    assert np.array_equal(np.load(tmp_path / "a.npz")["positions"], np.load(tmp_path / "b.npz")["positions"],
+                          equal_nan=True)
+    (run / "notes.pt").write_bytes(b"not a model")
+    with pytest.raises(FileNotFoundError, match="neither a TorchScript policy nor a training checkpoint"):
+        evaluate(run / "notes.pt", trajectory_path=tmp_path / "c.npz")
+    torch.save({"iter": 3}, run / "other.pt")
+    with pytest.raises(FileNotFoundError, match="actor_state_dict"):
+        evaluate(run / "other.pt", trajectory_path=tmp_path / "d.npz")
+
+
 def test_config_errors_name_the_file_and_the_key(tmp_path):
     f = tmp_path / "bad.yaml"
     f.write_text("env:\n  reward:\n    w_gaet: 1.0\n")
