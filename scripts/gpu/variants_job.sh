@@ -14,7 +14,11 @@
 # (one per variant, two with SETTLE: 7 variants, or 3 with SETTLE) plus job.log come back. SETTLE holds `platform train` options for a second part of each
 # variant: when its training is done it is forked (`platform train --fork`) into ~/runs/<name>-settle with
 # those changes and trained on, e.g. SETTLE="--iterations 1650 --set ppo.desired_kl=0.01" (docs/RESULTS.md:
-# explore with desired_kl 0.03, then settle with 0.01); <name>-settle comes back as its own tar. EVAL=0 skips the GPU evaluations (the tars still carry the
+# explore with desired_kl 0.03, then settle with 0.01); <name>-settle comes back as its own tar. POLISH (with
+# SETTLE) holds the options of a third part, <name>-polish, forked from <name>-settle when that is done, e.g.
+# POLISH="--iterations 1750 --fork-lr 5e-5 --set ppo.schedule=fixed --fork-std-scale 0.5" (docs/RESULTS.md,
+# sixteenth and eighteenth sessions); with it 2 variants fit the 7 tars (3 if the caller deletes, say, the
+# explore tars before the call ends). EVAL=0 skips the GPU evaluations (the tars still carry the
 # policies: evaluate them off the GPU with `platform eval`, which saves device time when it is scarce).
 #   bash scripts/gpu/stage.sh && source scripts/gpu/env.sh && VARIANTS=... bash scripts/gpu/variants_job.sh
 set -uo pipefail
@@ -30,7 +34,7 @@ while read -r name opts; do
   [ -z "$name" ] && continue
   names+=("$name")
   run=$HOME/runs/$name
-  for part in "$name" "$name-settle"; do
+  for part in "$name" "$name-settle" "$name-polish"; do
     if [ ! -e "$HOME/runs/$part" ] && ls "gpu-runs/$part"/model_*.pt >/dev/null 2>&1; then
       cp -r "gpu-runs/$part" "$HOME/runs/$part" && echo "$part: starting from the carried gpu-runs/$part" | tee -a "$log"
       # the log goes on where it stopped
@@ -38,8 +42,11 @@ while read -r name opts; do
     fi
   done
   settle=$run-settle
+  polish=$run-polish
   [ -n "${SETTLE:-}" ] && names+=("$name-settle")
-  [ -f "$run/train.json" ] && { [ -z "${SETTLE:-}" ] || [ -f "$settle/train.json" ]; } && continue
+  [ -n "${SETTLE:-}" ] && [ -n "${POLISH:-}" ] && names+=("$name-polish")
+  [ -f "$run/train.json" ] && { [ -z "${SETTLE:-}" ] || [ -f "$settle/train.json" ]; } \
+    && { [ -z "${POLISH:-}" ] || [ -f "$polish/train.json" ]; } && continue
   (
     if [ ! -f "$run/train.json" ]; then
       # shellcheck disable=SC2086
@@ -49,6 +56,10 @@ while read -r name opts; do
     if [ -n "${SETTLE:-}" ] && [ -f "$run/train.json" ]; then
       # shellcheck disable=SC2086
       fork_or_resume "$run" "$settle" $SETTLE >> "$settle.log" 2>&1
+    fi
+    if [ -n "${SETTLE:-}" ] && [ -n "${POLISH:-}" ] && [ -f "$settle/train.json" ]; then
+      # shellcheck disable=SC2086
+      fork_or_resume "$settle" "$polish" $POLISH >> "$polish.log" 2>&1
     fi
   ) &
   pids+=($!)
