@@ -424,8 +424,9 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     whose returns the checkpoint's critic does not know). `critic_warmup_lr` is the rate the held
     iterations train the critic at (default: the rate the fork starts with, ppo.learning_rate for an actor
     alone); the actor is released at `learning_rate` (else the source's last). `std_scale` multiplies the
-    action std the fork starts from (each action's): the exploration noise a policy is trained under is
-    noise it learns to keep its margins against, and the evaluation flies the mean action without it.
+    action std the fork starts from (each action's): a polish with half the std held its flying time where
+    the same polish with the trained std drifted (the evaluation flies the mean action, without the noise
+    the policy was trained under; docs/RESULTS.md, eighteenth session).
 
     `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
     last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
