@@ -100,8 +100,8 @@ def train(
     ),
     critic_warmup_lr: float = typer.Option(
         None, help="With --fork: the learning rate of the --critic-warmup iterations (default: the rate the fork "
-        "starts with; ppo.learning_rate for a policy folder's new critic). E.g. the --fork-lr the actor resumes "
-        "with, so that the critic is fitted as finely as it will be trained."
+        "starts with; ppo.learning_rate for a policy folder's new critic), e.g. the --fork-lr the actor resumes "
+        "with (docs/RESULTS.md, eighteenth session: it lowers a new critic's value loss, not to a trained one's)."
     ),
     fork_lr: float = typer.Option(
         None, help="With --fork: the learning rate the fork goes on with instead of the source's last (with "

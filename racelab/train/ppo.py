@@ -105,7 +105,8 @@ class SyncFreePPO(PPO):
         zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the source run's last) and
         the value clipping restored. `critic_lr`: the rate the held updates train the critic at; a policy
         folder's fork otherwise starts at ppo.learning_rate (3e-4), at which a new critic's value loss stayed at
-        32-44 where the trained one's was ~17 at 5e-5 (docs/RESULTS.md, seventeenth session).
+        32-44 where the trained one's was ~17 at 5e-5; held at 5e-5 it came to 22-34 (docs/RESULTS.md,
+        seventeenth and eighteenth sessions).
         """
         if critic_lr is not None and not critic_lr > 0:
             raise ValueError(f"critic_lr must be positive; got {critic_lr}")
