@@ -152,13 +152,11 @@ def train(
             cfg = load_config(fork / "config.yaml", overrides)
             record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr,
                               critic_warmup_lr=critic_warmup_lr, std_scale=fork_std_scale)
+            std = " ".join(f"{v:.3g}" for v in record.get("action_std", []))
             typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
                        f"training goes on from iteration {record['iteration'] + 1}"
-                       + (" with a new critic (action std "
-                          + " ".join(f"{v:.3g}" for v in record["action_std"])
-                          + f", from {record['action_std_from']})" if record.get("actor_only") else "")
-                       + (" with action std " + " ".join(f"{v:.3g}" for v in record["action_std"])
-                          if "action_std_scale" in record and not record.get("actor_only") else ""))
+                       + (f" with a new critic (action std {std}, from {record['action_std_from']})"
+                          if record.get("actor_only") else f" with action std {std}" if std else ""))
             target = run_dir
         else:
             cfg = load_config(config, overrides)

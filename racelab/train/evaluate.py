@@ -163,19 +163,21 @@ def checkpoint_actor(path: str | Path, cfg: RaceConfig) -> torch.jit.ScriptModul
     from rsl_rl.models import MLPModel
     from tensordict import TensorDict
 
+    from racelab.train.trainer import mlp_output_dim, runner_config
+
     try:  # weights only: tensors and plain containers, no code from the file is run
         saved = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - neither TorchScript nor a torch.save file of weights
         raise FileNotFoundError(f"{path} is neither a TorchScript policy nor a training checkpoint ({exc})") from exc
     state = saved.get("actor_state_dict") if isinstance(saved, dict) else None
-    if state is None or "mlp.0.weight" not in state:
+    num_actions = mlp_output_dim(state) if isinstance(state, dict) else None
+    if num_actions is None or "mlp.0.weight" not in state:
         raise FileNotFoundError(f"{path} is neither a TorchScript policy nor a training checkpoint with an MLP "
                                 "actor (actor_state_dict)")
-    layers = sorted(int(k.split(".")[1]) for k in state if k.startswith("mlp.") and k.endswith(".weight"))
+    spec = runner_config(cfg)["actor"]  # the architecture training built the actor with
     obs = TensorDict({"policy": torch.zeros(1, state["mlp.0.weight"].shape[1])}, batch_size=[1])
-    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", state[f"mlp.{layers[-1]}.weight"].shape[0],
-                     hidden_dims=list(cfg.ppo.actor_hidden_dims), activation=cfg.ppo.activation,
-                     obs_normalization=cfg.ppo.obs_normalization)
+    actor = MLPModel(obs, {"actor": ["policy"]}, "actor", num_actions, hidden_dims=spec["hidden_dims"],
+                     activation=spec["activation"], obs_normalization=spec["obs_normalization"])
     # The action distribution's std is not part of the deterministic policy (policy.pt leaves it out too).
     weights = {k: v for k, v in state.items() if not k.startswith("distribution.")}
     try:

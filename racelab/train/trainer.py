@@ -473,8 +473,9 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     if learning_rate is None and std_scale is None:
         shutil.copy2(checkpoint, run_dir / checkpoint.name)
     else:  # the copy carries the new rate (`SyncFreePPO.load` takes the optimiser's) and std
-        for group in groups if learning_rate is not None else []:
-            group["lr"] = float(learning_rate)
+        if learning_rate is not None:
+            for group in groups:
+                group["lr"] = float(learning_rate)
         if std_scale is not None:
             std.mul_(float(std_scale))
         torch.save(saved, run_dir / checkpoint.name)
@@ -486,13 +487,12 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
     dump_config(cfg, run_dir / "config.yaml")
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
-    if learning_rate is not None:
-        record["learning_rate"] = float(learning_rate)
+    if learning_rate is not None or held:  # a held actor is released at it
+        record["learning_rate"] = float(learning_rate if learning_rate is not None else source_lr)
     if std_scale is not None:
         record["action_std"] = [float(v) for v in std.flatten()]
         record["action_std_scale"] = float(std_scale)
     if held:
-        record["learning_rate"] = float(learning_rate if learning_rate is not None else source_lr)
         record["critic_warmup_until"] = iteration + 1 + held
         if critic_warmup_lr is not None:
             record["critic_warmup_lr"] = float(critic_warmup_lr)
@@ -521,6 +521,14 @@ def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
                         last[column] = float(row[column])
         found.update(last)
     return found
+
+
+def mlp_output_dim(state: dict[str, torch.Tensor]) -> int | None:
+    """The output size of the rsl-rl MLPModel whose state dict is `state` (the rows of its last
+    mlp.<k>.weight), or None when it holds no such layer.
+    """
+    layers = sorted((int(m.group(1)), k) for k in state if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
+    return int(state[layers[-1][1]].shape[0]) if layers else None
 
 
 def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int,
@@ -570,10 +578,9 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         lr_from = "the source's metrics"
     else:
         lr, lr_from = cfg.ppo.learning_rate, "ppo.learning_rate"
-    layers = sorted((int(m.group(1)), k) for k in actor if (m := re.fullmatch(r"mlp\.(\d+)\.weight", k)))
-    if not layers:
+    num_actions = mlp_output_dim(actor)
+    if num_actions is None:
         raise FileNotFoundError(f"--fork: {source}/policy.pt holds no MLP actor (no mlp.<k>.weight)")
-    num_actions = actor[layers[-1][1]].shape[0]  # the output layer's rows
     if isinstance(saved_std, list) and len(saved_std) == num_actions and all(
             isinstance(v, (int, float)) and v > 0 for v in saved_std):
         actor["distribution.std_param"] = torch.tensor(saved_std, dtype=torch.float32)
