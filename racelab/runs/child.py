@@ -7,9 +7,11 @@ out-of-memory kill here leaves the parent (the worker) to record the failure.
 
 from __future__ import annotations
 
+import ctypes
 import fcntl
 import json
 import os
+import signal
 import sys
 import threading
 import time
@@ -17,8 +19,11 @@ import traceback
 from pathlib import Path
 
 from racelab.config import RaceConfig
+from racelab.runs.executor import WORKER_PID_ENV
 from racelab.train.evaluate import evaluate
 from racelab.train.trainer import latest_checkpoint, train
+
+_PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def perform(run_dir: Path) -> dict:
@@ -44,8 +49,18 @@ def perform(run_dir: Path) -> dict:
 def _exit_with_parent() -> None:
     """The child runs in its own session (so that a cancel can kill its process group); if its worker
     dies, nobody would record its result and a requeued attempt would share its directory: stop too.
+
+    The worker's pid comes from the environment (WORKER_PID_ENV), not from `os.getppid()` here: this
+    runs after torch and warp are imported, seconds after the start on a loaded machine, and a worker
+    killed meanwhile had left its child with init as the parent it then watched (the orphan trained on
+    and the requeued attempt gave up waiting for the run directory's lock). On Linux the kernel also
+    kills the child the moment its worker is gone; the polling thread covers other systems.
     """
-    parent = os.getppid()
+    parent = int(os.environ.get(WORKER_PID_ENV, os.getppid()))
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:
+        os._exit(3)  # the worker died before this point
 
     def watch() -> None:
         while True:

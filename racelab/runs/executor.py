@@ -55,6 +55,8 @@ def _owner(run: Run, db_url: str) -> str:
     return f"{db_url}|{run.id}|{created}"
 
 
+#: Set in each child's environment: the worker's pid, which the child stops without (racelab.runs.child).
+WORKER_PID_ENV = "RACELAB_WORKER_PID"
 #: Thread-count variables a child's numerical libraries read at start-up (torch's intra-op pool is OpenMP).
 THREAD_VARS = ("OMP_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -162,7 +164,7 @@ class Worker:
             stdout=log,
             stderr=subprocess.STDOUT,
             start_new_session=True,  # its own process group: a kill reaches its helpers too
-            env=child_environment(self.slots),
+            env={**child_environment(self.slots), WORKER_PID_ENV: str(os.getpid())},
         )
         log.close()
         self.children[run.id] = _Child(run=run, run_dir=run_dir, proc=proc, log_path=log_path)
