@@ -203,6 +203,11 @@ class PPOConfig(_Model):
         "Off, as in the public runner configurations of the course's template (empirical_normalization = False); "
         "table V does not name it. On: 20.30-20.78 s, off: 16.28-16.52 s (docs/RESULTS.md)."
     )
+    critic_precision: Literal["float32", "bfloat16"] = Field(
+        "float32", description="Number format of the critic's hidden layers in the PPO update (its output layer, "
+        "the actor and the rollout stay float32). bfloat16 makes a CPU iteration ~2x faster where the CPU has "
+        "AMX or AVX512-BF16 (docs/PERFORMANCE.md); needs ppo.update sync_free or cuda_graph."
+    )
     update: Literal["cuda_graph", "sync_free", "rsl_rl"] = Field(
         "cuda_graph", description="PPO update loop: cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with "
         "each mini-batch step replayed from one captured CUDA graph: 88 ms per iteration against 164 ms on an "
@@ -210,6 +215,13 @@ class PPOConfig(_Model):
         "racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with the learning rate, losses and NaN check kept on the "
         "device: no host sync per mini-batch or step); rsl_rl = rsl_rl.algorithms.PPO as it is."
     )
+
+    @model_validator(mode="after")
+    def _precision_needs_own_update(self) -> PPOConfig:
+        if self.critic_precision != "float32" and self.update == "rsl_rl":
+            raise ValueError("ppo.critic_precision bfloat16 needs ppo.update sync_free or cuda_graph "
+                             "(rsl-rl's own loop has no per-network precision)")
+        return self
 
 
 class TrainConfig(_Model):

@@ -20,6 +20,13 @@ checks it against rsl-rl's update step for step) with the bookkeeping kept on th
 Select it with `ppo.update: sync_free`, or keep rsl-rl's own loop with `ppo.update: rsl_rl`. The default,
 `ppo.update: cuda_graph`, is `GraphedPPO` below: this update with each mini-batch step replayed from one
 captured CUDA graph.
+
+`critic_precision="bfloat16"` (`ppo.critic_precision`) runs the critic's hidden layers in the update under
+bfloat16 autocast, its output layer in float32 (values of order 100 against a value clip of 0.2: a bfloat16
+output would round by more than the clip window). The actor, the rollout and everything the PPO ratio and KL
+read stay float32, so the actor's step is the same as without it. What it is for: on a CPU the update is
+most of an iteration and the 512-256-128-128 critic most of the update; with AMX or AVX512-BF16 its
+products run ~3x faster (docs/PERFORMANCE.md).
 """
 
 from __future__ import annotations
@@ -65,7 +72,7 @@ class SyncFreePPO(PPO):
 
     def __init__(self, actor, critic, storage, *, learning_rate: float = 0.001, optimizer: str = "adam",
                  rnd_cfg: dict | None = None, symmetry_cfg: dict | None = None,
-                 multi_gpu_cfg: dict | None = None, **kwargs) -> None:
+                 multi_gpu_cfg: dict | None = None, critic_precision: str = "float32", **kwargs) -> None:
         if rnd_cfg or symmetry_cfg or multi_gpu_cfg:
             raise ValueError("SyncFreePPO supports neither RND, symmetry nor multi-GPU training; "
                              "use ppo.update: rsl_rl for those")
@@ -74,6 +81,12 @@ class SyncFreePPO(PPO):
         super().__init__(actor, critic, storage, learning_rate=learning_rate, optimizer=optimizer, **kwargs)
         if self.actor.is_recurrent or self.critic.is_recurrent:
             raise ValueError("SyncFreePPO supports feed-forward models only; use ppo.update: rsl_rl")
+        if critic_precision not in ("float32", "bfloat16"):
+            raise ValueError(f"critic_precision must be 'float32' or 'bfloat16', got {critic_precision!r}")
+        self._critic_bf16 = critic_precision == "bfloat16"
+        if self._critic_bf16 and not (isinstance(self.critic.mlp, nn.Sequential) and len(self.critic.mlp) > 1
+                                      and isinstance(self.critic.mlp[-1], nn.Linear)):
+            raise ValueError("critic_precision bfloat16 needs an MLP critic that ends in a linear layer")
         self._lr = torch.tensor(float(learning_rate), dtype=torch.float32, device=self.device)
         self.optimizer = _adam(list(chain(self.actor.parameters(), self.critic.parameters())), self._lr,
                                capturable=self._captures_graphs())
@@ -173,7 +186,7 @@ class SyncFreePPO(PPO):
             self.actor(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[0],
                        stochastic_output=True)
             actions_log_prob = self.actor.get_output_log_prob(batch.actions)
-            values = self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+            values = self._critic_values(batch)
             distribution_params = self.actor.output_distribution_params
             entropy = self.actor.output_entropy
 
@@ -208,6 +221,21 @@ class SyncFreePPO(PPO):
         nn.utils.clip_grad_norm_(self.critic.parameters(), self.max_grad_norm)
         self.optimizer.step()
         self._sums += torch.stack([value_loss.detach(), surrogate_loss.detach(), entropy_mean.detach()])
+
+    def _critic_values(self, batch: RolloutStorage.Batch) -> torch.Tensor:
+        """The critic's values of a mini-batch: its own forward, or with `critic_precision` bfloat16 the hidden
+        layers under bfloat16 autocast and the output layer in float32.
+        """
+        if not self._critic_bf16:
+            return self.critic(batch.observations, masks=batch.masks, hidden_state=batch.hidden_states[1])
+        latent = self.critic.get_latent(batch.observations, batch.masks, batch.hidden_states[1])
+        *layers, head = self.critic.mlp  # rsl-rl's MLP: slicing it would construct a new MLP, so unpack it
+        device_type = torch.device(self.device).type
+        with torch.amp.autocast(device_type=device_type, dtype=torch.bfloat16):
+            for layer in layers:
+                latent = layer(latent)
+        with torch.amp.autocast(device_type=device_type, enabled=False):
+            return head(latent.float())
 
     def _after_normalization_update(self) -> None:
         """Hook for GraphedPPO (the observation normalisers may have replaced their buffers)."""

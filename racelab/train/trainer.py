@@ -99,6 +99,8 @@ def runner_config(cfg: RaceConfig) -> dict[str, Any]:
             "num_learning_epochs": p.num_learning_epochs,
             "num_mini_batches": p.num_mini_batches,
             "use_clipped_value_loss": True,
+            # only the sync-free loops take it (rsl-rl's PPO would refuse the key; the config checks the pair)
+            **({"critic_precision": p.critic_precision} if p.update != "rsl_rl" else {}),
         },
         "logger": "tensorboard",
         "run_name": cfg.name,

@@ -183,3 +183,77 @@ def test_a_held_actors_critic_fits_without_value_clipping():
     _, still_held = _critic_moves(held=2, rewards=(50.0, 100.0))
     assert fitted > 20.0 and still_held > 20.0
     assert 0.0 < after_release < still_held / 4
+
+
+def test_bfloat16_critic_leaves_the_actor_step_exact_and_values_inside_the_clip():
+    """`critic_precision` bfloat16: the actor's step reads only float32 actor outputs and the float32 rollout,
+    so one update leaves exactly the float32 run's actor; the critic's values differ by the rounding of
+    its bfloat16 hidden layers, far inside the value clip (0.2) at values of order 100."""
+    from rsl_rl.models import MLPModel
+    from rsl_rl.storage import RolloutStorage
+
+    torch.manual_seed(0)
+    obs = TensorDict({"policy": torch.randn(64, 6)}, batch_size=[64])
+    groups = {"actor": ["policy"], "critic": ["policy"]}
+    template = {
+        "actor": MLPModel(obs, groups, "actor", 2, hidden_dims=[32, 32],
+                          distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0}),
+        "critic": MLPModel(obs, groups, "critic", 1, hidden_dims=[128, 64]),
+    }
+    with torch.no_grad():
+        template["critic"].mlp[-1].bias.fill_(100.0)  # values of order 100, as the racing task's
+    after = {}
+    for precision in ("float32", "bfloat16"):
+        actor, critic = (MLPModel(obs, groups, "actor", 2, hidden_dims=[32, 32],
+                                  distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0}),
+                         MLPModel(obs, groups, "critic", 1, hidden_dims=[128, 64]))
+        actor.load_state_dict(template["actor"].state_dict())
+        critic.load_state_dict(template["critic"].state_dict())
+        storage = RolloutStorage("rl", 64, 4, obs, [2], "cpu")
+        alg = SyncFreePPO(actor, critic, storage, num_mini_batches=2, num_learning_epochs=2,
+                          critic_precision=precision)
+        torch.manual_seed(1)
+        g = torch.Generator().manual_seed(3)
+        for _ in range(4):
+            alg.act(obs)
+            alg.process_env_step(obs, 100.0 + torch.randn(64, generator=g), torch.zeros(64), {})
+        alg.compute_returns(obs)
+        if precision == "bfloat16":
+            batch = next(iter(storage.mini_batch_generator(1, 1)))
+            exact = critic(batch.observations).detach()
+            rounded = alg._critic_values(batch).detach()
+            assert rounded.dtype == torch.float32
+            assert 0.0 < (rounded - exact).abs().max() < 0.05
+        torch.manual_seed(2)  # the same mini-batch permutation in both runs
+        alg.update()
+        after[precision] = (actor.state_dict(), critic.state_dict())
+    for name, tensor in after["float32"][0].items():
+        assert torch.equal(after["bfloat16"][0][name], tensor), name
+    moved = [not torch.equal(after["bfloat16"][1][k], v) for k, v in after["float32"][1].items()]
+    assert any(moved)
+
+
+def test_bfloat16_critic_is_refused_where_it_is_not_implemented():
+    with pytest.raises(ValueError, match="critic_precision bfloat16 needs ppo.update sync_free or cuda_graph"):
+        RaceConfig.model_validate({"ppo": {"update": "rsl_rl", "critic_precision": "bfloat16"}})
+    _, actor, critic, storage = _tiny_parts()
+    with pytest.raises(ValueError, match="critic_precision must be"):
+        SyncFreePPO(actor, critic, storage, critic_precision="float16")
+
+
+def test_training_with_a_bfloat16_critic(tmp_path):
+    """The trainer passes the option through: the first update's actor side (surrogate loss, adaptive learning
+    rate, action std) is the float32 run's, the value loss differs by rounding only; the run resumes."""
+    runs = {p: tmp_path / p for p in ("float32", "bfloat16")}
+    for precision, run in runs.items():
+        cfg = tiny("sync_free", 2)
+        cfg.ppo.critic_precision = precision
+        train(cfg, run)
+    first = {p: next(csv.DictReader((run / "metrics.csv").open())) for p, run in runs.items()}
+    for key in ("Loss/surrogate", "learning_rate", "action_std"):
+        assert first["bfloat16"][key] == first["float32"][key], key
+    assert float(first["bfloat16"]["Loss/value"]) == pytest.approx(float(first["float32"]["Loss/value"]), rel=0.05)
+    cfg = tiny("sync_free", 3)
+    cfg.ppo.critic_precision = "bfloat16"
+    train(cfg, runs["bfloat16"], resume=True)
+    assert len(list(csv.DictReader((runs["bfloat16"] / "metrics.csv").open()))) == 3
