@@ -1,11 +1,15 @@
 """End-to-end training throughput: PPO on RacingEnv (collect + update), in one process on one device.
 
     python benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 30 [--baseline] [--json F]
+    python benchmarks/train_throughput.py --device cpu --envs 4096 --iterations 8 --bf16-critic --only sync_free
+
 
 Variants: the Warp task kernels with the mini-batch step replayed from a CUDA graph (`ppo.update:
 cuda_graph`), with the sync-free PPO update (`ppo.update: sync_free`) and with rsl-rl's own update loop
 (`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
-of commit b4040c5 with rsl-rl's update (the configuration before both changes).
+of commit b4040c5 with rsl-rl's update (the configuration before both changes); `--bf16-critic` adds the
+sync-free update with `ppo.critic_precision: bfloat16` (the CPU's case: the critic's products are most of
+its iteration); `--only NAME` keeps the variants whose name contains NAME.
 
 Each variant trains the seed's configuration (experiments/racing.yaml) for `--iterations` iterations with
 the real trainer (racelab.train.trainer.train) and reads its metrics.csv; the first 3 iterations (warm-up,
@@ -35,10 +39,12 @@ from racelab.config import load_config  # noqa: E402
 from racelab.train import trainer  # noqa: E402
 
 
-def measure(env_class, update: str, device: str, envs: int, iterations: int) -> dict:
+def measure(env_class, update: str, device: str, envs: int, iterations: int,
+            critic_precision: str = "float32") -> dict:
     """Train with `env_class` in place of RacingEnv and `update` as ppo.update; median seconds per iteration."""
     cfg = load_config(ROOT / "experiments" / "racing.yaml")
     cfg.ppo.update = update
+    cfg.ppo.critic_precision = critic_precision
     cfg.env.num_envs = envs
     cfg.train.iterations = iterations
     cfg.train.device = device
@@ -56,7 +62,8 @@ def measure(env_class, update: str, device: str, envs: int, iterations: int) -> 
     collect = statistics.median(float(r["collect_s"]) for r in rows)
     learn = statistics.median(float(r["learn_s"]) for r in rows)
     steps = envs * cfg.ppo.num_steps_per_env
-    return {"update": update, "collect_s": collect, "learn_s": learn, "iteration_s": iteration,
+    return {"update": update, "critic_precision": critic_precision, "collect_s": collect, "learn_s": learn,
+            "iteration_s": iteration,
             "steps_per_s": steps / iteration, "projected_1500_it_s": 1500 * iteration,
             "iterations_timed": len(rows)}
 
@@ -68,20 +75,29 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=4096)
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--baseline", action="store_true", help="also time the torch task layer (b4040c5)")
+    ap.add_argument("--bf16-critic", action="store_true", help="also time the sync-free update with a bfloat16 critic")
+    ap.add_argument("--only", help="time only the variants whose name contains this")
     ap.add_argument("--json", type=Path, help="write the results here")
     args = ap.parse_args()
     from racelab.tasks import RacingEnv
-    variants = {"warp_task_kernels+cuda_graph_update": (RacingEnv, "cuda_graph"),
-                "warp_task_kernels+sync_free_update": (RacingEnv, "sync_free"),
-                "warp_task_kernels+rsl_rl_update": (RacingEnv, "rsl_rl")}
+    variants = {"warp_task_kernels+cuda_graph_update": (RacingEnv, "cuda_graph", "float32"),
+                "warp_task_kernels+sync_free_update": (RacingEnv, "sync_free", "float32"),
+                "warp_task_kernels+rsl_rl_update": (RacingEnv, "rsl_rl", "float32")}
+    if args.bf16_critic:
+        variants["warp_task_kernels+sync_free_update+bf16_critic"] = (RacingEnv, "sync_free", "bfloat16")
     if args.baseline:
         from torch_task_baseline import RacingEnv as TorchTaskEnv
-        variants["torch_task_layer_b4040c5+rsl_rl_update"] = (TorchTaskEnv, "rsl_rl")
+        variants["torch_task_layer_b4040c5+rsl_rl_update"] = (TorchTaskEnv, "rsl_rl", "float32")
+    if args.only:
+        variants = {k: v for k, v in variants.items() if args.only in k}
+        if not variants:
+            ap.error(f"--only {args.only!r} matches no variant")
     out = {"device": args.device, "device_name": torch.cuda.get_device_name(args.device)
            if args.device.startswith("cuda") else "cpu", "envs": args.envs, "commit": provenance.git_commit(),
+           "cpu_threads": torch.get_num_threads(),
            "results": {}}
-    for name, (cls, update) in variants.items():
-        r = measure(cls, update, args.device, args.envs, args.iterations)
+    for name, (cls, update, precision) in variants.items():
+        r = measure(cls, update, args.device, args.envs, args.iterations, precision)
         out["results"][name] = r
         print(f"{name:40s} iteration {r['iteration_s'] * 1e3:7.1f} ms (collect {r['collect_s'] * 1e3:6.1f} + "
               f"learn {r['learn_s'] * 1e3:6.1f})  {r['steps_per_s']:10,.0f} steps/s  "
