@@ -3,7 +3,6 @@
     python benchmarks/train_throughput.py --device cuda --envs 4096 --iterations 30 [--baseline] [--json F]
     python benchmarks/train_throughput.py --device cpu --envs 4096 --iterations 8 --bf16-critic --only sync_free
 
-
 Variants: the Warp task kernels with the mini-batch step replayed from a CUDA graph (`ppo.update:
 cuda_graph`), with the sync-free PPO update (`ppo.update: sync_free`) and with rsl-rl's own update loop
 (`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
