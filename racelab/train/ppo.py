@@ -231,7 +231,9 @@ class SyncFreePPO(PPO):
         latent = self.critic.get_latent(batch.observations, batch.masks, batch.hidden_states[1])
         *layers, head = self.critic.mlp  # rsl-rl's MLP: slicing it would construct a new MLP, so unpack it
         device_type = torch.device(self.device).type
-        with torch.amp.autocast(device_type=device_type, dtype=torch.bfloat16):
+        # No weight-cast cache: torch's CUDA-graph notes ask for cache_enabled=False where autocast is captured
+        # (GraphedPPO), and it saves nothing here, each layer running once per forward.
+        with torch.amp.autocast(device_type=device_type, dtype=torch.bfloat16, cache_enabled=False):
             for layer in layers:
                 latent = layer(latent)
         with torch.amp.autocast(device_type=device_type, enabled=False):

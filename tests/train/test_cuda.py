@@ -66,14 +66,16 @@ def test_training_on_cuda_sync_free_matches_rsl_rl(device, tmp_path):
             assert float(new[key]) == pytest.approx(float(ref[key]), rel=1e-2, abs=1e-4), key
 
 
-@pytest.mark.parametrize(("obs_normalization", "held"), [(False, 0), (True, 0), (False, 2)])
+@pytest.mark.parametrize(("obs_normalization", "held", "critic_precision"),
+                         [(False, 0, "float32"), (True, 0, "float32"), (False, 2, "float32"), (False, 0, "bfloat16")])
 @pytest.mark.parametrize("device", CUDA)
-def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization, held):
+def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization, held, critic_precision):
     """GraphedPPO (mini-batch step captured once, then replayed) against SyncFreePPO's eager steps from the
     same weights, rollouts and generator state: same parameters, Adam moments, learning rate and losses.
     With observation normalisers too: rsl-rl's replaces its `_std` tensor at every update, which a graph
     captured before would not see. With `held`, the first updates train the critic alone (`hold_actor`, a
-    fork of a policy folder): the actor stays as it was, and the graph is captured again on release."""
+    fork of a policy folder): the actor stays as it was, and the graph is captured again on release. With a
+    bfloat16 critic the autocast region is captured too: the replays must cast the weights Adam just changed."""
     import copy
 
     from rsl_rl.models import MLPModel
@@ -95,7 +97,8 @@ def test_cuda_graph_update_replays_the_sync_free_step(device, obs_normalization,
     for cls in (SyncFreePPO, GraphedPPO):
         storage = RolloutStorage("rl", n, steps, obs, [3], device)
         algs[cls.__name__] = cls(copy.deepcopy(actor), copy.deepcopy(critic), storage, num_mini_batches=4,
-                                 num_learning_epochs=2, schedule="adaptive", desired_kl=0.001, device=device)
+                                 num_learning_epochs=2, schedule="adaptive", desired_kl=0.001, device=device,
+                                 critic_precision=critic_precision)
     losses = {}
     start = [p.detach().clone() for p in actor.parameters()]
     for name, alg in algs.items():
