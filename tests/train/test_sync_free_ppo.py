@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import csv
 
 import pytest
@@ -195,20 +196,14 @@ def test_bfloat16_critic_leaves_the_actor_step_exact_and_values_inside_the_clip(
     torch.manual_seed(0)
     obs = TensorDict({"policy": torch.randn(64, 6)}, batch_size=[64])
     groups = {"actor": ["policy"], "critic": ["policy"]}
-
-    def models():
-        return (MLPModel(obs, groups, "actor", 2, hidden_dims=[32, 32],
+    template = (MLPModel(obs, groups, "actor", 2, hidden_dims=[32, 32],
                          distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0}),
                 MLPModel(obs, groups, "critic", 1, hidden_dims=[128, 64]))
-
-    template = models()
     with torch.no_grad():
         template[1].mlp[-1].bias.fill_(100.0)  # values of order 100, as the racing task's
     after = {}
     for precision in ("float32", "bfloat16"):
-        actor, critic = models()
-        actor.load_state_dict(template[0].state_dict())
-        critic.load_state_dict(template[1].state_dict())
+        actor, critic = copy.deepcopy(template)
         storage = RolloutStorage("rl", 64, 4, obs, [2], "cpu")
         alg = SyncFreePPO(actor, critic, storage, num_mini_batches=2, num_learning_epochs=2,
                           critic_precision=precision)
