@@ -197,8 +197,8 @@ def test_bfloat16_critic_leaves_the_actor_step_exact_and_values_inside_the_clip(
     obs = TensorDict({"policy": torch.randn(64, 6)}, batch_size=[64])
     groups = {"actor": ["policy"], "critic": ["policy"]}
     template = (MLPModel(obs, groups, "actor", 2, hidden_dims=[32, 32],
-                           distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0}),
-                  MLPModel(obs, groups, "critic", 1, hidden_dims=[128, 64]))
+                         distribution_cfg={"class_name": "GaussianDistribution", "init_std": 1.0}),
+                MLPModel(obs, groups, "critic", 1, hidden_dims=[128, 64]))
     with torch.no_grad():
         template[1].mlp[-1].bias.fill_(100.0)  # values of order 100, as the racing task's
     after = {}
