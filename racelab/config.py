@@ -206,7 +206,8 @@ class PPOConfig(_Model):
     critic_precision: Literal["float32", "bfloat16"] = Field(
         "float32", description="Number format of the critic's hidden layers in the PPO update (its output layer, "
         "the actor and the rollout stay float32). bfloat16 makes a CPU iteration ~2x faster where the CPU has "
-        "AMX or AVX512-BF16 (docs/PERFORMANCE.md); needs ppo.update sync_free or cuda_graph."
+        "AMX or AVX512-BF16 (docs/PERFORMANCE.md), but ~20x slower where it has neither (torch emulates it; "
+        "platform train warns); needs ppo.update sync_free or cuda_graph."
     )
     update: Literal["cuda_graph", "sync_free", "rsl_rl"] = Field(
         "cuda_graph", description="PPO update loop: cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with "

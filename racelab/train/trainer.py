@@ -24,6 +24,7 @@ import random
 import re
 import shutil
 import statistics
+import sys
 import time
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -614,6 +615,29 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     return record
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AVX512-BF16 or AMX), as oneDNN reports it."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a torch built without oneDNN: no fast bfloat16 path either
+        return False
+
+
+def slow_precision_warning(cfg: RaceConfig, *, native_bf16: bool | None = None) -> str | None:
+    """The warning for a bfloat16 critic on a CPU without hardware bfloat16, else None.
+
+    Without AVX512-BF16 or AMX, torch emulates bfloat16 products: on an AVX2 host (AMD EPYC, twenty-fifth
+    session) a 6144x42 @ 42x512 @ 512x512 product took 11.0 s in bfloat16 against 0.22 s in float32, and a
+    4096-env training ran ~660 env steps/s instead of ~13 300 (docs/PERFORMANCE.md).
+    """
+    if cfg.train.device != "cpu" or cfg.ppo.critic_precision != "bfloat16":
+        return None
+    if cpu_has_native_bf16() if native_bf16 is None else native_bf16:
+        return None
+    return ("warning: ppo.critic_precision is bfloat16 but this CPU has no hardware bfloat16 (AVX512-BF16 or "
+            "AMX); torch emulates it, ~20x slower than float32 here. Use --set ppo.critic_precision=float32.")
+
+
 def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:
     """Train `cfg` into `run_dir` (resuming from its latest checkpoint if `resume`); returns the summary."""
     run_dir = Path(run_dir)
@@ -632,6 +656,9 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         raise RuntimeError("train.device is cuda but torch sees no CUDA device")
     if device == "cpu":
         torch.set_flush_denormal(True)
+    warning = slow_precision_warning(cfg)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
 
     start_iteration = 0
     actor_only = False

@@ -11,7 +11,7 @@ from tensordict import TensorDict
 
 from racelab.config import RaceConfig
 from racelab.train.ppo import SyncFreePPO
-from racelab.train.trainer import train
+from racelab.train.trainer import cpu_has_native_bf16, slow_precision_warning, train
 
 
 def tiny(update: str, iterations: int = 3) -> RaceConfig:
@@ -252,3 +252,18 @@ def test_training_with_a_bfloat16_critic(tmp_path):
     cfg.ppo.critic_precision = "bfloat16"
     train(cfg, runs["bfloat16"], resume=True)
     assert len(list(csv.DictReader((runs["bfloat16"] / "metrics.csv").open()))) == 3
+
+
+def test_a_bfloat16_critic_on_a_cpu_without_hardware_bfloat16_is_warned_about(tmp_path, capsys):
+    """Emulated bfloat16 made a CPU training ~20x slower (twenty-fifth session); `platform train` says so."""
+    cfg = tiny("sync_free", 1)
+    assert slow_precision_warning(cfg, native_bf16=False) is None  # float32: nothing to say
+    cfg.ppo.critic_precision = "bfloat16"
+    assert "ppo.critic_precision=float32" in slow_precision_warning(cfg, native_bf16=False)
+    assert slow_precision_warning(cfg, native_bf16=True) is None
+    cfg.train.device = "cuda"
+    assert slow_precision_warning(cfg, native_bf16=False) is None
+    cfg.train.device = "cpu"
+    train(cfg, tmp_path / "run")
+    warned = "no hardware bfloat16" in capsys.readouterr().err
+    assert warned == (not cpu_has_native_bf16())
