@@ -627,8 +627,8 @@ def slow_precision_warning(cfg: RaceConfig, *, native_bf16: bool | None = None) 
     """The warning for a bfloat16 critic on a CPU without hardware bfloat16, else None.
 
     Without AVX512-BF16 or AMX, torch emulates bfloat16 products: on an AVX2 host (AMD EPYC, twenty-fifth
-    session) a 6144x42 @ 42x512 @ 512x512 product took 11.0 s in bfloat16 against 0.22 s in float32, and a
-    4096-env training ran ~660 env steps/s instead of ~13 300 (docs/PERFORMANCE.md).
+    session) a 6144x42 @ 42x512 @ 512x512 product on one thread took 11.0 s in bfloat16 against 0.22 s in
+    float32, and a 4096-env training ran ~660 env steps/s instead of ~13 300 (docs/PERFORMANCE.md).
     """
     if cfg.train.device != "cpu" or cfg.ppo.critic_precision != "bfloat16":
         return None
