@@ -5,17 +5,20 @@
 # envs with `desired_kl` 0.01 to SETTLE_ITERS, and both final policies are evaluated (flying and robust,
 # JSON next to each run). Rerun the same command after a stop: each part goes on from its last checkpoint,
 # and finished parts (train.json present) are skipped. PRECISION=bfloat16 trains the critic in bfloat16
-# (only where `torch.ops.mkldnn._is_mkldnn_bf16_supported()` is True: docs/PERFORMANCE.md).
+# (only where `torch.ops.mkldnn._is_mkldnn_bf16_supported()` is True: docs/PERFORMANCE.md). A relative RUN
+# is taken from the current directory; the config is the repository's experiments/racing.yaml.
 set -euo pipefail
+[ $# -ge 3 ] || { echo "usage: $0 RUN EXPLORE_ITERS SETTLE_ITERS [platform train options...]" >&2; exit 2; }
 run=$1 explore=$2 settle=$3
 shift 3
+config="$(cd "$(dirname "$0")/../.." && pwd)/experiments/racing.yaml"
 prec=()
 [ -n "${PRECISION:-}" ] && prec=(--set "ppo.critic_precision=$PRECISION")
 if [ ! -f "$run/train.json" ]; then
   if ls "$run"/model_*.pt >/dev/null 2>&1; then
     platform train --device cpu --resume "$run"
   else
-    platform train --config experiments/racing.yaml --device cpu --run-dir "$run" --iterations "$explore" \
+    platform train --config "$config" --device cpu --run-dir "$run" --iterations "$explore" \
       --set ppo.desired_kl=0.03 --set train.save_interval=50 "${prec[@]}" "$@"
   fi
 fi
