@@ -18,7 +18,8 @@ DIRS = sorted(d for d in POLICIES.iterdir() if (d / "policy.pt").is_file() and (
 
 
 def test_the_policies_are_there():
-    assert {d.name for d in DIRS} >= {"powerloop", "powerloop-kl02", "powerloop-kl02p25", "powerloop-kl03ft8k"}
+    expected = {"powerloop", "powerloop-kl02", "powerloop-kl02p25", "powerloop-kl03ft8k", "powerloop-long"}
+    assert {d.name for d in DIRS} >= expected
 
 
 @pytest.mark.parametrize("policy_dir", DIRS, ids=[d.name for d in DIRS])
