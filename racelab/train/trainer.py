@@ -465,7 +465,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise ConfigError(
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
             f"trained ({iteration + 1})" + (f" plus the critic warm-up ({held})" if held else "")
-            + "; pass --iterations"
+            + f"; pass --iterations {iteration + 2 + held} or more"
         )
     groups = saved.get("optimizer_state_dict", {}).get("param_groups", [])
     source_lr = float(groups[0]["lr"]) if groups else cfg.ppo.learning_rate
@@ -571,7 +571,8 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     if cfg.train.iterations <= trained + critic_warmup:
         raise ConfigError(
             f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source}'s policy "
-            f"was trained for ({trained}) plus the critic warm-up ({critic_warmup}); pass --iterations"
+            f"was trained for ({trained}) plus the critic warm-up ({critic_warmup}); pass --iterations "
+            f"{trained + critic_warmup + 1} or more"
         )
     logged = _last_logged(source, ("action_std", "learning_rate"))
     std, lr = logged.get("action_std"), logged.get("learning_rate")

@@ -125,7 +125,7 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     assert out.returncode != 0 and "--fork needs a new --run-dir" in out.stderr
     out = subprocess.run([*cmd, "train", "--fork", str(run), "--run-dir", str(tmp_path / "same")],
                          capture_output=True, text=True, timeout=600)
-    assert out.returncode != 0 and "must exceed" in out.stderr and "--iterations" in out.stderr
+    assert out.returncode != 0 and "must exceed" in out.stderr and "pass --iterations 3 or more" in out.stderr
     out = subprocess.run([*cmd, "train", "--fork", str(run), "--run-dir", str(tmp_path / "settle"), "--iterations",
                           "3", "--set", "ppo.desired_kl=0.005"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
@@ -319,7 +319,7 @@ def test_fork_of_a_policy_folder_trains_a_new_critic_first_and_keeps_the_actor_u
         shutil.copy2(source / name, folder / name)
     rows = list(csv.DictReader((source / "metrics.csv").open()))
     cfg = load_config(folder / "config.yaml", {"train.iterations": 5})
-    with pytest.raises(ConfigError, match="must exceed"):
+    with pytest.raises(ConfigError, match="must exceed .*pass --iterations 5 or more"):
         fork_run(folder, tmp_path / "short", load_config(folder / "config.yaml", {"train.iterations": 4}),
                  critic_warmup=2)
     with pytest.raises(ConfigError, match="at least 1"):
