@@ -402,6 +402,18 @@ class _ProgressLogger:
             writer.writerows(rows)
 
 
+def _require_iterations_past(cfg: RaceConfig, trained: int, held: int, trained_what: str) -> None:
+    """A fork must train past what its source trained plus the held (critic-only) iterations; the error
+    names the smallest --iterations that would do.
+    """
+    if cfg.train.iterations <= trained + held:
+        raise ConfigError(
+            f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {trained_what} "
+            f"({trained})" + (f" plus the critic warm-up ({held})" if held else "")
+            + f"; pass --iterations {trained + held + 1} or more"
+        )
+
+
 def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic_warmup: int | None = None,
              learning_rate: float | None = None, critic_warmup_lr: float | None = None,
              std_scale: float | None = None) -> dict[str, Any]:
@@ -461,12 +473,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise ConfigError("--critic-warmup needs ppo.update sync_free or cuda_graph (not rsl_rl)")
     if critic_warmup_lr is not None and not held:
         raise ConfigError("--critic-warmup-lr applies to the held iterations: pass --critic-warmup N too")
-    if cfg.train.iterations <= iteration + 1 + held:
-        raise ConfigError(
-            f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source} has "
-            f"trained ({iteration + 1})" + (f" plus the critic warm-up ({held})" if held else "")
-            + f"; pass --iterations {iteration + 2 + held} or more"
-        )
+    _require_iterations_past(cfg, iteration + 1, held, f"{source} has trained")
     groups = saved.get("optimizer_state_dict", {}).get("param_groups", [])
     source_lr = float(groups[0]["lr"]) if groups else cfg.ppo.learning_rate
     std = saved.get("actor_state_dict", {}).get("distribution.std_param")
@@ -568,12 +575,7 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         raise FileNotFoundError(f"--fork: {source} says neither in train.json nor in config.yaml how many "
                                 "iterations its policy was trained for")
     iteration = trained - 1
-    if cfg.train.iterations <= trained + critic_warmup:
-        raise ConfigError(
-            f"--fork: train.iterations ({cfg.train.iterations}) must exceed the iterations {source}'s policy "
-            f"was trained for ({trained}) plus the critic warm-up ({critic_warmup}); pass --iterations "
-            f"{trained + critic_warmup + 1} or more"
-        )
+    _require_iterations_past(cfg, trained, critic_warmup, f"{source}'s policy was trained for")
     logged = _last_logged(source, ("action_std", "learning_rate"))
     std, lr = logged.get("action_std"), logged.get("learning_rate")
     if learning_rate is not None:
