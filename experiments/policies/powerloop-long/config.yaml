@@ -122,12 +122,12 @@ ppo:
   activation: elu
   init_noise_std: 1.0
   obs_normalization: false
-  critic_precision: float32
+  critic_precision: bfloat16
   update: cuda_graph
 train:
-  iterations: 2750
+  iterations: 3250
   seed: 0
-  device: cuda
+  device: cpu
   save_interval: 50
   eval_interval: 250
   eval_protocol: robust
