@@ -49,6 +49,9 @@ def build(out: Path, parts: list[tuple[str, Path]], note: str) -> None:
     for name, run in parts:
         if not run.is_dir():
             raise SystemExit(f"part {name}: {run} is not a run directory")
+    if out.exists() and any(out.iterdir()):
+        raise SystemExit(f"{out} is not empty: a policy folder is made whole in a new (or emptied) directory, "
+                         "so that no file of another policy stays in it")
     out.mkdir(parents=True, exist_ok=True)
     for name in COPIED:
         shutil.copy2(last / name, out / name)
