@@ -1,7 +1,7 @@
 name: racing
 env:
   track: powerloop
-  num_envs: 4096
+  num_envs: 8192
   privileged_critic: true
   reward:
     w_gate: 55.0
@@ -100,7 +100,7 @@ env:
       high: 1.15
 ppo:
   learning_rate: 0.0003
-  schedule: fixed
+  schedule: adaptive
   desired_kl: 0.01
   clip_param: 0.2
   gamma: 0.99
@@ -125,7 +125,7 @@ ppo:
   critic_precision: bfloat16
   update: cuda_graph
 train:
-  iterations: 3250
+  iterations: 3650
   seed: 0
   device: cpu
   save_interval: 50
