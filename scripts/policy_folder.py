@@ -18,9 +18,9 @@ import argparse
 import gzip
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
+
+from metrics_summary import summarise  # scripts/ is on sys.path when this file runs as a script
 
 ROOT = Path(__file__).resolve().parents[1]
 COPIED = ("policy.pt", "config.yaml", "train.json", "eval-flying.npz", "eval-race.npz")
@@ -62,8 +62,7 @@ def build(out: Path, parts: list[tuple[str, Path]], note: str) -> None:
         if "trajectories" in protocol:
             protocol["trajectories"] = f"{shown}/eval-{protocol['protocol']}.npz"
     (out / "eval.json").write_text(json.dumps(evaluation, indent=2) + "\n")
-    subprocess.run([sys.executable, str(ROOT / "scripts/metrics_summary.py"), str(last / "metrics.csv"),
-                    str(out / "metrics-summary.csv.gz")], check=True)
+    summarise(last / "metrics.csv", out / "metrics-summary.csv.gz")
     with gzip.open(out / "train.log.gz", "wt") as log:
         for name, run in parts:
             path = part_log(run)
