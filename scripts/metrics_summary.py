@@ -30,13 +30,17 @@ def short(value: str) -> str:
     return f"{number:.5g}"
 
 
-def summarise(metrics: Path, out: Path) -> int:
-    """Write the summary of `metrics` to `out`; returns the number of rows."""
+def read_rows(metrics: Path) -> list[dict[str, str]]:
+    """The rows of a racelab metrics.csv, one dict per iteration."""
     with metrics.open(newline="") as f:
         reader = csv.DictReader(f)
         if "iteration" not in (reader.fieldnames or []):
             raise SystemExit(f"{metrics}: no 'iteration' column; is this a racelab metrics.csv?")
-        rows = list(reader)
+        return list(reader)
+
+
+def write_summary(rows: list[dict[str, str]], out: Path) -> int:
+    """Write the summary of metrics ROWS to `out`; returns the number of rows."""
     out.parent.mkdir(parents=True, exist_ok=True)
     with gzip.open(out, "wt", newline="") as f:
         writer = csv.writer(f)
@@ -44,6 +48,11 @@ def summarise(metrics: Path, out: Path) -> int:
         for row in rows:
             writer.writerow([short(row.get(c) or "") for c in COLUMNS])
     return len(rows)
+
+
+def summarise(metrics: Path, out: Path) -> int:
+    """Write the summary of `metrics` to `out`; returns the number of rows."""
+    return write_summary(read_rows(metrics), out)
 
 
 def main(argv: list[str]) -> None:

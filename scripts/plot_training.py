@@ -35,6 +35,18 @@ def series(rows: dict[int, dict[str, str]], key: str) -> tuple[list[int], list[f
     return [p[0] for p in pts], [p[1] for p in pts]
 
 
+def stage_changes(curves: list[tuple[str, dict[int, dict[str, str]]]], last: int) -> list[int]:
+    """Where the first run's logged curriculum stage goes up (a chain of forked runs keeps the stages of its
+    first part, not those of the last part's train.iterations); without that column, table III's
+    boundaries in training progress over `last` iterations.
+    """
+    for _, rows in curves:
+        its, stages = series(rows, "Curriculum/stage")
+        if its:
+            return [i for i, s, before in zip(its[1:], stages[1:], stages[:-1], strict=True) if s > before]
+    return [round(stage.until * last) for stage in RaceConfig().env.curriculum.stages[:-1]]
+
+
 def main(runs: list[str], out: str) -> None:
     """Plot each RUN/metrics.csv[=LABEL] of `runs` on the same three axes."""
     curves = []
@@ -54,9 +66,8 @@ def main(runs: list[str], out: str) -> None:
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     for ax in axes:
-        # the stage boundaries of the default curriculum (table III), in training progress ρ
-        for k, until in enumerate(stage.until for stage in RaceConfig().env.curriculum.stages[:-1]):
-            ax.axvline(until * last, color="grey", lw=0.5, ls="--", label="curriculum stage" if k == 0 else None)
+        for k, at in enumerate(stage_changes(curves, last)):
+            ax.axvline(at, color="grey", lw=0.5, ls="--", label="curriculum stage" if k == 0 else None)
     axes[0].legend(loc="lower right", fontsize=8)
     axes[-1].set_xlabel("PPO iteration")
     fig.suptitle("powerloop, experiments/racing.yaml, 4096 envs")

@@ -1,8 +1,10 @@
 """Make a committed policy folder (experiments/policies/<name>/) from a chain of runs, each forked from the
 one before it (an explore, its continuation, a settling, a fine-tuning...): the last part's policy and
 config, its evaluation (`scripts/gpu/eval_run.sh`'s eval.json with the paths moved into the folder), its
-flown trajectories, the whole curve (metrics-summary.csv.gz: a fork's metrics.csv holds its source's rows
-too), every part's log in one train.log.gz, and a fork.json whose `chain` says what each part was.
+flown trajectories, the whole curve (metrics-summary.csv.gz: the last part's rows, each earlier part's
+before them; a fork of a copied checkpoint, as scripts/gpu/extend_job.sh settles, starts its metrics.csv at
+its own first iteration), every part's log in one train.log.gz, and a fork.json whose `chain` says what
+each part was.
 
 Usage:
     python scripts/policy_folder.py OUT_DIR --note "what the parts were" PART=RUN_DIR [PART=RUN_DIR ...]
@@ -20,7 +22,7 @@ import json
 import shutil
 from pathlib import Path
 
-from metrics_summary import summarise  # scripts/ is on sys.path when this file runs as a script
+from metrics_summary import read_rows, write_summary  # scripts/ is on sys.path when this file runs as a script
 
 ROOT = Path(__file__).resolve().parents[1]
 COPIED = ("policy.pt", "config.yaml", "train.json", "eval-flying.npz", "eval-race.npz")
@@ -37,6 +39,21 @@ def part_log(run: Path) -> Path | None:
 def read_json(path: Path) -> dict | None:
     """The JSON file's content, None where there is none."""
     return json.loads(path.read_text()) if path.is_file() else None
+
+
+def chain_rows(parts: list[tuple[str, Path]]) -> list[dict[str, str]]:
+    """The whole curve of PARTS: the last part's metrics rows, preceded by each earlier part's rows before
+    the first iteration the curve holds so far (a part's file may or may not repeat its source's rows).
+    """
+    rows: list[dict[str, str]] = []
+    for name, run in reversed(parts):
+        metrics = run / "metrics.csv"
+        if not metrics.is_file():
+            print(f"part {name}: no metrics.csv in {run}; its iterations are missing from the curve")
+            continue
+        first = int(rows[0]["iteration"]) if rows else None
+        rows = [r for r in read_rows(metrics) if first is None or int(r["iteration"]) < first] + rows
+    return rows
 
 
 def build(out: Path, parts: list[tuple[str, Path]], note: str) -> None:
@@ -62,7 +79,7 @@ def build(out: Path, parts: list[tuple[str, Path]], note: str) -> None:
         if "trajectories" in protocol:
             protocol["trajectories"] = f"{shown}/eval-{protocol['protocol']}.npz"
     (out / "eval.json").write_text(json.dumps(evaluation, indent=2) + "\n")
-    summarise(last / "metrics.csv", out / "metrics-summary.csv.gz")
+    write_summary(chain_rows(parts), out / "metrics-summary.csv.gz")
     with gzip.open(out / "train.log.gz", "wt") as log:
         for name, run in parts:
             path = part_log(run)

@@ -1,7 +1,7 @@
 name: racing
 env:
   track: powerloop
-  num_envs: 8192
+  num_envs: 4096
   privileged_critic: true
   reward:
     w_gate: 55.0
@@ -100,7 +100,7 @@ env:
       high: 1.15
 ppo:
   learning_rate: 0.0003
-  schedule: adaptive
+  schedule: fixed
   desired_kl: 0.01
   clip_param: 0.2
   gamma: 0.99
@@ -125,9 +125,9 @@ ppo:
   critic_precision: bfloat16
   update: cuda_graph
 train:
-  iterations: 3650
+  iterations: 8750
   seed: 0
-  device: cpu
+  device: cuda
   save_interval: 50
   eval_interval: 250
   eval_protocol: robust
