@@ -34,9 +34,9 @@ done
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$log"
 run=$runs/$name
 # The parts an earlier call sent back, carried again after the machine was taken back.
-for d in gpu-runs/"$name" gpu-runs/"$name"-[sf][0-9]*; do
-  [ -d "$d" ] && [ ! -e "$runs/${d##*/}" ] && cp -r "$d" "$runs/" && echo "${d##*/}: from the carried $d" | tee -a "$log"
-done
+parts=("$name")
+for k in $AT; do parts+=("$name-s$k" "$name-f$k"); done
+take_carried "$runs" "$log" "${parts[@]}"
 started=$(date +%s)
 ( [ -f "$run/train.json" ] || fork_or_resume "$src" "$run" --iterations "$to" >> "$run.log" 2>&1 ) &
 explore=$!
@@ -77,11 +77,7 @@ for k in $AT; do
   pids+=($!)
 done
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "training(s)" "${pids[@]}"
-for part in "${names[@]}"; do
-  p=$runs/$part
-  [ -f "$p.log" ] || continue
-  grep -E "^it .*(000|500)/|^note:|resuming|forked|done:|Error|error" "$p.log" | tail -3 | sed "s/^/$part: /" | tee -a "$log"
-  cp "$p.log" "$p/train.log" 2>/dev/null
-  bash scripts/gpu/pack_run.sh "$p" "$out/$part.tar"
-done
+parts=()
+for part in "${names[@]}"; do parts+=("$runs/$part"); done
+EVAL=0 finish_parts "$log" "$out" "^it .*(000|500)/|^note:|resuming|forked|done:|Error|error" 3 "${parts[@]}"
 echo "extend job: $(( $(date +%s) - started )) s" | tee -a "$log"

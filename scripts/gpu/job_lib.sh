@@ -1,4 +1,4 @@
-# Shared by variants_job.sh and settle_job.sh (sourced, not run).
+# Shared by variants_job.sh, settle_job.sh and extend_job.sh (sourced, not run).
 
 # fork_or_resume SOURCE RUN [platform train options...]: settle SOURCE into RUN (`platform train --fork`),
 # or resume RUN when an earlier call's TIME_LIMIT stopped it after its fork.json was written.
@@ -34,6 +34,44 @@ wait_or_stop() {
     # shellcheck disable=SC2086
     [ -n "$kids" ] && kill -TERM $kids 2>/dev/null
     kill -TERM "$p" 2>/dev/null; kill -CONT "$p" 2>/dev/null
+  done
+  wait
+}
+
+# take_carried RUNS LOG PART...: start each PART not yet in RUNS from a carried gpu-runs/PART (what
+# unpack_runs.sh made of an earlier call's tar) that holds a checkpoint, its log going on where it stopped.
+take_carried() {
+  local runs=$1 log=$2 part
+  shift 2
+  for part in "$@"; do
+    if [ ! -e "$runs/$part" ] && ls "gpu-runs/$part"/model_*.pt >/dev/null 2>&1; then
+      cp -r "gpu-runs/$part" "$runs/$part" && echo "$part: starting from the carried gpu-runs/$part" | tee -a "$log"
+      [ -f "$runs/$part/train.log" ] && cp "$runs/$part/train.log" "$runs/$part.log"
+    fi
+  done
+}
+
+# finish_parts LOG OUT PATTERN LINES RUN...: for each RUN that has a RUN.log, its last LINES lines matching
+# PATTERN into LOG and the log kept as RUN/train.log; then, unless EVAL=0, a finished RUN's policy.pt
+# evaluated (scripts/gpu/eval_run.sh) when it has no eval.json yet, and with EVAL_BEST=1 its
+# policy_best.pt too; then RUN packed into OUT/<name>.tar. The runs' evaluations and tars go at the same
+# time (an evaluation, like a training, is launch-bound: one after the other took most of a call).
+finish_parts() {
+  local log=$1 out=$2 pattern=$3 lines=$4 run name
+  shift 4
+  for run in "$@"; do
+    name=${run##*/}
+    [ -f "$run.log" ] || continue  # a part that never started (e.g. its source did not finish in time)
+    grep -E "$pattern" "$run.log" | tail -"$lines" | sed "s/^/$name: /" | tee -a "$log"
+    cp "$run.log" "$run/train.log" 2>/dev/null
+    (
+      if [ "${EVAL:-1}" != 0 ] && [ -f "$run/train.json" ]; then
+        [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
+        [ "${EVAL_BEST:-0}" = 1 ] && [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
+          bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
+      fi
+      bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
+    ) &
   done
   wait
 }

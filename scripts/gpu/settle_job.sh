@@ -43,16 +43,7 @@ while read -r name source opts; do
   pids+=($!)
 done <<< "${SETTLES:?set SETTLES (see the header)}"
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "settling(s)" "${pids[@]}"
-for name in "${names[@]}"; do
-  run=$HOME/runs/$name
-  grep -E "^it .*(00|50)/|^note:|resuming|done:|Error|error" "$run.log" 2>/dev/null | tail -3 | sed "s/^/$name: /" | tee -a "$log"
-  cp "$run.log" "$run/train.log" 2>/dev/null
-  (
-    if [ "${EVAL:-1}" != 0 ] && [ -f "$run/train.json" ] && [ ! -f "$run/eval.json" ]; then
-      bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
-    fi
-    bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
-  ) &
-done
-wait
+runs=()
+for name in "${names[@]}"; do runs+=("$HOME/runs/$name"); done
+finish_parts "$log" "$out" "^it .*(00|50)/|^note:|resuming|done:|Error|error" 3 "${runs[@]}"
 echo "settle job done in $(($(date +%s) - started)) s" | tee -a "$log"

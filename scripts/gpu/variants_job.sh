@@ -34,13 +34,7 @@ while read -r name opts; do
   [ -z "$name" ] && continue
   names+=("$name")
   run=$HOME/runs/$name
-  for part in "$name" "$name-settle" "$name-polish"; do
-    if [ ! -e "$HOME/runs/$part" ] && ls "gpu-runs/$part"/model_*.pt >/dev/null 2>&1; then
-      cp -r "gpu-runs/$part" "$HOME/runs/$part" && echo "$part: starting from the carried gpu-runs/$part" | tee -a "$log"
-      # the log goes on where it stopped
-      [ -f "$HOME/runs/$part/train.log" ] && cp "$HOME/runs/$part/train.log" "$HOME/runs/$part.log"
-    fi
-  done
+  take_carried "$HOME/runs" "$log" "$name" "$name-settle" "$name-polish"
   settle=$run-settle
   polish=$run-polish
   [ -n "${SETTLE:-}" ] && names+=("$name-settle")
@@ -65,20 +59,6 @@ while read -r name opts; do
   pids+=($!)
 done <<< "${VARIANTS:?set VARIANTS (see the header)}"
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "training(s)" "${pids[@]}"
-# Each variant's evaluations and tar run at the same time as the others' (an evaluation, like a training,
-# is launch-bound: run one after the other, six policies x three protocols took most of a call).
-for name in "${names[@]}"; do
-  run=$HOME/runs/$name
-  [ -f "$run.log" ] || continue  # a settling whose first part did not finish in time
-  grep -E "^it .*(000|500)/|^note:|resuming|done:|Error|error" "$run.log" | tail -4 | sed "s/^/$name: /" | tee -a "$log"
-  cp "$run.log" "$run/train.log" 2>/dev/null
-  (
-    if [ "${EVAL:-1}" != 0 ] && [ -f "$run/train.json" ]; then
-      [ -f "$run/eval.json" ] || bash scripts/gpu/eval_run.sh "$run" policy.pt | tee -a "$log"
-      [ -f "$run/policy_best.pt" ] && [ ! -f "$run/eval-best.json" ] && \
-        bash scripts/gpu/eval_run.sh "$run" policy_best.pt | tee -a "$log"
-    fi
-    bash scripts/gpu/pack_run.sh "$run" "$out/$name.tar"
-  ) &
-done
-wait
+runs=()
+for name in "${names[@]}"; do runs+=("$HOME/runs/$name"); done
+EVAL_BEST=1 finish_parts "$log" "$out" "^it .*(000|500)/|^note:|resuming|done:|Error|error" 4 "${runs[@]}"
