@@ -34,16 +34,14 @@ done
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader 2>/dev/null | tee -a "$log"
 run=$runs/$name
 # The parts an earlier call sent back, carried again after the machine was taken back.
-parts=("$name")
-for k in $AT; do parts+=("$name-s$k" "$name-f$k"); done
-take_carried "$runs" "$log" "${parts[@]}"
+names=("$name")
+for k in $AT; do names+=("$name-s$k" "$name-f$k"); done
+take_carried "$runs" "$log" "${names[@]}"
 started=$(date +%s)
 ( [ -f "$run/train.json" ] || fork_or_resume "$src" "$run" --iterations "$to" >> "$run.log" 2>&1 ) &
 explore=$!
 pids=("$explore")
-names=("$name")
 for k in $AT; do
-  names+=("$name-s$k" "$name-f$k")
   (
     settle=$runs/$name-s$k fine=$runs/$name-f$k
     [ -f "$fine/train.json" ] && exit 0
@@ -77,7 +75,5 @@ for k in $AT; do
   pids+=($!)
 done
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "training(s)" "${pids[@]}"
-parts=()
-for part in "${names[@]}"; do parts+=("$runs/$part"); done
-EVAL=0 finish_parts "$log" "$out" "^it .*(000|500)/|^note:|resuming|forked|done:|Error|error" 3 "${parts[@]}"
+EVAL=0 finish_parts "$runs" "$log" "$out" "^it .*(000|500)/|^note:|resuming|forked|done:|Error|error" 3 "${names[@]}"
 echo "extend job: $(( $(date +%s) - started )) s" | tee -a "$log"

@@ -51,16 +51,17 @@ take_carried() {
   done
 }
 
-# finish_parts LOG OUT PATTERN LINES RUN...: for each RUN that has a RUN.log, its last LINES lines matching
-# PATTERN into LOG and the log kept as RUN/train.log; then, unless EVAL=0, a finished RUN's policy.pt
-# evaluated (scripts/gpu/eval_run.sh) when it has no eval.json yet, and with EVAL_BEST=1 its
-# policy_best.pt too; then RUN packed into OUT/<name>.tar. The runs' evaluations and tars go at the same
-# time (an evaluation, like a training, is launch-bound: one after the other took most of a call).
+# finish_parts RUNS LOG OUT PATTERN LINES PART...: for each run RUNS/PART that has a RUNS/PART.log, its
+# last LINES lines matching PATTERN into LOG and the log kept as its train.log; then, unless EVAL=0, a
+# finished run's policy.pt evaluated (scripts/gpu/eval_run.sh) when it has no eval.json yet, and with
+# EVAL_BEST=1 its policy_best.pt too; then it is packed into OUT/PART.tar. The runs' evaluations and tars
+# go at the same time (an evaluation, like a training, is launch-bound: one after the other took most of
+# a call).
 finish_parts() {
-  local log=$1 out=$2 pattern=$3 lines=$4 run name
-  shift 4
-  for run in "$@"; do
-    name=${run##*/}
+  local runs=$1 log=$2 out=$3 pattern=$4 lines=$5 name run
+  shift 5
+  for name in "$@"; do
+    run=$runs/$name
     [ -f "$run.log" ] || continue  # a part that never started (e.g. its source did not finish in time)
     grep -E "$pattern" "$run.log" | tail -"$lines" | sed "s/^/$name: /" | tee -a "$log"
     cp "$run.log" "$run/train.log" 2>/dev/null

@@ -43,7 +43,5 @@ while read -r name source opts; do
   pids+=($!)
 done <<< "${SETTLES:?set SETTLES (see the header)}"
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "settling(s)" "${pids[@]}"
-runs=()
-for name in "${names[@]}"; do runs+=("$HOME/runs/$name"); done
-finish_parts "$log" "$out" "^it .*(00|50)/|^note:|resuming|done:|Error|error" 3 "${runs[@]}"
+finish_parts "$HOME/runs" "$log" "$out" "^it .*(00|50)/|^note:|resuming|done:|Error|error" 3 "${names[@]}"
 echo "settle job done in $(($(date +%s) - started)) s" | tee -a "$log"

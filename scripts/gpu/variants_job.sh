@@ -59,6 +59,4 @@ while read -r name opts; do
   pids+=($!)
 done <<< "${VARIANTS:?set VARIANTS (see the header)}"
 wait_or_stop $((started + ${TIME_LIMIT:-480})) "$log" "training(s)" "${pids[@]}"
-runs=()
-for name in "${names[@]}"; do runs+=("$HOME/runs/$name"); done
-EVAL_BEST=1 finish_parts "$log" "$out" "^it .*(000|500)/|^note:|resuming|done:|Error|error" 4 "${runs[@]}"
+EVAL_BEST=1 finish_parts "$HOME/runs" "$log" "$out" "^it .*(000|500)/|^note:|resuming|done:|Error|error" 4 "${names[@]}"
