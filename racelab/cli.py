@@ -76,67 +76,9 @@ def _fail(message: str) -> None:
     raise typer.Exit(2)
 
 
-@app.command()
-def train(
-    config: Path = typer.Option(Path("experiments/racing.yaml"), help="Experiment YAML."),
-    device: str = typer.Option(None, help="cpu or cuda[:N] (default: the config's train.device)."),
-    envs: int = typer.Option(None, min=1, help="Number of environments (env.num_envs)."),
-    iterations: int = typer.Option(None, min=1, help="PPO iterations (train.iterations)."),
-    seed: int = typer.Option(None, help="Seed (train.seed)."),
-    run_dir: Path = typer.Option(None, help="Run directory (default runs/<name>-s<seed>)."),
-    resume: Path = typer.Option(None, help="Resume the run in this directory from its last checkpoint."),
-    fork: Path = typer.Option(
-        None, help="Start a new run (--run-dir) from this run's last checkpoint, with its config.yaml changed "
-        "by --set/--iterations/... (e.g. settling: --set ppo.desired_kl=0.01 --iterations 1650; the "
-        "curriculum's progress ratio then counts against the new iteration total). A policy folder without "
-        "checkpoints (experiments/policies/NAME: policy.pt alone) is forked with a new critic, trained alone "
-        "for --critic-warmup iterations first."
-    ),
-    critic_warmup: int = typer.Option(
-        None, min=0, help="With --fork: iterations that train the critic alone before the actor learns again. "
-        "A policy folder's new critic gets 50 by default (on the powerloop track the restarted episodes take "
-        "~65 iterations to reach their steady length: docs/RESULTS.md); a checkpoint's critic none unless "
-        "given (e.g. after a change of reward weights)."
-    ),
-    critic_warmup_lr: float = typer.Option(
-        None, help="With --fork: the learning rate of the --critic-warmup iterations (default: the rate the fork "
-        "starts with; ppo.learning_rate for a policy folder's new critic), e.g. the --fork-lr the actor resumes "
-        "with (docs/RESULTS.md, eighteenth session: it lowers a new critic's value loss, not to a trained one's)."
-    ),
-    fork_lr: float = typer.Option(
-        None, help="With --fork: the learning rate the fork goes on with instead of the source's last (with "
-        "--set ppo.schedule=fixed it stays there; e.g. 5e-5 to polish a settled run)."
-    ),
-    fork_std_scale: float = typer.Option(
-        None, help="With --fork: multiply the action std the fork starts from (each action's) by this, e.g. 0.5 "
-        "to train on with less exploration noise."
-    ),
-    eval_interval: int = typer.Option(
-        None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
-    ),
-    set_: list[str] = typer.Option(
-        None, "--set", help="Override one config key, KEY=VALUE with a dotted key and a YAML value, e.g. "
-        "--set env.reward.w_time=-0.2 (repeatable; not with --resume)."
-    ),
-) -> None:
-    """Train a racing policy with rsl-rl-lib's PPO; checkpoints, metrics and TensorBoard logs in the run dir."""
-    from racelab.config import ConfigError, load_config
-    from racelab.train.trainer import fork_run
-    from racelab.train.trainer import train as run_training
-
-    overrides = _overrides(device, envs, iterations, seed)
-    if eval_interval is not None:
-        overrides["train.eval_interval"] = eval_interval
-    if set_ and resume is not None:
-        _fail("--set cannot change a run being resumed (its config.yaml is the run's record); "
-              "--fork it into a new --run-dir instead")
-    for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
-                        ("--critic-warmup-lr", critic_warmup_lr), ("--fork-std-scale", fork_std_scale)):
-        if value is not None and fork is None:
-            _fail(f"{name} applies to --fork only")
-    if fork is not None and (resume is not None or run_dir is None):
-        _fail("--fork needs a new --run-dir for the forked run (and no --resume)")
-    for item in set_ or []:
+def _parse_sets(items: list[str] | None) -> dict:
+    overrides: dict = {}
+    for item in items or []:
         key, eq, value = item.partition("=")
         if not eq or not key:
             _fail(f"--set {item!r}: expected KEY=VALUE, e.g. env.reward.w_time=-0.2")
@@ -144,30 +86,194 @@ def train(
             overrides[key.strip()] = yaml.safe_load(value)
         except yaml.YAMLError as exc:
             _fail(f"--set {item!r}: the value is not valid YAML: {exc}")
+    return overrides
+
+
+def _load_with_sets(path: Path, options: dict, sets: dict):
+    """The config file with the command's options and --set applied; an error in a --set names the option."""
+    from racelab.config import ConfigError, load_config, resolve
+
+    cfg = load_config(path, options)
+    if not sets:
+        return cfg
+    try:
+        return resolve(sets, cfg)
+    except ConfigError as exc:
+        raise ConfigError(f"--set: {exc}") from None
+
+
+@app.command()
+def train(
+    config: Path = typer.Option(Path("experiments/racing.yaml"), help="Experiment or recipe YAML."),
+    device: str = typer.Option(None, help="cpu or cuda[:N] (default: the config's train.device)."),
+    envs: int = typer.Option(None, min=1, help="Number of environments (env.num_envs)."),
+    iterations: int = typer.Option(None, min=1, help="PPO iterations (train.iterations; not for a recipe)."),
+    seed: int = typer.Option(None, help="Seed (train.seed)."),
+    run_dir: Path = typer.Option(None, help="Training folder (default runs/<name>-s<seed>)."),
+    resume: Path = typer.Option(None, help="Go on with the training in this folder where it stopped."),
+    db: str = typer.Option(None, help="Run store URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    fork: Path = typer.Option(
+        None, help="Start a new run (--run-dir) from this run's or policy folder's last checkpoint, its "
+        "config.yaml changed by --set/--iterations (a policy folder's actor gets a new critic)."
+    ),
+    critic_warmup: int = typer.Option(
+        None, min=0, help="With --fork: iterations that train the critic alone first (a policy folder: 50)."
+    ),
+    critic_warmup_lr: float = typer.Option(None, help="With --fork: the learning rate of those iterations."),
+    fork_lr: float = typer.Option(None, help="With --fork: the learning rate to go on with."),
+    fork_std_scale: float = typer.Option(None, help="With --fork: scale the action std to go on with."),
+    eval_interval: int = typer.Option(
+        None, min=0, help="Evaluate every N iterations and keep the best as policy_best.pt (train.eval_interval)."
+    ),
+    set_: list[str] = typer.Option(
+        None, "--set", help="Override a config key: KEY=VALUE, dotted key, YAML value (repeatable)."
+    ),
+) -> None:
+    """Train a policy (or a recipe's stages, one after another) with rsl-rl-lib's PPO.
+
+    Every stage is a run in the run store; the folder keeps its checkpoints, metrics and TensorBoard logs.
+    """
+    from racelab.config import ConfigError
+    from racelab.runs.foreground import Cancelled
+
+    options = _overrides(device, envs, iterations, seed)
+    if eval_interval is not None:
+        options["train.eval_interval"] = eval_interval
+    sets = _parse_sets(set_)
+    if (sets or options) and resume is not None:
+        _fail("--set and the config options cannot change a training being resumed (its config.yaml is the "
+              "run's record); --fork it into a new --run-dir instead")
+    for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
+                        ("--critic-warmup-lr", critic_warmup_lr), ("--fork-std-scale", fork_std_scale)):
+        if value is not None and fork is None:
+            _fail(f"{name} applies to --fork only")
+    if fork is not None and (resume is not None or run_dir is None):
+        _fail("--fork needs a new --run-dir for the forked run (and no --resume)")
     try:
         if resume is not None:
-            cfg = load_config(resume / "config.yaml", overrides)
-            target = resume
+            folder, runs, store = _resume_training(resume, db)
         elif fork is not None:
-            cfg = load_config(fork / "config.yaml", overrides)
-            record = fork_run(fork, run_dir, cfg, critic_warmup=critic_warmup, learning_rate=fork_lr,
-                              critic_warmup_lr=critic_warmup_lr, std_scale=fork_std_scale)
-            std = " ".join(f"{v:.3g}" for v in record.get("action_std", []))
-            typer.echo(f"forked {fork} ({record['checkpoint']}) into {run_dir}: "
-                       f"training goes on from iteration {record['iteration'] + 1}"
-                       + (f" with a new critic (action std {std}, from {record['action_std_from']})"
-                          if record.get("actor_only") else f" with action std {std}" if std else ""))
-            target = run_dir
+            transition = {"critic_warmup": critic_warmup, "critic_warmup_lr": critic_warmup_lr,
+                          "learning_rate": fork_lr, "action_std_scale": fork_std_scale}
+            folder, runs, store = _queue_training(fork / "config.yaml", options, sets, run_dir, db,
+                                                  fork_of=fork, transition=transition)
         else:
-            cfg = load_config(config, overrides)
-            target = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
-        summary = run_training(cfg, target, resume=resume is not None or fork is not None)
-    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError) as exc:
+            folder, runs, store = _queue_training(config, options, sets, run_dir, db)
+        last = _train_in_foreground(store, folder, runs)
+    except Cancelled as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        typer.echo(f"\ninterrupted: run `platform train --resume {folder}` to go on from the last checkpoint",
+                   err=True)
+        raise typer.Exit(130) from None
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+        _fail(str(exc))
+    trained = [((store.get(r.id).results or {}).get("train") or {}) for r in runs]
+    wall = sum(t.get("wall_s", 0.0) for t in trained)
+    steps = sum(t.get("env_steps", 0) for t in trained)
+    lap = last.three_lap_time_s
     typer.echo(
-        f"done: {summary['iterations']} iterations in {summary['wall_s']:.1f} s "
-        f"({summary['steps_per_s']:.0f} env steps/s on {summary['device_name']}); run in {target}"
+        f"done: {trained[-1].get('iterations')} iterations in {wall:.1f} s ({steps / max(wall, 1e-9):.0f} env "
+        f"steps/s on {trained[-1].get('device_name')}); three laps {'—' if lap is None else f'{lap:.2f} s'}; "
+        f"runs {', '.join(str(r.id) for r in runs)} in {store.url}; last in {last.run_dir}"
     )
+
+
+def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | None, db: str | None, *,
+                    fork_of: Path | None = None, transition: dict | None = None):
+    """Validate the configuration (every stage of a recipe), queue its runs and write the folder's
+    recipe.json; returns (folder, runs, store).
+    """
+    from racelab.config import ConfigError
+    from racelab.runs.foreground import read_recipe_file, write_recipe_file
+    from racelab.runs.store import FOREGROUND
+    from racelab.train.recipe import is_recipe, plan_recipe
+    from racelab.train.trainer import latest_checkpoint
+
+    if fork_of is not None and not fork_of.is_dir():
+        raise FileNotFoundError(f"--fork: {fork_of} is not a run directory")
+    cfg = _load_with_sets(config, options, sets)
+    if is_recipe(cfg) and "train.iterations" in options:
+        raise ConfigError(f"--iterations: {config} is a recipe; its length is its stages' iterations "
+                          "(--set train.stages.N.iterations=...)")
+    if is_recipe(cfg) and fork_of is not None:
+        raise ConfigError("--fork: the configuration to fork into cannot be a recipe")
+    plans = plan_recipe(cfg, origin=str(config))
+    folder = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
+    if read_recipe_file(folder) is not None or latest_checkpoint(folder) is not None:
+        raise FileExistsError(f"{folder} already holds a training; use --resume {folder} or another --run-dir")
+    if fork_of is not None and folder.exists() and any(folder.iterdir()):
+        raise FileExistsError(f"--fork: {folder} is not an empty directory; a fork starts in a new one")
+    if fork_of is not None and folder.resolve() == fork_of.resolve():
+        raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
+    store = _store(db)
+    device = cfg.train.device.split(":")[0]
+    experiment = str(config)
+    owner = f"{FOREGROUND}{folder.resolve()}"[:200]
+    if is_recipe(cfg):
+        runs = store.create_recipe(name=cfg.name, seed=cfg.train.seed, experiment=experiment, device=device,
+                                   stages=[{"name": p.name, "config": p.config.model_dump(mode="json"),
+                                            "stage": p.record()} for p in plans], owner=owner)
+    else:
+        origin = None
+        if fork_of is not None:
+            origin = {"fork_of": str(fork_of.resolve()),
+                      "transition": {k: v for k, v in (transition or {}).items() if v is not None}}
+        run = store.create_run(name=cfg.name, config=cfg.model_dump(mode="json"), seed=cfg.train.seed,
+                               experiment=experiment, device=device, owner=owner, origin=origin,
+                               stage=None if fork_of is None else
+                               {"name": "fork", "index": 0, "count": 1, "transition": origin["transition"]})
+        runs = [run]
+    write_recipe_file(folder, store, runs)
+    return folder, runs, store
+
+
+def _resume_training(folder: Path, db: str | None):
+    """The runs of a training folder, the ones that did not finish queued again; (folder, runs, store)."""
+    from racelab.runs.foreground import read_recipe_file
+
+    record = read_recipe_file(folder)
+    if record is None:
+        raise FileNotFoundError(f"--resume: {folder} holds no recipe.json (not a training folder of "
+                                "`platform train`)")
+    store = _store(db or record["db"])
+    runs = []
+    for run_id in record["runs"]:
+        run = store.get(run_id)
+        if run is None:
+            raise FileNotFoundError(f"--resume: run {run_id} of {folder} is not in {store.url}")
+        runs.append(run)
+    for run in runs:
+        if run.status in ("failed", "cancelled", "running"):
+            if run.status != "running":
+                typer.echo(f"run {run.id} {run.stage_name or run.name} was {run.status}; trying it again")
+            store.retry(run.id)
+            break
+        if run.status != "succeeded":
+            break
+    return folder, [store.get(r.id) for r in runs], store
+
+
+def _train_in_foreground(store, folder: Path, runs):
+    """Perform the folder's runs in order in this process; returns the last one."""
+    from racelab.runs.foreground import perform_here, stage_dir
+
+    last = None
+    for run in runs:
+        run = store.get(run.id)
+        label = run.stage_name or run.name
+        if run.status == "succeeded":
+            typer.echo(f"{label}: run {run.id} already done")
+            last = run
+            continue
+        if run.status != "queued":
+            raise RuntimeError(f"run {run.id} ({label}) is {run.status}: {run.error or 'not queued'}")
+        stage = run.stage or {}
+        if len(runs) > 1:
+            typer.echo(f"stage {stage.get('index', 0) + 1}/{len(runs)} {label}: run {run.id}, iterations "
+                       f"{stage.get('start_iteration')}–{stage.get('end_iteration')}", err=False)
+        last = perform_here(store, run, stage_dir(folder, run, len(runs)))
+    return last
 
 
 @app.command("eval")
@@ -213,34 +319,37 @@ def _store(db: str | None):
 @runs_app.command("list")
 def runs_list(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
-    status: str = typer.Option(None, help="queued | running | succeeded | failed | cancelled."),
+    status: str = typer.Option(None, help="waiting | queued | running | succeeded | failed | cancelled."),
     study: str = typer.Option(None, help="Only runs of this study."),
     limit: int = typer.Option(50, min=1, max=1000),
 ) -> None:
-    """List runs, newest first."""
+    """List runs, newest first (a recipe's stages with their parent and stage name)."""
     from racelab.runs import STATUSES
 
     if status is not None and status not in STATUSES:
         raise typer.BadParameter(f"{status!r}: choose one of {', '.join(STATUSES)}", param_hint="--status")
     runs, total = _store(db).list(status=status, study=study, limit=limit)
-    typer.echo(f"{'id':>5}  {'status':9}  {'name':32}  {'study/trial':18}  {'3 laps':>8}  {'success':>7}  {'gates':>6}")
+    typer.echo(f"{'id':>5}  {'status':9}  {'name':28}  {'stage (parent)':18}  {'study/trial':16}  {'3 laps':>7}  "
+               f"{'success':>7}")
     for r in runs:
         st = f"{r.study}/{r.trial}" if r.study else "—"
+        stage = "—" if r.stage is None else (r.stage_name or "") + (f" ({r.parent_id})" if r.parent_id else "")
         t = f"{r.three_lap_time_s:.2f}" if r.three_lap_time_s is not None else "—"
         sr = f"{100 * r.success_rate:.0f} %" if r.success_rate is not None else "—"
-        g = f"{r.gates_passed:.2f}" if r.gates_passed is not None else "—"
-        typer.echo(f"{r.id:5d}  {r.status:9}  {r.name[:32]:32}  {st[:18]:18}  {t:>8}  {sr:>7}  {g:>6}")
+        typer.echo(f"{r.id:5d}  {r.status:9}  {r.name[:28]:28}  {stage[:18]:18}  {st[:16]:16}  {t:>7}  {sr:>7}")
     typer.echo(f"{len(runs)} of {total} runs")
 
 
 @runs_app.command("show")
 def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, help="Database URL.")) -> None:
-    """One run in full (JSON)."""
+    """One run in full (JSON), with its lineage: parent, children, stage, and the recipe's stages."""
     store = _store(db)
     run = store.get(run_id)
     if run is None:
         _fail(f"no run {run_id} in {store.url}")
-    typer.echo(store.dumps(run))
+    record = run.to_dict()
+    record["lineage"] = store.lineage(run_id)
+    typer.echo(json.dumps(record, indent=2, default=str))
 
 
 @app.command()

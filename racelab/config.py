@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 
 class _Model(BaseModel):
@@ -225,10 +225,66 @@ class PPOConfig(_Model):
         return self
 
 
+class StageConfig(_Model):
+    """One stage of a training recipe: trains `iterations` more iterations, going on from the stage before.
+
+    The stage's configuration is the recipe's own with `overrides` applied (each stage's overrides apply to
+    the recipe's configuration, not to the previous stage's). The transition options say how the stage
+    takes over the previous one's checkpoint, as `platform train --fork` does.
+    """
+
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9_-]{0,31}$",
+                      description="Stage name (lower case, digits, - and _): run names and progress lines use it.")
+    iterations: int = Field(description="Iterations this stage trains (positive).")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict, description="Dotted configuration keys and values for this stage, validated as "
+        "`--set` is, e.g. {ppo.desired_kl: 0.01, env.num_envs: 8192}. Network shapes and train.stages, "
+        "train.iterations cannot change between stages."
+    )
+    critic_warmup: int = Field(
+        0, ge=0, description="Iterations at the start of the stage that train the critic alone, the actor held "
+        "as the previous stage left it (e.g. after a change of reward weights). A new critic needs at least 1."
+    )
+    critic_warmup_lr: float | None = Field(
+        None, gt=0, description="Learning rate of the critic warm-up iterations (default: the rate the stage "
+        "starts with)."
+    )
+    learning_rate: float | None = Field(
+        None, gt=0, description="Learning rate the stage goes on with (default: the previous stage's last; with "
+        "ppo.schedule fixed it stays there)."
+    )
+    action_std_scale: float | None = Field(
+        None, gt=0, description="Multiply each action's std (exploration noise) the stage starts from by this."
+    )
+    critic: Literal["parent", "new"] = Field(
+        "parent", description="Go on with the previous stage's critic and optimiser, or start a new critic "
+        "(the actor's weights, its observation normaliser and std are kept; needs critic_warmup ≥ 1)."
+    )
+
+    @field_validator("iterations")
+    @classmethod
+    def _positive(cls, v: int) -> int:
+        if v < 1:
+            raise ValueError(f"must be a positive number of iterations (got {v})")
+        return v
+
+
 class TrainConfig(_Model):
     """The run."""
 
-    iterations: int = Field(1500, ge=1, description="PPO iterations K (ρ = k / K drives the curriculum).")
+    iterations: int = Field(
+        1500, ge=1, description="PPO iterations K (ρ = k / K drives the curriculum). With train.stages: the "
+        "sum of the stages' iterations (set from them)."
+    )
+    stages: list[StageConfig] = Field(
+        default_factory=list, description="A training recipe: stages trained one after another, each going on "
+        "from the previous one's last checkpoint, each a run in the run store. The curriculum's ρ counts over "
+        "the whole recipe (k / the sum of all stages' iterations). Empty: one stage of train.iterations."
+    )
+    recipe_iterations: int | None = Field(
+        None, ge=1, description="Set by a recipe on its stage runs: the iterations of the whole recipe, ρ's "
+        "denominator (None: train.iterations)."
+    )
     seed: int = Field(0, description="Seeds torch, numpy, Python and the environment's generator.")
     device: str = Field("cpu", description="cpu or cuda[:N].")
     save_interval: int = Field(100, ge=1, description="Checkpoint every this many iterations.")
@@ -249,6 +305,20 @@ class TrainConfig(_Model):
 class RaceConfig(_Model):
     """One experiment."""
 
+    @model_validator(mode="after")
+    def _iterations_of_stages(self) -> RaceConfig:
+        stages = self.train.stages
+        if stages:
+            total = sum(st.iterations for st in stages)
+            if "iterations" in self.train.model_fields_set and self.train.iterations not in (total,):
+                raise ValueError(f"train.iterations ({self.train.iterations}) is not the sum of the stages' "
+                                 f"iterations ({total}); leave it out of a recipe")
+            self.train.iterations = total
+            names = [st.name for st in stages]
+            if len(set(names)) != len(names):
+                raise ValueError(f"train.stages: stage names must differ (got {', '.join(names)})")
+        return self
+
     name: str = Field("racing", description="Experiment name.")
     env: EnvConfig = Field(default_factory=EnvConfig)
     ppo: PPOConfig = Field(default_factory=PPOConfig)
@@ -259,36 +329,96 @@ class ConfigError(ValueError):
     """A configuration file or override is invalid."""
 
 
-def _format_errors(exc: ValidationError) -> str:
+def format_errors(exc: ValidationError, *, suggest: bool = True) -> str:
+    """Pydantic's errors as one line: `key: message; key: message`. An unknown key names the closest valid
+    key when one is close (`suggest`).
+    """
     parts = []
     for err in exc.errors():
         loc = ".".join(str(p) for p in err["loc"])
-        msg = err["msg"]
+        msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
+            close = suggest_key(loc) if suggest else None
+            if close:
+                msg += f" (did you mean {close}?)"
         elif err["type"] == "literal_error":
             msg = f"{msg} (got {err.get('input')!r})"
-        parts.append(f"{loc}: {msg}")
+        parts.append(f"{loc}: {msg}" if loc else msg)
     return "; ".join(parts)
 
 
+def config_keys(model: type[BaseModel] = None, prefix: str = "") -> list[str]:
+    """Every dotted key of the configuration (mappings and their fields)."""
+    model = model or RaceConfig
+    keys = []
+    for name, field in model.model_fields.items():
+        key = f"{prefix}{name}"
+        keys.append(key)
+        sub = field.annotation
+        if isinstance(sub, type) and issubclass(sub, BaseModel):
+            keys.extend(config_keys(sub, key + "."))
+    return keys
+
+
+def suggest_key(dotted: str) -> str | None:
+    """The valid dotted key closest to a misspelt one, if one is close."""
+    import difflib
+
+    numeric = [p for p in dotted.split(".") if p.isdigit()]
+    if numeric:  # keys inside lists (curriculum stages, recipe stages) are not suggested
+        return None
+    found = difflib.get_close_matches(dotted, config_keys(), n=1, cutoff=0.75)
+    return found[0] if found else None
+
+
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RaceConfig:
-    """Load an experiment YAML; `overrides` maps dotted keys ("env.num_envs") to values."""
+    """Load an experiment YAML; `overrides` maps dotted keys ("env.num_envs") to values.
+
+    A file may start from another: `base: racing.yaml` (a path relative to the file) takes that file's
+    configuration and sets this file's keys over it, mapping by mapping (a list replaces the base's). A
+    recipe on a base (this file sets train.stages) takes its length from its stages, not the base's
+    train.iterations.
+    """
     path = Path(path)
+    raw = _read_yaml(path)
+    for key, value in (overrides or {}).items():
+        apply_override(raw, key, value)
+    try:
+        return RaceConfig.model_validate(raw)
+    except ValidationError as exc:
+        raise ConfigError(f"{path}: {format_errors(exc)}") from exc
+
+
+def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
+    """The mapping of a config file, its `base:` chain merged in."""
     if not path.is_file():
-        raise ConfigError(f"config file {path} does not exist")
+        raise ConfigError(f"config file {path} does not exist" + (f" (the base of {seen[-1]})" if seen else ""))
     try:
         raw = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    for key, value in (overrides or {}).items():
-        apply_override(raw, key, value)
-    try:
-        return RaceConfig.model_validate(raw)
-    except ValidationError as exc:
-        raise ConfigError(f"{path}: {_format_errors(exc)}") from exc
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    if not isinstance(base, str):
+        raise ConfigError(f"{path}: base: expected the path of a config file (got {base!r})")
+    base_path = (path.parent / base).resolve()
+    if base_path in seen or base_path == path.resolve():
+        raise ConfigError(f"{path}: base: {base} leads back to itself")
+    merged = _read_yaml(base_path, (*seen, path.resolve()))
+    if "stages" in (raw.get("train") or {}) and "iterations" not in raw["train"]:
+        merged.get("train", {}).pop("iterations", None)
+    return _merge(merged, raw)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = dict(base)
+    for key, value in over.items():
+        out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
 
 
 def apply_override(raw: dict, dotted: str, value: Any) -> None:
@@ -323,7 +453,7 @@ def resolve(overrides: dict[str, Any], base: RaceConfig | None = None) -> RaceCo
     try:
         return RaceConfig.model_validate(raw)
     except ValidationError as exc:
-        raise ConfigError(_format_errors(exc)) from exc
+        raise ConfigError(format_errors(exc)) from exc
 
 
 def dump_config(cfg: RaceConfig, path: str | Path) -> None:

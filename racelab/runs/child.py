@@ -21,17 +21,26 @@ from pathlib import Path
 from racelab.config import RaceConfig
 from racelab.runs.executor import WORKER_PID_ENV
 from racelab.train.evaluate import evaluate
+from racelab.train.recipe import start_stage
 from racelab.train.trainer import latest_checkpoint, train
 
 _PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
 
 
 def perform(run_dir: Path) -> dict:
-    """Train (resuming a checkpoint left by an earlier attempt) and evaluate; returns the results."""
+    """Train (resuming a checkpoint left by an earlier attempt) and evaluate; returns the results.
+
+    A recipe's stage (`stage` and `parent_run_dir` in run.json) first takes over its parent's last
+    checkpoint (`racelab.train.recipe.start_stage`, once), then trains on from it.
+    """
     spec = json.loads((run_dir / "run.json").read_text())
     cfg = RaceConfig.model_validate(spec["config"])
     cfg.train.seed = int(spec["seed"])
-    summary = train(cfg, run_dir, resume=latest_checkpoint(run_dir) is not None)
+    stage = spec.get("stage")
+    if spec.get("parent_run_dir"):
+        start_stage(Path(spec["parent_run_dir"]), run_dir, cfg, (stage or {}).get("transition", {}))
+    resume = latest_checkpoint(run_dir) is not None
+    summary = train(cfg, run_dir, resume=resume, label=(stage or {}).get("name") if stage else None)
     ev = spec.get("evaluation", {"protocol": "flying", "num_envs": 1})
     result = evaluate(
         run_dir,

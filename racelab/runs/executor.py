@@ -50,6 +50,24 @@ def run_directory(workspace: Path, run: Run, db_url: str = "") -> Path:
     return workspace / f"{run.id:06d}-{safe}-{hashlib.sha1(owner.encode()).hexdigest()[:8]}"
 
 
+def run_spec(store: RunStore, run: Run) -> dict:
+    """What the run process needs (run.json): the configuration, the seed, the evaluation, and for a
+    recipe's stage the stage and its parent's run directory.
+    """
+    spec = {"id": run.id, "config": run.config, "seed": run.seed,
+            "evaluation": run.evaluation or {"protocol": "flying", "num_envs": 1}}
+    if run.stage is not None:
+        spec["stage"] = run.stage
+    if run.parent_id is not None:
+        parent = store.get(run.parent_id)
+        if parent is None or parent.status != "succeeded" or not parent.run_dir:
+            raise RuntimeError(f"run {run.id}: its parent run {run.parent_id} has not succeeded")
+        spec["parent_run_dir"] = parent.run_dir
+    elif (run.origin or {}).get("fork_of"):  # `platform train --fork`: a run directory outside the store
+        spec["parent_run_dir"] = run.origin["fork_of"]
+    return spec
+
+
 def _owner(run: Run, db_url: str) -> str:
     created = run.created_at.isoformat() if run.created_at else ""
     return f"{db_url}|{run.id}|{created}"
@@ -116,6 +134,7 @@ class Worker:
         heartbeat_s: Seconds between heartbeats.
         stale_s: A running run without a heartbeat for this long is requeued (its worker died).
         name: Worker name in the store (default host:pid:random).
+        owner: Only claim runs queued by this owner (a command's embedded worker); None claims any.
     """
 
     def __init__(
@@ -128,6 +147,7 @@ class Worker:
         heartbeat_s: float = 2.0,
         stale_s: float = 60.0,
         name: str | None = None,
+        owner: str | None = None,
     ) -> None:
         if slots < 1:
             raise ValueError("slots must be at least 1")
@@ -139,6 +159,7 @@ class Worker:
         self.heartbeat_s = heartbeat_s
         self.stale_s = stale_s
         self.name = name or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
+        self.owner = owner
         self.children: dict[int, _Child] = {}
         self._stop = False
 
@@ -153,9 +174,7 @@ class Worker:
         (run_dir / ".owner").write_text(_owner(run, self.store.url))
         for stale in ("result.json", "error.txt"):
             (run_dir / stale).unlink(missing_ok=True)
-        spec = {"id": run.id, "config": run.config, "seed": run.seed,
-                "evaluation": run.evaluation or {"protocol": "flying", "num_envs": 1}}
-        (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
+        (run_dir / "run.json").write_text(json.dumps(run_spec(self.store, run), indent=2))
         self.store.set_run_dir(run.id, str(run_dir))
         log_path = run_dir / "worker.log"
         log = log_path.open("ab")
@@ -219,10 +238,14 @@ class Worker:
                 self._kill(child)
                 del self.children[run_id]
         while len(self.children) < self.slots and not self._stop:
-            run = self.store.claim_next(self.name, device=self.device)
+            run = self.store.claim_next(self.name, device=self.device, owner=self.owner)
             if run is None:
                 break
-            self._start(run)
+            try:
+                self._start(run)
+            except Exception as exc:  # noqa: BLE001 - a run that cannot start fails alone, with the reason
+                self.store.finish(run.id, self.name, status="failed", error=f"could not start: {exc}")
+                print(f"[worker {self.name}] run {run.id} could not start: {exc}", flush=True)
 
     def _store_idle(self) -> bool:
         """No run queued, and none running anywhere (a running one may yet be requeued from a dead worker)."""

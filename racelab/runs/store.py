@@ -1,6 +1,9 @@
 """The run store: one row per run in a SQL database (SQLAlchemy; SQLite by default, PostgreSQL to scale).
 
 A run is one resolved configuration + seed. Its life: queued → running → succeeded | failed | cancelled.
+A recipe (`train.stages`) is a chain of runs, one per stage: the first is queued, each later one waits
+(`waiting`) for its parent and is queued when the parent succeeds; a stage that fails or is cancelled
+cancels the stages after it, with the reason. Every stage row names its parent and its recipe's root.
 Claiming is atomic: on PostgreSQL `SELECT … FOR UPDATE SKIP LOCKED`, elsewhere (SQLite) a conditional
 `UPDATE … WHERE status = 'queued'` whose row count says who won. Workers send heartbeats; a running row
 whose heartbeat is older than a timeout is requeued (or failed once it has used its attempts), so a dead
@@ -13,6 +16,7 @@ import datetime as dt
 import json
 import os
 import socket
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -38,8 +42,12 @@ from sqlalchemy.engine import Engine
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import DeclarativeBase, Mapped, Session, mapped_column, sessionmaker
 
-STATUSES = ("queued", "running", "succeeded", "failed", "cancelled")
+STATUSES = ("waiting", "queued", "running", "succeeded", "failed", "cancelled")
 FINAL = ("succeeded", "failed", "cancelled")
+#: Owner prefix of the runs a `platform train` performs in its own process: no worker claims them.
+FOREGROUND = "foreground:"
+#: Not started yet: a cancel ends these at once.
+PENDING = ("waiting", "queued")
 DEFAULT_DB_ENV = "RACELAB_DB_URL"
 
 
@@ -68,6 +76,11 @@ class Base(DeclarativeBase):
 
 class RunRow(Base):
     """One run."""
+
+    @property
+    def stage_name(self) -> str | None:
+        """The recipe stage this row performs, if it is one."""
+        return (self.stage or {}).get("name")
 
     __tablename__ = "racelab_runs"
 
@@ -100,6 +113,18 @@ class RunRow(Base):
     #: What the search that made the run recorded about it (a reward-code candidate: round, sample, parents,
     #: how it was made). Added after the first release: older databases get the column on open.
     origin: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    #: Lineage of a recipe's stage runs: the run it goes on from and the recipe's first stage (its root;
+    #: a root names itself). None for a run that is not part of a recipe.
+    parent_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    root_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    #: The stage a run performs: {"name", "index", "count", "start_iteration", "end_iteration",
+    #: "transition": {critic_warmup, critic_warmup_lr, learning_rate, action_std_scale, critic}}.
+    stage: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    #: Who queued the run ("study:NAME", "report:ablations", "train:<uuid>"): a command's embedded worker
+    #: claims only its own runs; `platform worker` and `platform serve` claim any.
+    owner: Mapped[str | None] = mapped_column(String(200), nullable=True, index=True)
+    #: Identity across databases (`platform runs export/import`): a run imported twice is imported once.
+    uid: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
 
 
 @dataclass(frozen=True)
@@ -133,6 +158,16 @@ class Run:
     results: dict | None
     progress: dict | None
     origin: dict | None
+    parent_id: int | None = None
+    root_id: int | None = None
+    stage: dict | None = None
+    owner: str | None = None
+    uid: str | None = None
+
+    @property
+    def stage_name(self) -> str | None:
+        """The recipe stage this run performs, if it is one."""
+        return (self.stage or {}).get("name")
 
     @classmethod
     def of(cls, row: RunRow) -> Run:
@@ -218,10 +253,13 @@ class RunStore:
         evaluation: dict | None = None,
         origin: dict | None = None,
         failed: str | None = None,
+        owner: str | None = None,
+        stage: dict | None = None,
     ) -> Run:
         """Queue a new run. `evaluation`: {"protocol": …, "num_envs": …} made after training (default flying).
         `origin`: what the search that made it records about it. `failed`: record the run as failed at once
-        with this error (a candidate rejected before it could run), never queued.
+        with this error (a candidate rejected before it could run), never queued. `owner`: who queued it
+        (a command's embedded worker performs only its own runs).
         """
         if not git_commit:
             from racelab.provenance import git_commit as current_commit
@@ -232,10 +270,104 @@ class RunStore:
             row = RunRow(name=name, config=config, seed=seed, experiment=experiment, study=study, trial=trial,
                          device=device, git_commit=git_commit, status="queued" if failed is None else "failed",
                          created_at=now, finished_at=None if failed is None else now, error=failed,
-                         evaluation=evaluation, origin=origin)
+                         evaluation=evaluation, origin=origin, owner=owner, uid=uuid.uuid4().hex,
+                         stage=stage)
             s.add(row)
             s.flush()
             return Run.of(row)
+
+    def create_recipe(
+        self,
+        *,
+        name: str,
+        stages: list[dict],
+        seed: int,
+        experiment: str = "",
+        study: str | None = None,
+        trial: int | None = None,
+        device: str = "cpu",
+        git_commit: str = "",
+        evaluation: dict | None = None,
+        origin: dict | None = None,
+        owner: str | None = None,
+    ) -> list[Run]:
+        """Queue a recipe: one run per stage, in order. `stages`: [{"name", "config", "stage"}] as
+        `racelab.train.recipe.store_stages` makes them. The first stage is queued, the others wait for their
+        parent; each row names its parent and the root (the first stage's run). A one-stage recipe is one
+        run, its own root.
+        """
+        if not stages:
+            raise ValueError("a recipe needs at least one stage")
+        if not git_commit:
+            from racelab.provenance import git_commit as current_commit
+
+            git_commit = current_commit()
+        runs = []
+        with self.session() as s:
+            now = utcnow()
+            parent: RunRow | None = None
+            for i, stage in enumerate(stages):
+                label = name if len(stages) == 1 else f"{name}-{stage['name']}"
+                row = RunRow(name=label, config=stage["config"], seed=seed, experiment=experiment, study=study,
+                             trial=trial, device=device, git_commit=git_commit,
+                             status="queued" if i == 0 else "waiting", created_at=now, evaluation=evaluation,
+                             origin=origin, owner=owner, uid=uuid.uuid4().hex, stage=stage["stage"],
+                             parent_id=None if parent is None else parent.id,
+                             root_id=None if parent is None else parent.root_id)
+                s.add(row)
+                s.flush()
+                if parent is None:
+                    row.root_id = row.id
+                    s.flush()
+                runs.append(Run.of(row))
+                parent = row
+        return runs
+
+    def stages_of(self, root_id: int) -> list[Run]:
+        """The runs of the recipe whose root is `root_id`, in stage order."""
+        with self.session() as s:
+            rows = s.scalars(select(RunRow).where(RunRow.root_id == root_id).order_by(RunRow.id)).all()
+            return [Run.of(r) for r in rows]
+
+    def children_of(self, run_id: int) -> list[int]:
+        """Ids of the runs that go on from `run_id`."""
+        with self.session() as s:
+            return list(s.scalars(select(RunRow.id).where(RunRow.parent_id == run_id).order_by(RunRow.id)).all())
+
+    def lineage(self, run_id: int) -> dict[str, Any]:
+        """A run's place in its recipe: parent, children, stage name and the recipe's stages in order
+        (id, stage, status), as `platform runs show` and GET /runs/{id} show it.
+        """
+        run = self.get(run_id)
+        if run is None:
+            raise ValueError(f"no run {run_id}")
+        stages = self.stages_of(run.root_id) if run.root_id is not None else []
+        return {
+            "parent_id": run.parent_id,
+            "children": self.children_of(run_id),
+            "root_id": run.root_id,
+            "stage": run.stage_name,
+            "stages": [{"id": r.id, "stage": r.stage_name, "status": r.status,
+                        "iterations": [(r.stage or {}).get("start_iteration"), (r.stage or {}).get("end_iteration")],
+                        "three_lap_time_s": r.three_lap_time_s} for r in stages],
+        }
+
+    def _settle_lineage(self, s: Session, row: RunRow) -> None:
+        """After `row` reached a final status: queue its child stage when it succeeded; otherwise cancel
+        the stages after it that have not run, with the reason (nothing that finished is touched).
+        """
+        if row.status == "succeeded":
+            s.execute(update(RunRow).where(RunRow.parent_id == row.id, RunRow.status == "waiting")
+                      .values(status="queued"))
+            return
+        if row.root_id is None:
+            return
+        reason = (f"cancelled: stage {row.stage_name!r} (run {row.id}) {row.status}" if row.stage
+                  else f"cancelled: run {row.id} {row.status}")
+        later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
+                                               RunRow.status.in_(PENDING))).all()
+        for other in later:
+            other.status, other.finished_at, other.error = "cancelled", utcnow(), reason
 
     def get(self, run_id: int) -> Run | None:
         """One run by id."""
@@ -260,33 +392,41 @@ class RunStore:
             return [Run.of(r) for r in rows], int(s.scalar(c) or 0)
 
     # ------------------------------------------------------------------ state transitions
-    def claim_next(self, worker: str, *, device: str | None = None) -> Run | None:
-        """Atomically move the oldest queued run (optionally of `device`) to running for `worker`."""
+    def claim_next(self, worker: str, *, device: str | None = None, owner: str | None = None,
+                   run_id: int | None = None) -> Run | None:
+        """Atomically move the oldest queued run (optionally of `device`, of `owner`, or the run `run_id`)
+        to running for `worker`.
+        """
         now = utcnow()
-        with self.session() as s:
-            q = select(RunRow.id).where(RunRow.status == "queued")
-            if device:
-                q = q.where(RunRow.device == device)
-            q = q.order_by(RunRow.id).limit(1)
-            if self.engine.dialect.name == "postgresql":
-                run_id = s.scalar(q.with_for_update(skip_locked=True))
-                if run_id is None:
+        q = select(RunRow.id).where(RunRow.status == "queued")
+        if device:
+            q = q.where(RunRow.device == device)
+        if owner:
+            q = q.where(RunRow.owner == owner)
+        if run_id is not None:
+            q = q.where(RunRow.id == run_id)
+        else:  # a foreground training's runs are its own (`platform train --resume` goes on with them)
+            q = q.where((RunRow.owner.is_(None)) | (RunRow.owner.not_like(FOREGROUND + "%")))
+        q = q.order_by(RunRow.id).limit(1)
+        claimed = {"status": "running", "worker": worker, "started_at": now, "heartbeat_at": now,
+                   "host": socket.gethostname(), "attempts": RunRow.attempts + 1, "cancel_requested": 0}
+        if self.engine.dialect.name == "postgresql":
+            with self.session() as s:
+                found = s.scalar(q.with_for_update(skip_locked=True))
+                if found is None:
                     return None
-                s.execute(update(RunRow).where(RunRow.id == run_id).values(
-                    status="running", worker=worker, started_at=now, heartbeat_at=now, host=socket.gethostname(),
-                    attempts=RunRow.attempts + 1))
-                return Run.of(s.get(RunRow, run_id))
+                s.execute(update(RunRow).where(RunRow.id == found).values(**claimed))
+                return Run.of(s.get(RunRow, found))
         # SQLite (and others): try candidates; the conditional update is the lock.
         for _ in range(50):
             with self.session() as s:
-                run_id = s.scalar(q)
-                if run_id is None:
+                found = s.scalar(q)
+                if found is None:
                     return None
-                won = s.execute(update(RunRow).where(RunRow.id == run_id, RunRow.status == "queued").values(
-                    status="running", worker=worker, started_at=now, heartbeat_at=now, host=socket.gethostname(),
-                    attempts=RunRow.attempts + 1)).rowcount
+                won = s.execute(update(RunRow).where(RunRow.id == found, RunRow.status == "queued")
+                                .values(**claimed)).rowcount
                 if won == 1:
-                    return Run.of(s.get(RunRow, run_id))
+                    return Run.of(s.get(RunRow, found))
         return None
 
     def heartbeat(self, run_id: int, worker: str, progress: dict | None = None) -> bool:
@@ -316,6 +456,8 @@ class RunStore:
         with self.session() as s:
             n = s.execute(update(RunRow).where(RunRow.id == run_id, RunRow.worker == worker,
                                                RunRow.status == "running").values(**values)).rowcount
+            if n == 1:
+                self._settle_lineage(s, s.get(RunRow, run_id))
             return n == 1
 
     def add_results(self, run_id: int, extra: dict) -> Run | None:
@@ -336,16 +478,51 @@ class RunStore:
                 status="queued", worker=None, started_at=None, error=reason)).rowcount
             return n == 1
 
-    def request_cancel(self, run_id: int) -> Run | None:
-        """Cancel: a queued run becomes cancelled at once; a running one is flagged for its worker."""
+    def retry(self, run_id: int, *, fresh_s: float = 15.0) -> Run:
+        """Queue a run again that stopped without succeeding (failed, cancelled, or running with a heartbeat
+        older than `fresh_s`: its process was killed); the stages after it that were cancelled with it wait
+        again. Refused for a run another process is still performing.
+        """
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None:
+                raise ValueError(f"no run {run_id}")
+            if row.status == "running":
+                beat = row.heartbeat_at
+                if beat is not None and beat.tzinfo is None:
+                    beat = beat.replace(tzinfo=dt.timezone.utc)
+                age = (utcnow() - beat).total_seconds() if beat else float("inf")
+                if age < fresh_s:
+                    raise RuntimeError(f"run {run_id} is being performed by {row.worker} (heartbeat {age:.0f} s ago)")
+            if row.status in ("failed", "cancelled", "running"):
+                row.status, row.worker, row.started_at, row.finished_at = "queued", None, None, None
+                row.cancel_requested = 0
+            if row.root_id is not None:
+                later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
+                                                       RunRow.status == "cancelled")).all()
+                for other in later:
+                    other.status, other.finished_at, other.error = "waiting", None, None
+            s.flush()
+            return Run.of(row)
+
+    def request_cancel(self, run_id: int, reason: str = "cancelled on request") -> Run | None:
+        """Cancel: a queued or waiting run becomes cancelled at once; a running one is flagged for its worker.
+        A recipe's stage takes the stages after it along (cancelling the root cancels the whole recipe).
+        """
         with self.session() as s:
             row = s.get(RunRow, run_id)
             if row is None:
                 return None
-            if row.status == "queued":
-                row.status, row.finished_at = "cancelled", utcnow()
+            if row.status in PENDING:
+                row.status, row.finished_at, row.error = "cancelled", utcnow(), reason
             elif row.status == "running":
                 row.cancel_requested = 1
+            if row.root_id is not None:
+                later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
+                                                       RunRow.status.in_(PENDING))).all()
+                for other in later:
+                    other.status, other.finished_at = "cancelled", utcnow()
+                    other.error = f"cancelled with run {row.id} of its recipe"
             s.flush()
             return Run.of(row)
 
@@ -368,6 +545,7 @@ class RunStore:
                     if row.attempts >= max_attempts:
                         row.status, row.finished_at = "failed", utcnow()
                         row.error = f"worker {row.worker} stopped sending heartbeats (after {row.attempts} attempts)"
+                        self._settle_lineage(s, row)
                     else:
                         row.status, row.worker, row.started_at = "queued", None, None
                         row.error = f"requeued: worker stopped sending heartbeats ({timeout_s:.0f} s)"

@@ -127,7 +127,8 @@ def check_rsl_rl_version(version: str | None = None) -> None:
                            "(pip install 'rsl-rl-lib>=5.5.1,<6')")
 
 
-def make_runner(env: RacingEnv, cfg: RaceConfig, run_dir: Path, *, evaluate: bool = False):
+def make_runner(env: RacingEnv, cfg: RaceConfig, run_dir: Path, *, evaluate: bool = False,
+                label: str | None = None):
     """rsl-rl-lib's OnPolicyRunner for `cfg` on `env`, logging into `run_dir` through `_ProgressLogger`
     (console line, metrics.csv; with `evaluate`, the evaluations of `train.eval_interval`). With the
     sync-free update the episode bookkeeping is sync-free too; `ppo.update: rsl_rl` keeps rsl-rl's.
@@ -141,7 +142,8 @@ def make_runner(env: RacingEnv, cfg: RaceConfig, run_dir: Path, *, evaluate: boo
     runner.logger.git_status_repos = [str(Path(__file__).resolve().parents[2])]
     evaluator = CheckpointEvaluator(runner, run_dir, cfg) if evaluate and cfg.train.eval_interval > 0 else None
     runner.logger = _ProgressLogger(runner.logger, run_dir, cfg.train.iterations, evaluator,
-                                    defer_episode_sync=_UPDATE_LOOPS[cfg.ppo.update].defer_episode_sync)
+                                    defer_episode_sync=_UPDATE_LOOPS[cfg.ppo.update].defer_episode_sync,
+                                    label=label)
     return runner
 
 
@@ -237,8 +239,10 @@ class _ProgressLogger:
     """
 
     def __init__(self, inner, run_dir: Path, total_iterations: int,
-                 evaluator: CheckpointEvaluator | None = None, defer_episode_sync: bool = False) -> None:
+                 evaluator: CheckpointEvaluator | None = None, defer_episode_sync: bool = False,
+                 label: str | None = None) -> None:
         self.inner = inner
+        self.prefix = f"[{label}] " if label else ""
         self.defer_episode_sync = defer_episode_sync
         self.evaluator = evaluator
         self.csv_path = run_dir / "metrics.csv"
@@ -357,7 +361,7 @@ class _ProgressLogger:
             return "-".rjust(width) if value == "" or value != value else format(value, spec)
 
         print(
-            f"it {it + 1:5d}/{self.total} | {row['steps_per_s']:9.0f} steps/s | "
+            f"{self.prefix}it {it + 1:5d}/{self.total} | {row['steps_per_s']:9.0f} steps/s | "
             f"reward {stat('mean_reward', '8.2f', 8)} | gates/ep {stat('Episode/gates_passed', '5.2f', 5)} | "
             f"death {stat('Episode/death_rate', '4.2f', 4)} | stage {int(row.get('Curriculum/stage', 0))} | "
             f"ETA {int(eta) // 60}:{int(eta) % 60:02d}",
@@ -414,9 +418,16 @@ def _require_iterations_past(cfg: RaceConfig, trained: int, held: int, trained_w
         )
 
 
+def read_fork_record(run_dir: Path) -> dict[str, Any] | None:
+    """The fork.json of a run that was started from another's checkpoint, if it is one."""
+    path = Path(run_dir) / "fork.json"
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic_warmup: int | None = None,
              learning_rate: float | None = None, critic_warmup_lr: float | None = None,
-             std_scale: float | None = None) -> dict[str, Any]:
+             std_scale: float | None = None, new_critic: bool = False,
+             require_empty: bool = True) -> dict[str, Any]:
     """Start `run_dir` as a continuation of `source` under another configuration `cfg` (usually the
     source's config.yaml with a few keys changed), and return what `fork.json` records.
 
@@ -443,6 +454,11 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     the same polish with the trained std drifted (the evaluation flies the mean action, without the noise
     the policy was trained under; docs/RESULTS.md, eighteenth session).
 
+    `new_critic`: keep only the checkpoint's actor (weights, observation normaliser, std) and start a new
+    critic and optimiser, trained alone for `critic_warmup` (≥ 1) iterations first. `require_empty`: the
+    new run directory must be empty (`platform train --fork`); a recipe's stage directory may already hold
+    its executor's files (run.json, worker.log), but no checkpoint.
+
     `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
     last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
     sixteenth session: 5e-5 for 100 iterations); ppo.learning_rate alone would not do it, since a
@@ -461,14 +477,18 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise FileNotFoundError(f"--fork: {source} is not a run directory")
     if run_dir.resolve() == source.resolve():
         raise FileExistsError("--fork: the new run needs its own --run-dir (not the source run)")
-    if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+    if require_empty and run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
+    if not require_empty and _checkpoints(run_dir):
+        raise FileExistsError(f"{run_dir} already holds checkpoints: it goes on from them, not from {source}")
     if not _checkpoints(source) and (source / "policy.pt").is_file():
         return _fork_actor(source, run_dir, cfg, 50 if critic_warmup is None else critic_warmup, learning_rate,
                            critic_warmup_lr, std_scale)
     checkpoint, saved = _load_latest_readable(source, option="--fork")  # raises when there is none
     iteration = int(saved["iter"])
     held = critic_warmup or 0
+    if new_critic and held < 1:
+        raise ConfigError("a new critic needs a critic warm-up of at least 1 iteration")
     if held and cfg.ppo.update == "rsl_rl":
         raise ConfigError("--critic-warmup needs ppo.update sync_free or cuda_graph (not rsl_rl)")
     if critic_warmup_lr is not None and not held:
@@ -480,7 +500,12 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     if std_scale is not None and std is None:
         raise ConfigError(f"--fork-std-scale: {checkpoint} holds no action std (distribution.std_param)")
     run_dir.mkdir(parents=True, exist_ok=True)
-    if learning_rate is None and std_scale is None:
+    if new_critic:  # the actor alone: `train` builds a new critic and optimiser around it
+        if std_scale is not None:
+            std.mul_(float(std_scale))
+        torch.save({"actor_state_dict": saved["actor_state_dict"], "iter": iteration, "infos": None},
+                   run_dir / checkpoint.name)
+    elif learning_rate is None and std_scale is None:
         shutil.copy2(checkpoint, run_dir / checkpoint.name)
     else:  # the copy carries the new rate (`SyncFreePPO.load` takes the optimiser's) and std
         if learning_rate is not None:
@@ -497,6 +522,8 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
     # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
     dump_config(cfg, run_dir / "config.yaml")
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
+    if new_critic:
+        record["actor_only"] = True
     if learning_rate is not None or held:  # a held actor is released at it
         record["learning_rate"] = float(learning_rate if learning_rate is not None else source_lr)
     if std_scale is not None:
@@ -641,8 +668,10 @@ def slow_precision_warning(cfg: RaceConfig, *, native_bf16: bool | None = None) 
             "AMX); torch emulates it, ~20x slower than float32 here. Use --set ppo.critic_precision=float32.")
 
 
-def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict[str, Any]:
-    """Train `cfg` into `run_dir` (resuming from its latest checkpoint if `resume`); returns the summary."""
+def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False, label: str | None = None) -> dict[str, Any]:
+    """Train `cfg` into `run_dir` (resuming from its latest checkpoint if `resume`); returns the summary.
+    `label` (a recipe's stage name) starts every progress line.
+    """
     run_dir = Path(run_dir)
     checkpoint = latest_checkpoint(run_dir) if resume else None
     if resume and checkpoint is None:
@@ -675,11 +704,11 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False) -> dict
         cfg.env,
         device=device,
         seed=cfg.train.seed + start_iteration,  # a resumed run draws fresh resets, reproducibly
-        total_iterations=cfg.train.iterations,
+        total_iterations=cfg.train.recipe_iterations or cfg.train.iterations,  # ρ's denominator
         num_steps_per_env=cfg.ppo.num_steps_per_env,
         start_iteration=start_iteration,
     )
-    runner = make_runner(env, cfg, run_dir, evaluate=True)
+    runner = make_runner(env, cfg, run_dir, evaluate=True, label=label)
     if checkpoint is not None:
         load_cfg = {"actor": True, "iteration": True} if actor_only else None
         try:
