@@ -201,7 +201,7 @@ class PPOConfig(_Model):
     obs_normalization: bool = Field(
         False, description="rsl-rl's running mean/std normaliser on the actor's and the critic's observations. "
         "Off, as in the public runner configurations of the course's template (empirical_normalization = False); "
-        "table V does not name it. On: 20.30-20.78 s, off: 16.28-16.52 s (docs/RESULTS.md)."
+        "table V does not name it."
     )
     critic_precision: Literal["float32", "bfloat16"] = Field(
         "float32", description="Number format of the critic's hidden layers in the PPO update (its output layer, "
@@ -211,8 +211,8 @@ class PPOConfig(_Model):
     )
     update: Literal["cuda_graph", "sync_free", "rsl_rl"] = Field(
         "cuda_graph", description="PPO update loop: cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with "
-        "each mini-batch step replayed from one captured CUDA graph: 88 ms per iteration against 164 ms on an "
-        "H100, docs/PERFORMANCE.md; on a CPU device the same as sync_free); sync_free = "
+        "each mini-batch step replayed from one captured CUDA graph; on a CPU device the same as sync_free); "
+        "sync_free = "
         "racelab.train.ppo.SyncFreePPO (rsl-rl's PPO with the learning rate, losses and NaN check kept on the "
         "device: no host sync per mini-batch or step); rsl_rl = rsl_rl.algorithms.PPO as it is."
     )
@@ -450,6 +450,8 @@ def resolve(overrides: dict[str, Any], base: RaceConfig | None = None) -> RaceCo
     raw = (base or RaceConfig()).model_dump(mode="json")
     for key, value in overrides.items():
         apply_override(raw, key, value)
+    if raw.get("train", {}).get("stages") and "train.iterations" not in overrides:
+        raw["train"].pop("iterations", None)  # a recipe's length follows its (possibly changed) stages
     try:
         return RaceConfig.model_validate(raw)
     except ValidationError as exc:

@@ -25,6 +25,11 @@ class RunCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     experiment: str = Field("racing", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="experiments/<name>.yaml")
+    recipe: str | None = Field(
+        None, pattern=r"^[A-Za-z0-9_-]{1,64}$",
+        description="experiments/recipes/<name>.yaml instead of an experiment: one run per stage, each queued when "
+        "the stage before it succeeds.",
+    )
     overrides: dict[str, Scalar] = Field(
         default_factory=dict, max_length=64,
         description='Dotted config keys to values, e.g. {"env.reward.w_gate": 40, "train.iterations": 200}.',
@@ -59,6 +64,11 @@ class RunPublic(BaseModel):
     results: dict[str, Any] | None
     progress: dict[str, Any] | None
     config: dict[str, Any]
+    parent_id: int | None = Field(None, description="The recipe stage this run goes on from.")
+    root_id: int | None = Field(None, description="The first stage of the run's recipe.")
+    stage: dict[str, Any] | None = Field(None, description="The recipe stage it performs: name, index, count, "
+                                         "iterations, transition.")
+    children: list[int] = Field(default_factory=list, description="Runs that go on from this one.")
 
 
 class RunsPublic(BaseModel):

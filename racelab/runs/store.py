@@ -70,6 +70,21 @@ def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.timezone.utc)
 
 
+def _process_alive(worker: str | None) -> bool | None:
+    """Whether the worker "host:pid:…" is a live process, where it ran on this host; None when unknown."""
+    host, _, rest = (worker or "").partition(":")
+    pid = rest.partition(":")[0]
+    if host != socket.gethostname() or not pid.isdigit():
+        return None
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class Base(DeclarativeBase):
     """Declarative base of racelab's tables."""
 
@@ -481,7 +496,8 @@ class RunStore:
     def retry(self, run_id: int, *, fresh_s: float = 15.0) -> Run:
         """Queue a run again that stopped without succeeding (failed, cancelled, or running with a heartbeat
         older than `fresh_s`: its process was killed); the stages after it that were cancelled with it wait
-        again. Refused for a run another process is still performing.
+        again. Refused for a run another process is still performing (a fresh heartbeat, unless its worker
+        was a process of this host that is gone).
         """
         with self.session() as s:
             row = s.get(RunRow, run_id)
@@ -492,7 +508,7 @@ class RunStore:
                 if beat is not None and beat.tzinfo is None:
                     beat = beat.replace(tzinfo=dt.timezone.utc)
                 age = (utcnow() - beat).total_seconds() if beat else float("inf")
-                if age < fresh_s:
+                if age < fresh_s and _process_alive(row.worker) is not False:
                     raise RuntimeError(f"run {run_id} is being performed by {row.worker} (heartbeat {age:.0f} s ago)")
             if row.status in ("failed", "cancelled", "running"):
                 row.status, row.worker, row.started_at, row.finished_at = "queued", None, None, None
@@ -519,10 +535,13 @@ class RunStore:
                 row.cancel_requested = 1
             if row.root_id is not None:
                 later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
-                                                       RunRow.status.in_(PENDING))).all()
+                                                       RunRow.status.in_((*PENDING, "running")))).all()
                 for other in later:
-                    other.status, other.finished_at = "cancelled", utcnow()
-                    other.error = f"cancelled with run {row.id} of its recipe"
+                    if other.status == "running":
+                        other.cancel_requested = 1
+                    else:
+                        other.status, other.finished_at = "cancelled", utcnow()
+                        other.error = f"cancelled with run {row.id} of its recipe"
             s.flush()
             return Run.of(row)
 

@@ -112,14 +112,10 @@ class SyncFreePPO(PPO):
         rule reads a KL of a policy that does not move). While held, the value loss is not clipped: rsl-rl's
         clipped loss lets a prediction move at most clip_param (0.2) from the rollout's per update, a trust
         region for a critic that already fits, but a throttle for a new one whose errors are tens of reward
-        units (with it, a fork's value loss rose from ~125 to ~450 over 20 held updates, and another fork's took
-        ~240 updates after its release to fall to ~25: the actor learnt from advantages of an unfitted critic;
-        unclipped, it is ~25 after 20 held updates, docs/RESULTS.md). On release, the actor's Adam state is
-        zeroed, as if it had not been stepped, the learning rate set to `release_lr` (the source run's last) and
-        the value clipping restored. `critic_lr`: the rate the held updates train the critic at; a policy
-        folder's fork otherwise starts at ppo.learning_rate (3e-4), at which a new critic's value loss stayed at
-        32-44 where the trained one's was ~17 at 5e-5; held at 5e-5 it came to 22-34 (docs/RESULTS.md,
-        seventeenth and eighteenth sessions).
+        units. On release, the actor's Adam state is zeroed, as if it had not been stepped, the learning rate
+        set to `release_lr` (the source run's last) and the value clipping restored. `critic_lr`: the rate the
+        held updates train the critic at (a new critic fits faster at a small rate such as the one the actor
+        resumes with than at ppo.learning_rate).
         """
         if critic_lr is not None and not critic_lr > 0:
             raise ValueError(f"critic_lr must be positive; got {critic_lr}")

@@ -145,8 +145,13 @@ def start_stage(parent_dir: Path, run_dir: Path, cfg: RaceConfig, transition: di
         stale.unlink()
     for name in ("metrics.csv", "config.yaml"):
         (run_dir / name).unlink(missing_ok=True)
-    return fork_run(parent_dir, run_dir, cfg, critic_warmup=transition.get("critic_warmup") or None,
-                    learning_rate=transition.get("learning_rate"),
-                    critic_warmup_lr=transition.get("critic_warmup_lr"),
-                    std_scale=transition.get("action_std_scale"),
-                    new_critic=transition.get("critic") == "new", require_empty=False)
+    record = fork_run(parent_dir, run_dir, cfg, critic_warmup=transition.get("critic_warmup") or None,
+                      learning_rate=transition.get("learning_rate"),
+                      critic_warmup_lr=transition.get("critic_warmup_lr"),
+                      std_scale=transition.get("action_std_scale"),
+                      new_critic=transition.get("critic") == "new", require_empty=False)
+    std = " ".join(f"{v:.3g}" for v in record.get("action_std", []))
+    print(f"forked {parent_dir} ({record['checkpoint']}) into {run_dir}: training goes on from iteration "
+          f"{record['iteration'] + 1}" + (" with a new critic" if record.get("actor_only") else "")
+          + (f", action std {std}" if std else ""), flush=True)
+    return record

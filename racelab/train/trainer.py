@@ -433,36 +433,26 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
 
     The fork gets the source's newest readable checkpoint (actor, critic, optimiser, iteration) and its
     metrics.csv up to that iteration, so that `train(cfg, run_dir, resume=True)` goes on from there and the
-    curve reads as one run. The source is not touched. This is how a run is settled: explore with a large
-    PPO step (ppo.desired_kl 0.03), then fork it with table V's 0.01 for the last iterations
-    (docs/RESULTS.md), where editing the source's own config.yaml would lose the record of its training.
+    curve reads as one run. The source is not touched. A recipe's stages (`racelab.train.recipe`) go on from
+    each other this way; `platform train --fork` forks any run directory or committed policy folder.
 
-    The curriculum's progress ratio ρ = iteration / train.iterations is computed with the fork's
-    train.iterations: forking a 1500-iteration run into 1650 moves ρ from 0.999 back to 0.909 at iteration
-    1500. With experiments/racing.yaml that changes nothing (the last stage runs from ρ 0.5 to 1.0 and the
-    mid-loop resets are at full share from 0.25 on); a curriculum with later boundaries would step back.
+    The curriculum's progress ratio ρ = iteration / (train.recipe_iterations or train.iterations) is computed
+    with the fork's configuration: forking a 1500-iteration run into 1650 moves ρ from 0.999 back to 0.909
+    at iteration 1500, where a recipe's stages share the recipe's length.
 
-    A source without checkpoints but with a `policy.pt` (a committed policy folder such as
-    experiments/policies/powerloop-kl03ft8k: the actor alone) is forked by `_fork_actor`: the actor comes
-    from the policy, the critic and the optimiser are new, and the first `critic_warmup` iterations train
-    the critic alone (`SyncFreePPO.hold_actor`) before the actor learns again (default 50). A fork of a
-    checkpoint holds its actor only when `critic_warmup` is given (e.g. after a change of reward weights,
-    whose returns the checkpoint's critic does not know). `critic_warmup_lr` is the rate the held
-    iterations train the critic at (default: the rate the fork starts with, ppo.learning_rate for an actor
-    alone); the actor is released at `learning_rate` (else the source's last). `std_scale` multiplies the
-    action std the fork starts from (each action's): a polish with half the std held its flying time where
-    the same polish with the trained std drifted (the evaluation flies the mean action, without the noise
-    the policy was trained under; docs/RESULTS.md, eighteenth session).
-
-    `new_critic`: keep only the checkpoint's actor (weights, observation normaliser, std) and start a new
-    critic and optimiser, trained alone for `critic_warmup` (≥ 1) iterations first. `require_empty`: the
-    new run directory must be empty (`platform train --fork`); a recipe's stage directory may already hold
-    its executor's files (run.json, worker.log), but no checkpoint.
+    A source without checkpoints but with a `policy.pt` (a committed policy folder: the actor alone) is
+    forked by `_fork_actor`: the actor comes from the policy, the critic and the optimiser are new, and the
+    first `critic_warmup` iterations train the critic alone (`SyncFreePPO.hold_actor`) before the actor
+    learns again (default 50). A fork of a checkpoint holds its actor only when `critic_warmup` is given
+    (e.g. after a change of reward weights, whose returns the checkpoint's critic does not know).
+    `critic_warmup_lr` is the rate the held iterations train the critic at (default: the rate the fork
+    starts with, ppo.learning_rate for an actor alone); the actor is released at `learning_rate` (else the
+    source's last). `std_scale` multiplies the action std the fork starts from (each action's), e.g. 0.5 to
+    polish with less exploration noise around the line the evaluation flies (it flies the mean action).
 
     `learning_rate`, when given, replaces the learning rate the fork goes on with (else the source's
-    last): with ppo.schedule fixed it stays there. A small fixed rate polishes a settled run (docs/RESULTS.md,
-    sixteenth session: 5e-5 for 100 iterations); ppo.learning_rate alone would not do it, since a
-    checkpoint brings its own rate.
+    last): with ppo.schedule fixed it stays there. A small fixed rate (5e-5) polishes a settled run;
+    ppo.learning_rate alone would not do it, since a checkpoint brings its own rate.
     """
     if learning_rate is not None and not learning_rate > 0:
         raise ConfigError(f"--fork-lr must be positive; got {learning_rate}")
@@ -656,9 +646,8 @@ def cpu_has_native_bf16() -> bool:
 def slow_precision_warning(cfg: RaceConfig, *, native_bf16: bool | None = None) -> str | None:
     """The warning for a bfloat16 critic on a CPU without hardware bfloat16, else None.
 
-    Without AVX512-BF16 or AMX, torch emulates bfloat16 products: on an AVX2 host (AMD EPYC, twenty-fifth
-    session) a 6144x42 @ 42x512 @ 512x512 product on one thread took 11.0 s in bfloat16 against 0.22 s in
-    float32, and a 4096-env training ran ~660 env steps/s instead of ~13 300 (docs/PERFORMANCE.md).
+    Without AVX512-BF16 or AMX, torch emulates bfloat16 products: on an AVX2 host a 4096-env training runs
+    about 20 times slower than in float32.
     """
     if cfg.train.device != "cpu" or cfg.ppo.critic_precision != "bfloat16":
         return None

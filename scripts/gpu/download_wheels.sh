@@ -1,14 +1,13 @@
 #!/usr/bin/env bash
-# Rebuild .gpu-wheels/ from scratch, HERE (the CPU machine with network), for the
-# GPU machine's Python (3.12, manylinux x86_64).  See scripts/gpu/README.md.
+# Rebuild .gpu-wheels/ from scratch, on a machine with network access, for a GPU node's Python (3.12,
+# manylinux x86_64) that has none. See scripts/gpu/README.md.
 #
-# Layout produced (all ignored by git through .git/info/exclude):
-#   .gpu-wheels/small/       small wheels, travel with warp.part00 (call 1)
-#   .gpu-wheels/small01/     the two biggest small wheels, travel with warp.part01 (call 2)
-#   .gpu-wheels/warp.part00 warp.part01   the two pieces (split -b 52M) of the warp-lang wheel, repacked
-#                            with LZMA members (scripts/gpu/repack_wheel.py: 101 MiB instead of 142)
-#   .gpu-wheels/warp.sha256  sha256sum lines: the repacked warp wheel + each piece (carry it every call)
-#   .gpu-wheels/warp/        the repacked, unsplit wheel (kept here, never carried)
+# Layout produced (ignored by git through .git/info/exclude):
+#   .gpu-wheels/small/       the small wheels, carried with warp.part00
+#   .gpu-wheels/small01/     the two biggest small wheels, carried with warp.part01
+#   .gpu-wheels/warp.part00 … warp.part02   the warp-lang wheel in three pieces (split -b 48M)
+#   .gpu-wheels/warp.sha256  sha256sum lines: the whole warp wheel and each piece (carry it every time)
+#   .gpu-wheels/warp/        the unsplit wheel (kept here, never carried)
 set -euo pipefail
 cd "$(git rev-parse --show-toplevel)"
 
@@ -36,22 +35,22 @@ dl pyvers==0.2.3 cloudpickle==3.1.3 \
    uvicorn==0.56.0 click==8.4.0 h11==0.16.0 \
    anyio==4.16.0 sniffio==1.3.1 httpx==0.29.0 httpcore==1.0.9 certifi==2026.5.20 idna==3.13
 
-# warp: repack with LZMA (same files), keep it aside, carry it as two 52 MiB pieces.
+# warp: three pieces of at most 48 MiB, each small enough to travel with one group and the repository.
 WHL=$(cd "$W/dl" && ls warp_lang-*.whl)
-python3 scripts/gpu/repack_wheel.py "$W/dl/$WHL" "$W/warp/$WHL"
-rm "$W/dl/$WHL"
-split -b 52M -d "$W/warp/$WHL" "$W/warp.part"
+mv "$W/dl/$WHL" "$W/warp/$WHL"
+split -b 48M -d "$W/warp/$WHL" "$W/warp.part"
 ( cd "$W/warp" && sha256sum "$WHL" ) > "$W/warp.sha256"
 ( cd "$W" && sha256sum warp.part?? ) >> "$W/warp.sha256"
-[ "$(ls "$W"/warp.part?? | wc -l)" -eq 2 ] || { echo "expected 2 warp pieces"; exit 1; }
+[ "$(ls "$W"/warp.part?? | wc -l)" -eq 3 ] || { echo "expected 3 warp pieces"; exit 1; }
 
-# The two biggest (compiled) small wheels travel with part01 (call 1 has the bigger warp piece).
+# The two biggest (compiled) small wheels travel with part01.
 mv "$W"/dl/sqlalchemy-*.whl "$W"/dl/pydantic_core-*.whl "$W/small01/"
 mv "$W"/dl/*.whl "$W/small/"
 rmdir "$W/dl"
 for g in small small01; do ( cd "$W/$g" && sha256sum *.whl > SHA256SUMS ); done
 
-echo "carry groups (MiB, excluding the repo itself):"
+echo "carry groups (MiB, excluding the repository):"
 mib() { du -cb "$@" | tail -1 | awk '{printf "%.1f", $1/1048576}'; }
-echo "  call 1: .gpu-wheels/small .gpu-wheels/warp.part00 .gpu-wheels/warp.sha256   $(mib $W/small $W/warp.part00 $W/warp.sha256)"
-echo "  call 2: .gpu-wheels/small01 .gpu-wheels/warp.part01 .gpu-wheels/warp.sha256 $(mib $W/small01 $W/warp.part01 $W/warp.sha256)"
+echo "  1: .gpu-wheels/small .gpu-wheels/warp.part00 .gpu-wheels/warp.sha256   $(mib $W/small $W/warp.part00 $W/warp.sha256)"
+echo "  2: .gpu-wheels/small01 .gpu-wheels/warp.part01 .gpu-wheels/warp.sha256 $(mib $W/small01 $W/warp.part01 $W/warp.sha256)"
+echo "  3: .gpu-wheels/warp.part02 .gpu-wheels/warp.sha256                     $(mib $W/warp.part02 $W/warp.sha256)"

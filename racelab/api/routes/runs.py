@@ -13,9 +13,10 @@ from fastapi import Path as PathParam
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
-from racelab.config import ConfigError, load_config, resolve
+from racelab.config import ConfigError, RaceConfig, load_config, resolve
 from racelab.runs import STATUSES, Run
 from racelab.sim.track import available_tracks
+from racelab.train.recipe import plan_recipe
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -24,9 +25,10 @@ _DEVICE = re.compile(r"^(cpu|cuda(:\d{1,2})?)$")
 RunId = Annotated[int, PathParam(ge=1, le=2**62, description="Run id.")]
 
 
-def to_public(run: Run) -> RunPublic:
-    """The API view of a run."""
-    return RunPublic(**{k: getattr(run, k) for k in RunPublic.model_fields})
+def to_public(run: Run, children: list[int] | None = None) -> RunPublic:
+    """The API view of a run (`children`: the runs that go on from it, where the caller looked them up)."""
+    fields = {k: getattr(run, k) for k in RunPublic.model_fields if k != "children"}
+    return RunPublic(**fields, children=children or [])
 
 
 def unprocessable(field: list[Any], message: str) -> HTTPException:
@@ -36,13 +38,17 @@ def unprocessable(field: list[Any], message: str) -> HTTPException:
 
 
 def validated_config(body: RunCreate, settings) -> dict:
-    """The experiment with the overrides applied; only known fields within their ranges, plus the API's
-    own limits (track names only, bounded budgets).
+    """The experiment (or recipe) with the overrides applied; only known fields within their ranges, plus the
+    API's own limits (track names only, bounded budgets).
     """
-    path = settings.experiments_dir / f"{body.experiment}.yaml"
+    if body.recipe is not None:
+        folder, name, field = settings.experiments_dir / "recipes", body.recipe, "recipe"
+    else:
+        folder, name, field = settings.experiments_dir, body.experiment, "experiment"
+    path = folder / f"{name}.yaml"
     if not path.is_file():
-        known = sorted(p.stem for p in settings.experiments_dir.glob("*.yaml"))
-        raise unprocessable(["experiment"], f"unknown experiment {body.experiment!r}; known: {', '.join(known)}")
+        known = sorted(p.stem for p in folder.glob("*.yaml"))
+        raise unprocessable([field], f"unknown {field} {name!r}; known: {', '.join(known)}")
     for key, value in body.overrides.items():
         if key == "env.reward.code":  # the API never runs code it received
             raise unprocessable(["overrides", key], "reward programs cannot be submitted through the API")
@@ -64,19 +70,37 @@ def validated_config(body: RunCreate, settings) -> dict:
     if cfg.train.iterations > settings.max_iterations:
         raise unprocessable(["overrides", "train.iterations"], f"at most {settings.max_iterations} through the API")
     cfg.train.seed = body.seed
+    try:
+        for plan in plan_recipe(cfg, origin=f"{field} {name}"):
+            if plan.config.env.num_envs > settings.max_envs:
+                raise unprocessable([field], f"stage {plan.name!r}: at most {settings.max_envs} envs through the API")
+    except ConfigError as exc:
+        raise unprocessable([field], str(exc)) from None
     return cfg.model_dump(mode="json")
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic)
 def create_run(body: RunCreate, store: StoreDep, settings: SettingsDep, _: TokenDep) -> RunPublic:
-    """Queue a run; it starts when a worker claims it."""
+    """Queue a run; it starts when a worker claims it. A recipe queues one run per stage and answers with the
+    first (its `children` lead to the others).
+    """
     config = validated_config(body, settings)
+    device = config["train"]["device"].split(":")[0]
+    if body.recipe is not None:
+        plans = plan_recipe(RaceConfig.model_validate(config), origin=f"recipe {body.recipe}")
+        runs = store.create_recipe(
+            name=body.name or f"{body.recipe}-s{body.seed}", seed=body.seed,
+            experiment=f"experiments/recipes/{body.recipe}.yaml", device=device,
+            evaluation=body.evaluation.model_dump(),
+            stages=[{"name": p.name, "config": p.config.model_dump(mode="json"), "stage": p.record()} for p in plans],
+        )
+        return to_public(runs[0], store.children_of(runs[0].id))
     run = store.create_run(
         name=body.name or f"{body.experiment}-s{body.seed}",
         config=config,
         seed=body.seed,
         experiment=f"experiments/{body.experiment}.yaml",
-        device=config["train"]["device"].split(":")[0],
+        device=device,
         evaluation=body.evaluation.model_dump(),
     )
     return to_public(run)
@@ -104,8 +128,8 @@ def _get(store, run_id: int) -> Run:
 
 @router.get("/{run_id}", response_model=RunPublic)
 def read_run(run_id: RunId, store: StoreDep) -> RunPublic:
-    """Status, timestamps, results and error of one run."""
-    return to_public(_get(store, run_id))
+    """Status, timestamps, results and error of one run, and its lineage (parent, children, stage)."""
+    return to_public(_get(store, run_id), store.children_of(run_id))
 
 
 @router.get("/{run_id}/metrics", response_model=MetricsPublic)
