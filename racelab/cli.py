@@ -455,6 +455,23 @@ def report_ablations(
     typer.echo(f"report written to {path}")
 
 
+@report_app.command("recipes")
+def report_recipes(
+    db: str = typer.Option(None, help="Database URL."),
+    root: list[int] = typer.Option(None, help="Only these recipes (their first stage's run id; repeatable)."),
+    out: Path = typer.Option(None, help="Write the Markdown table here instead of printing it."),
+) -> None:
+    """The recipes in the run store as a Markdown table: stages, lap times, card, commit, wall time."""
+    from racelab.report.recipes import markdown_table, recipe_rows
+
+    table = markdown_table(recipe_rows(_store(db), root_ids=root or None))
+    if out is None:
+        typer.echo(table, nl=False)
+        return
+    out.write_text(table)
+    typer.echo(f"table written to {out}")
+
+
 @report_app.command("study")
 def report_study(
     name: str = typer.Argument(..., help="Study name."),
