@@ -12,6 +12,7 @@ are host-only on a GPU too: those inside an optimizer step (rsl-rl's Adam keeps 
 the host; the CPU's fused Adam reads its learning-rate tensor per parameter, which on CUDA is a kernel
 argument) are reported apart, and a read of a tensor that already lives on the host (e.g. the losses
 after SyncFreePPO's one copy) is still counted, so `host_reads` is an upper bound of the device syncs.
+Measured counts: docs/PERFORMANCE.md (output: docs/artefacts/host-reads-cpu.json).
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ The rollout here is the environment and the algorithm's own per-step work (`act`
 
 Prints, per phase: wall time, GPU kernel time, number of CUDA kernel launches and of host syncs
 (device-to-host copies and stream/device synchronisations), and the top operators by host time.
+Measured counts: docs/PERFORMANCE.md (output on a CPU: docs/artefacts/profile-iteration-cpu.json).
 """
 
 from __future__ import annotations

@@ -6,9 +6,11 @@
 Variants: the Warp task kernels with the mini-batch step replayed from a CUDA graph (`ppo.update:
 cuda_graph`), with the sync-free PPO update (`ppo.update: sync_free`) and with rsl-rl's own update loop
 (`ppo.update: rsl_rl`, the baseline); `--baseline` adds the torch task layer
-of commit b4040c5 with rsl-rl's update (the configuration before both changes); `--bf16-critic` adds the
+of commit b4040c5 (`benchmarks/torch_task_baseline.py`) with rsl-rl's update (neither the task kernels nor
+racelab's update loops); `--bf16-critic` adds the
 sync-free update with `ppo.critic_precision: bfloat16` (the CPU's case: the critic's products are most of
-its iteration); `--only NAME` keeps the variants whose name contains NAME.
+its iteration); `--only NAME` keeps the variants whose name contains NAME. Measured numbers, with card and
+commit: docs/PERFORMANCE.md.
 
 Each variant trains the seed's configuration (experiments/racing.yaml) for `--iterations` iterations with
 the real trainer (racelab.train.trainer.train) and reads its metrics.csv; the first 3 iterations (warm-up,

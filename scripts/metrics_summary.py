@@ -1,4 +1,4 @@
-"""Shrink a run's metrics.csv into the metrics-summary.csv.gz kept in docs/runs/ (the full file is ~1 MiB).
+"""Shrink a run's metrics.csv into the metrics-summary.csv.gz kept in policy folders (the full file is ~1 MiB).
 
 Keeps the columns a training curve is read by (throughput, reward, std, gates, deaths, curriculum stage and
 the in-training evaluations), every iteration, at 5 significant digits, gzipped: ~40 KiB for 1500

@@ -1,4 +1,4 @@
-"""scripts/metrics_summary.py: the shrunken metrics file kept in docs/runs/ (13 columns, 5 digits, gzip)."""
+"""scripts/metrics_summary.py: the shrunken metrics file kept in policy folders (13 columns, 5 digits, gzip)."""
 
 from __future__ import annotations
 
