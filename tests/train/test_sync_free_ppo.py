@@ -255,7 +255,7 @@ def test_training_with_a_bfloat16_critic(tmp_path):
 
 
 def test_a_bfloat16_critic_on_a_cpu_without_hardware_bfloat16_is_warned_about(tmp_path, capsys):
-    """Emulated bfloat16 made a CPU training ~20x slower (twenty-fifth session); `platform train` says so."""
+    """Emulated bfloat16 makes a CPU training ~20x slower (docs/PERFORMANCE.md); `platform train` says so."""
     cfg = tiny("sync_free", 1)
     assert slow_precision_warning(cfg, native_bf16=False) is None  # float32: nothing to say
     cfg.ppo.critic_precision = "bfloat16"
