@@ -3,6 +3,7 @@
 # rate with half the action std (less exploration noise around the line the evaluation flies).
 #   platform train --config experiments/recipes/powerloop-long.yaml --device cuda
 base: ../racing.yaml
+name: powerloop-long
 env:
   curriculum:
     # table III's stages over the explore's first 1500 iterations (ρ × 1500/8750), as the policy was

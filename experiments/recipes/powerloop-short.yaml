@@ -2,6 +2,7 @@
 # with table V's 0.01 at twice the environments.
 #   platform train --config experiments/recipes/powerloop-short.yaml --device cuda
 base: ../racing.yaml
+name: powerloop-short
 train:
   save_interval: 250
   stages:

@@ -3,6 +3,7 @@
 # table V (experiments/racing.yaml).
 #   platform train --config experiments/recipes/seed.yaml --device cuda
 base: ../racing.yaml
+name: seed
 train:
   stages:
     - name: train
