@@ -11,10 +11,12 @@ and writes a reward module on stdout (an LLM client, for instance).
 Each candidate is one run of the run store (study `reward_code`, trial = the candidate's global index,
 `origin` = its round, sample, parents, how it was made and its spec), performed by the Worker like any
 run; the module is the run's `env.reward.code` and `reward.py` in its directory. A candidate whose code
-fails the static or the numeric check (racelab.search.reward_code.check_program), or a proposer that
-fails, is recorded as a failed run with the reason and the search goes on. When a run finishes, its
-reward reflection (racelab.search.reflection) and objective (racelab.search.study.objective_value) are
-added to its results. The best program over all rounds so far is carried forward.
+fails the static or the numeric check (racelab.search.reward_code.check_program: the numeric check runs
+in a process of its own with time and memory limits, so a module that hangs or exhausts memory is refused,
+not fatal), or a proposer that fails, is recorded as a failed run with the reason and the search goes on.
+When a run finishes, its reward reflection (racelab.search.reflection) and objective
+(racelab.search.study.objective_value) are added to its results. The best program over all rounds so far
+is carried forward.
 
 Resumable: the candidates are found again in the run store by (round, sample); rerunning the command
 continues with the missing ones and never trains a finished candidate twice.
@@ -245,8 +247,8 @@ class CodeSearch:
     def _create(self, *, round_: int, sample: int, code: str | None, spec: ProgramSpec | None, how: str,
                 source: str, parents: list[Candidate], error: str | None = None) -> Candidate:
         if error is None:
-            try:
-                check_program(code)
+            try:  # in a separate process with time and memory limits, at the training env count
+                check_program(code, train_envs=self.base.env.num_envs)
             except RewardCodeError as exc:
                 error = f"reward code rejected: {exc}"
         cfg = self.base.model_copy(deep=True)

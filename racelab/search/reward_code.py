@@ -18,9 +18,11 @@ seeded `random.Random` so that a search (and its resumption) draws the same cand
     recombine per family, the term of one parent or the other (uniform crossover)
 
 `check_program` is the gate every program passes before training: the static check
-(racelab.search.reward_check), then loading and the numeric check (every term finite) on a batch of
-synthetic states that includes the degenerate ones a division or a normalisation trips over: hovering
-(zero velocity), sitting on the gate centre, the next gate on top of the target.
+(racelab.search.reward_check), then the numeric check in a separate process (racelab.search.reward_sandbox):
+every term finite on batches of synthetic states (`probe_states`) that include the degenerate and edge ones
+a division or a normalisation trips over (hovering, sitting on the gate centre, the next gate on top of
+the target, saturated actions, crash and pass steps, the first step after a reset), at 256 and at the
+training env count, and a time per call within a multiple of the seed reward's.
 """
 
 from __future__ import annotations
@@ -32,10 +34,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import jinja2
-import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from racelab.search.reward_check import RewardCodeError, check_reward_code
+from racelab.search.reward_check import RewardCodeError
+from racelab.search.reward_sandbox import DEFAULT_TRAIN_ENVS, default_sandbox, probe_states
 
 TEMPLATES = Path(__file__).parent / "templates"
 
@@ -205,51 +207,13 @@ def render_program(spec: ProgramSpec, *, origin: str | None = None) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- the gate
-def probe_states(num_envs: int = 256, *, seed: int = 0):
-    """A batch of synthetic step states for the numeric check: random positions, velocities, attitudes,
-    actions and gates around a track's scale, and the degenerate rows hovering (v = 0, ω = 0), sitting on
-    the target gate's centre, and the next gate on the target.
-    """
-    from racelab.tasks.racing_env import StepTransition
-
-    g = torch.Generator().manual_seed(seed)
-    n = num_envs
-
-    def rand(*shape, scale=1.0):
-        return (torch.rand(*shape, generator=g) * 2 - 1) * scale
-
-    pos = rand(n, 3, scale=6.0)
-    pos[:, 2] = pos[:, 2].abs() * 0.5
-    lin_vel, ang_vel = rand(n, 3, scale=10.0), rand(n, 3, scale=8.0)
-    quat = torch.randn(n, 4, generator=g)
-    quat = quat / quat.norm(dim=1, keepdim=True)
-    gate_pos, next_gate_pos = rand(n, 3, scale=6.0), rand(n, 3, scale=6.0)
-    normal = torch.randn(n, 3, generator=g)
-    normal = normal / normal.norm(dim=1, keepdim=True)
-    actions = rand(n, 4)
-    lin_vel[0], ang_vel[0] = 0.0, 0.0  # hovering
-    pos[1] = gate_pos[1]  # on the gate centre
-    next_gate_pos[2] = gate_pos[2]  # next gate on the target
-    pos[3], lin_vel[3], next_gate_pos[3] = gate_pos[3], 0.0, gate_pos[3]  # all at once
-    quat[4] = torch.tensor([1.0, 0.0, 0.0, 0.0])
-    actions[5] = torch.tensor([-1.0, -1.0, -1.0, -1.0])
-    flags = torch.rand(n, 4, generator=g) < 0.2
-    return StepTransition(
-        passed=flags[:, 0], progress_delta=rand(n, scale=0.3), tight_pair=flags[:, 1], speed=lin_vel.norm(dim=1),
-        action_delta_sq=(rand(n, 4) ** 2).sum(dim=1) * 4, crash=flags[:, 2], entry=flags[:, 3], pos=pos,
-        lin_vel=lin_vel, ang_vel=ang_vel, quat=quat, actions=actions, gate_pos=gate_pos, gate_normal=normal,
-        next_gate_pos=next_gate_pos, gate_local=rand(n, 3, scale=3.0), dt=0.02,
-    )
-
-
-def check_program(source: str) -> list[str]:
-    """Static check, load, numeric check on `probe_states()`; returns the term names or raises
+def check_program(source: str, *, train_envs: int = DEFAULT_TRAIN_ENVS) -> list[str]:
+    """Static check here, then the numeric check in the shared check process (racelab.search.reward_sandbox:
+    finite and the same term names on edge-state batches at 256 and at `train_envs` environments, within
+    the time-per-call limit, under wall-clock and memory limits); returns the term names or raises
     `RewardCodeError` with the reason.
     """
-    from racelab.tasks.reward_program import check_finite, load_reward_program
-
-    check_reward_code(source)
-    return list(check_finite(load_reward_program(source), probe_states()))
+    return default_sandbox().check(source, train_envs=train_envs)
 
 
 # ---------------------------------------------------------------------------------------------- mutation

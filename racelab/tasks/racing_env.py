@@ -12,8 +12,6 @@ c_death on a failure step. Each term is a named function below; per-episode sums
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import torch
 import warp as wp
@@ -23,6 +21,7 @@ from racelab.config import EnvConfig, RandomizationConfig
 from racelab.sim import QuadSim
 from racelab.tasks import task_kernels
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
+from racelab.tasks.transition import StepTransition
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
     from rsl_rl.env import VecEnv
@@ -31,30 +30,6 @@ except ImportError:  # pragma: no cover - rsl-rl-lib is a dependency
 
 #: Gate-pass test of eq. 4: x(t−1) > GATE_X and x(t) ≤ GATE_X in the target gate's frame.
 GATE_X = 0.1
-
-
-@dataclass
-class StepTransition:
-    """What the reward terms see of one policy step. Shapes: (num_envs,) unless noted."""
-
-    passed: torch.Tensor  # bool, the target gate was passed (eq. 4)
-    progress_delta: torch.Tensor  # G(t) − G(t−1) of the active progress measure, before clamping
-    tight_pair: torch.Tensor  # bool, the target (before the pass) is the 2nd gate of a tight pair
-    speed: torch.Tensor  # |v| [m/s]
-    action_delta_sq: torch.Tensor  # ‖a_t − a_{t−1}‖²
-    crash: torch.Tensor  # bool, contact after the warm-up
-    entry: torch.Tensor  # bool, the one-time entry half-plane bonus fires
-    # Filled only for reward programs (racelab.tasks.reward_program), which may read any of these:
-    pos: torch.Tensor | None = None  # (N, 3) world position [m]
-    lin_vel: torch.Tensor | None = None  # (N, 3) world velocity [m/s]
-    ang_vel: torch.Tensor | None = None  # (N, 3) body rates [rad/s]
-    quat: torch.Tensor | None = None  # (N, 4) attitude (w, x, y, z), body → world
-    actions: torch.Tensor | None = None  # (N, 4) this step's actions in [−1, 1]
-    gate_pos: torch.Tensor | None = None  # (N, 3) centre of the target gate (after a pass: the new one)
-    gate_normal: torch.Tensor | None = None  # (N, 3) its normal (pointing toward the approach side)
-    next_gate_pos: torch.Tensor | None = None  # (N, 3) centre of the gate after the target
-    gate_local: torch.Tensor | None = None  # (N, 3) position in the target gate's frame [m]
-    dt: float = 0.02  # policy step [s]
 
 
 def reward_progress(t: StepTransition, *, clip_tight_pair: bool) -> torch.Tensor:
@@ -503,7 +478,11 @@ class RacingEnv(RacingTaskBase, VecEnv):
         return self._obs, reward, dones, extras
 
     def _transition(self) -> StepTransition:
-        """The last step as the reward terms see it (the kernel's outputs; more fields for programs)."""
+        """The last step as the reward terms see it (the kernel's outputs; more fields for programs).
+
+        These are the task's and the simulator's own buffers: the built-in terms only read them, and a reward
+        program (`RewardProgram`) is called with clones of the fields it reads, never with these.
+        """
         sim = self.sim
         t = StepTransition(
             passed=self._passed,

@@ -2,32 +2,78 @@
 
 A program is a module defining `reward_terms(s) -> dict[str, Tensor]`: named, already weighted
 per-environment terms whose sum is the step reward (the death cost still overrides it on a failure step).
-`s` is a `racelab.tasks.racing_env.StepTransition`; the fields a program may read are
+`s` is a `racelab.tasks.transition.StepTransition`; the fields a program may read are
 `racelab.search.reward_check.STATE_FIELDS`. Every program is checked statically first (no imports, no
-loops, whitelisted names only) and then run with a namespace holding nothing but `torch`, `math` and
-four builtins, so the check is the only way in.
+loops, no writes, whitelisted names only) and then run with a namespace holding nothing but `torch`, `math`
+and four builtins, so the check is the only way in.
+
+A program never sees the caller's tensors: `RewardProgram` hands it a fresh state holding clones of the
+fields it reads (found in its syntax tree), so even code that got past the checker cannot change the
+simulator or the task's buffers; lap times, gate passes, crashes and deaths come only from the task kernels.
 """
 
 from __future__ import annotations
 
+import ast
 import math
 from collections.abc import Callable
+from types import SimpleNamespace
 
 import torch
 
-from racelab.search.reward_check import ENTRY, RewardCodeError, check_reward_code
+from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError, check_reward_code
 
 RewardFunction = Callable[[object], dict[str, torch.Tensor]]
 
 _SAFE_BUILTINS = {"abs": abs, "min": min, "max": max, "float": float}
 
 
-def load_reward_program(source: str, filename: str = "<reward program>") -> RewardFunction:
-    """Check `source` and return its `reward_terms` function; raises `RewardCodeError` naming the line."""
+class RewardProgram:
+    """A loaded program: calling it with a step state runs `reward_terms` on a copy of that state.
+
+    Copies, not read-only views: torch has no tensor a callee cannot write (`inference_mode` tensors and
+    `requires_grad` leaves can still be changed in place, `.data` and `out=` get around flags), while a
+    clone of each field the program reads is exact, cannot alias the simulator's or the task's buffers,
+    and costs a few (num_envs × ≤ 4) copies per step, next to nothing beside the simulation.
+
+    Attributes:
+        fn: The module's `reward_terms`.
+        fields: The state fields the program reads (`s.<field>` in its source); only these are copied.
+    """
+
+    def __init__(self, fn: RewardFunction, fields: frozenset[str] = STATE_FIELDS) -> None:
+        self.fn = fn
+        self.fields = frozenset(fields) & STATE_FIELDS
+
+    def state_copy(self, s) -> SimpleNamespace:
+        """The fields of `s` the program reads, cloned (tensors) or copied (the step `dt`)."""
+        out = SimpleNamespace()
+        for name in self.fields:
+            value = getattr(s, name, None)
+            setattr(out, name, value.clone() if isinstance(value, torch.Tensor) else value)
+        return out
+
+    def __call__(self, s) -> dict[str, torch.Tensor]:
+        """The program's terms for the step state `s` (which it cannot change)."""
+        return self.fn(self.state_copy(s))
+
+
+def fields_read(tree: ast.AST) -> frozenset[str]:
+    """The state fields a checked program reads: every `s.<field>`."""
+    return frozenset(n.attr for n in ast.walk(tree) if isinstance(n, ast.Attribute) and isinstance(n.value, ast.Name)
+                     and n.value.id == "s" and n.attr in STATE_FIELDS)
+
+
+def load_reward_program(source: str, filename: str = "<reward program>") -> RewardProgram:
+    """Check `source` and return its program; raises `RewardCodeError` naming the line."""
     tree = check_reward_code(source)
     namespace: dict[str, object] = {"__builtins__": dict(_SAFE_BUILTINS), "torch": torch, "math": math}
-    exec(compile(tree, filename, "exec"), namespace)  # noqa: S102 - the AST passed the whitelist check
-    return namespace[ENTRY]  # type: ignore[return-value]
+    try:
+        code = compile(tree, filename, "exec")
+    except Exception as exc:  # noqa: BLE001 - the checker compiled it already; any failure is a rejection
+        raise RewardCodeError(f"line 1: the compiler gave up ({type(exc).__name__})") from None
+    exec(code, namespace)  # noqa: S102 - the AST passed the whitelist check; it only defines the function
+    return RewardProgram(namespace[ENTRY], fields_read(tree))  # type: ignore[arg-type]
 
 
 def evaluate_program(fn: RewardFunction, s) -> dict[str, torch.Tensor]:
@@ -38,7 +84,7 @@ def evaluate_program(fn: RewardFunction, s) -> dict[str, torch.Tensor]:
     try:
         terms = fn(s)
     except Exception as exc:  # the program's own error, reported with its type
-        raise RewardCodeError(f"reward_terms raised {type(exc).__name__}: {exc}") from None
+        raise RewardCodeError(f"reward_terms raised {type(exc).__name__}: {str(exc)[:500]}") from None
     if not isinstance(terms, dict) or not terms:
         raise RewardCodeError("reward_terms must return a non-empty dict of name -> tensor")
     out = {}
@@ -48,9 +94,14 @@ def evaluate_program(fn: RewardFunction, s) -> dict[str, torch.Tensor]:
         if name == "death":
             raise RewardCodeError("term name 'death' is reserved for the death cost")
         if isinstance(value, int | float):
-            value = torch.full((num_envs,), float(value), device=device)
+            try:
+                value = torch.full((num_envs,), float(value), device=device)
+            except OverflowError:
+                raise RewardCodeError(f"term {name!r} is a number too large for a float") from None
         if not isinstance(value, torch.Tensor):
             raise RewardCodeError(f"term {name!r} is a {type(value).__name__}, not a tensor")
+        if value.is_complex():
+            raise RewardCodeError(f"term {name!r} is complex")
         value = value.float()
         if value.dim() == 0:
             value = value.expand(num_envs)

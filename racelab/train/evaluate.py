@@ -9,7 +9,9 @@
   The ranges are table IV's whatever the run trained with (`protocol_env_config`), so that a policy
   trained on narrower ranges is not graded on them.
 
-Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 fired).
+Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 fired). Lap times, gate
+passes and deaths come from the task kernels only: the evaluation environment has no reward program (a
+run's `env.reward.code` is never loaded or run here; rewards play no part in timing laps).
 """
 
 from __future__ import annotations
@@ -207,10 +209,13 @@ def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
 def protocol_env_config(env: EnvConfig, protocol: Protocol, num_envs: int) -> EnvConfig:
     """The run's task configuration as `protocol` flies it: `num_envs` environments, dynamics nominal
     (flying, race) or drawn from table IV's ranges (robust: REFERENCE §7, not the run's own
-    env.randomization, which a fine-tune may have narrowed), and no wrong-way termination.
+    env.randomization, which a fine-tune may have narrowed), no wrong-way termination, and no reward
+    program (`reward.code`): an evaluation never runs the run's reward code, and its built-in reward is
+    computed but unused.
     """
     env_cfg = env.model_copy(deep=True)
     env_cfg.num_envs = num_envs
+    env_cfg.reward.code = None
     env_cfg.randomization = RandomizationConfig(enabled=protocol == "robust")
     env_cfg.termination.wrong_way = False  # a training aid, not part of the race rules
     return env_cfg
