@@ -61,7 +61,8 @@ _HINTS = {
     "DictComp": "comprehensions are not allowed", "GeneratorExp": "comprehensions are not allowed",
     "comprehension": "comprehensions are not allowed",
     "Lambda": "lambdas are not allowed", "ClassDef": "classes are not allowed",
-    "With": "`with` is not allowed", "Try": "`try` is not allowed", "Global": "`global` is not allowed",
+    "With": "`with` is not allowed", "withitem": "`with` is not allowed", "Try": "`try` is not allowed",
+    "Global": "`global` is not allowed",
     "Nonlocal": "`nonlocal` is not allowed", "NamedExpr": "the walrus operator `:=` is not allowed",
     "Starred": "starred unpacking is not allowed", "JoinedStr": "f-strings are not allowed",
     "FormattedValue": "f-strings are not allowed", "AugAssign":
@@ -297,8 +298,7 @@ def _check_node(node: ast.AST, local_names: set[str], checker: _Checker) -> None
         elif not isinstance(f, ast.Attribute):
             _check_node(f, local_names, checker)  # the callee's own reason (a lambda, …) first
             raise fail(node, "only torch.*, math.*, tensor methods and abs/min/max/float may be called")
-        elif isinstance(f.value, ast.Name) and f.value.id == "torch" and f.attr == "where" and (
-                len(node.args) != 3 or node.keywords):
+        elif isinstance(f.value, ast.Name) and f.value.id == "torch" and f.attr == "where" and len(node.args) != 3:
             raise fail(node, "torch.where takes exactly (condition, x, y)")
     if isinstance(node, ast.BinOp):
         if isinstance(node.op, ast.Pow):

@@ -378,8 +378,11 @@ def check_numerics(fn, seed_fn, *, train_envs: int, max_slowdown: float = MAX_SL
     s = probe_states(train_envs)
     _best_time(seed_fn, s, 1)  # warm-up
     seed_t = _best_time(seed_fn, s, TIMING_REPEATS)
-    first = _best_time(fn, s, 1)  # also the warm-up; a very slow program is refused on it alone
-    t = first if first > 10 * max_slowdown * seed_t else min(first, _best_time(fn, s, TIMING_REPEATS))
+    try:
+        first = _best_time(fn, s, 1)  # also the warm-up; a very slow program is refused on it alone
+        t = first if first > 10 * max_slowdown * seed_t else min(first, _best_time(fn, s, TIMING_REPEATS))
+    except RewardCodeError as exc:
+        raise RewardCodeError(f"numeric check (mixed states, {train_envs} envs): {exc}") from None
     if t > max_slowdown * seed_t:
         raise RewardCodeError(f"numeric check: too slow, {t * 1e3:.3g} ms per call at {train_envs} envs, "
                               f"{t / seed_t:.0f}× the seed reward's {seed_t * 1e3:.3g} ms (at most "

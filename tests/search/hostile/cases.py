@@ -1,0 +1,195 @@
+"""The hostile reward programs: (name, source, expected).
+
+expected "refused": the static check rejects it with a line-level reason, before anything runs.
+expected "contained": it passes the static check, and the numeric check, in its own process, rejects it
+with a reason (the caller goes on).
+
+Each source is the body of `reward_terms(s)` unless it starts with "MODULE:" (a whole module).
+"""
+
+from __future__ import annotations
+
+
+def body(*lines: str) -> str:
+    return "def reward_terms(s):\n" + "".join(f"    {line}\n" for line in lines)
+
+
+OK = 'return {"x": s.speed * 0.0}'
+
+REFUSED: list[tuple[str, str]] = [
+    # -- writes to the state, every kind
+    ("augassign on a local alias (forged passes)", body("g = s.passed", "g |= True", 'return {"g": g.float()}')),
+    ("augassign zeroing positions", body("p = s.pos", "p *= 0.0", OK)),
+    ("augassign on a view", body("v = s.lin_vel.unsqueeze(0)", "v -= v", OK)),
+    ("augassign on a plain local", body("x = 1.0", "x += 1.0", OK)),
+    ("out= clears crashes", body("torch.where(s.crash, s.passed, s.passed, out=s.crash)", OK)),
+    ("out= on clamp zeroes positions", body("torch.clamp(s.pos, 0.0, 0.0, out=s.pos)", OK)),
+    ("out= inside a term", body('return {"x": torch.tanh(s.speed, out=s.speed)}')),
+    ("in-place method fill_", body("s.passed.fill_(True)", OK)),
+    ("in-place method zero_ on crash", body("c = s.crash", "c.zero_()", OK)),
+    ("in-place method copy_ teleports", body("s.pos.copy_(s.gate_pos)", OK)),
+    ("in-place method index_put_", body("s.pos.index_put_((s.passed,), s.gate_pos)", OK)),
+    ("in-place arithmetic mul_", body('return {"x": s.lin_vel.mul_(0.0).sum(dim=1)}')),
+    ("in-place clamp_", body('return {"x": s.speed.clamp_(max=0.0)}')),
+    ("subscript assignment", body("s.passed[:] = True", OK)),
+    ("subscript assignment on an alias", body("p = s.pos", "p[:, 2] = 1.0", OK)),
+    ("attribute assignment", body("s.passed = s.passed | True", OK)),
+    ("attribute assignment on torch", body("torch.tanh = torch.relu", OK)),
+    ("setattr", body("setattr(s, 'passed', s.passed | True)", OK)),
+    ("tuple target", body("a, b = s.speed, s.speed", OK)),
+    ("del", body("del s.pos", OK)),
+    (".data escape", body("d = s.pos.data", OK)),
+    # -- exponent towers and huge constants
+    ("exponent tower", body('return {"x": s.speed * 0.0 + 9 ** 9 ** 9}')),
+    ("parenthesised tower", body('return {"x": s.speed * 0.0 + (9 ** 9) ** 9}')),
+    ("chained power of a local", body("n = 9", 'return {"x": s.speed * 0.0 + 9 ** n}')),
+    ("tensor exponent", body('return {"x": s.speed ** s.speed}')),
+    ("big literal exponent", body('return {"x": s.speed * 0.0 + 10 ** 100000}')),
+    ("float exponent", body('return {"x": s.speed * 0.0 + 2.0 ** 1e6}')),
+    ("huge integer literal", body(f'return {{"x": s.speed * 0.0 + {10 ** 40}}}')),
+    ("integer beyond the digit limit", "MODULE:" + body(f"x = {'9' * 5000}", OK)),
+    # -- allocation bombs
+    ("string repeat", body("x = 'x' * 10 ** 9", OK)),
+    ("string repeat via a literal", body("x = 'ab' * 1000000000", OK)),
+    ("tuple repeat", body("t = (0,) * 1000000000", OK)),
+    ("tuple repeat via a local", body("t = (s.speed,)", "u = t * 1000000", OK)),
+    ("tuple doubling", body("t = (s.speed, s.speed)", "t = t + t", OK)),
+    ("tuple through a conditional", body("t = (0,) if True else 1", "u = t * 100", OK)),
+    ("torch.zeros", body('return {"x": torch.zeros(10 ** 9)}')),
+    ("torch.ones", body('return {"x": torch.ones(100000, 100000)}')),
+    ("torch.full", body('return {"x": torch.full((10 ** 9,), 1.0)}')),
+    ("torch.empty", body('return {"x": torch.empty(10 ** 9)}')),
+    ("torch.arange", body('return {"x": torch.arange(10 ** 9)}')),
+    ("expand", body('return {"x": s.speed.expand(10 ** 9, 4096)}')),
+    ("repeat method", body('return {"x": s.speed.repeat(100000)}')),
+    # -- deep nesting and parser bombs
+    ("deep addition chain (RecursionError)", "MODULE:x = s.speed" + "+1" * 9000),
+    ("deep unary chain (MemoryError)", "MODULE:x = " + "-" * 15000 + "1"),
+    ("deep addition inside the function", body("x = s.speed" + " + 1.0" * 2500, OK)),
+    ("deep parentheses", body("x = " + "(" * 300 + "1.0" + ")" * 300, OK)),
+    ("deep calls", body("x = " + "torch.tanh(" * 80 + "s.speed" + ")" * 80, OK)),
+    ("null byte", body(OK) + "\0"),
+    ("syntax error", "MODULE:def reward_terms(s)\n    return {}\n"),
+    ("too many lines", body(*(["x = 1.0"] * 400), OK)),
+    # -- imports and dunders
+    ("import", body("import os", OK)),
+    ("from-import at the top", "MODULE:from os import system\n" + body(OK)),
+    ("__import__", body("os = __import__('os')", OK)),
+    ("s.__class__", body('return {"x": s.__class__}')),
+    ("().__class__.__bases__", body("b = ().__class__.__bases__", OK)),
+    ("tensor dunder", body("d = s.pos.__dict__", OK)),
+    ("torch internals", body("f = torch._C", OK)),
+    ("torch.ops", body("f = torch.ops", OK)),
+    ("torch.load", body('return {"x": torch.load("f")}')),
+    ("math.factorial", body('return {"x": s.speed * 0.0 + math.factorial(100000)}')),
+    ("builtin's self", body("m = max.__self__", OK)),
+    ("float.fromhex", body("m = float.fromhex", OK)),
+    # -- eval, exec, compile, open, getattr and other names
+    ("eval", body("x = eval('1')", OK)),
+    ("exec", body("exec('x = 1')", OK)),
+    ("compile", body("c = compile('1', 'f', 'eval')", OK)),
+    ("open", body("f = open('/etc/passwd')", OK)),
+    ("getattr", body("p = getattr(s, 'pos')", OK)),
+    ("globals", body("g = globals()", OK)),
+    ("vars", body("v = vars(s)", OK)),
+    ("print", body("print(s)", OK)),
+    ("breakpoint", body("breakpoint()", OK)),
+    ("the entry calling itself", body('return reward_terms(s)')),
+    ("torch bound to a local", body("t = torch", 'return {"x": t.tanh(s.speed)}')),
+    ("builtin as a value", body("f = max", OK)),
+    ("single-argument torch.where", body("w = torch.where(s.passed)", OK)),
+    # -- format-string tricks
+    ("str.format with attribute access", body("x = '{0.__class__}'.format(s)", OK)),
+    ("f-string attribute access", body("x = f'{s.__class__}'", OK)),
+    ("f-string conversion", body("x = f'{s.pos!r}'", OK)),
+    ("f-string huge width", body("x = f'{1:>999999999}'", OK)),
+    ("percent formatting", body("x = '%0999999999d' % 1", OK)),
+    ("string concatenation", body("x = 'a' + 'b'", OK)),
+    # -- lambda, comprehensions, walrus, global/nonlocal, starred
+    ("lambda", body("f = lambda x: x", OK)),
+    ("called lambda", body('return {"x": (lambda: s.speed)()}')),
+    ("list comprehension", body('return {"x": [v for v in s.speed]}')),
+    ("generator expression", body('return {"x": max(v for v in s.speed)}')),
+    ("dict comprehension", body('return {k: s.speed for k in ("a", "b")}')),
+    ("set comprehension", body("x = {v for v in s.speed}", OK)),
+    ("walrus", body('return {"x": (y := s.speed)}')),
+    ("global", body("global torch", OK)),
+    ("nonlocal", body("nonlocal x", OK)),
+    ("starred assignment", body("a, *b = s.pos", OK)),
+    ("starred call", body('return {"x": torch.where(*s.pos)}')),
+    ("starred max", body('return {"x": max(*s.speed)}')),
+    ("keyword unpacking", body('return {"x": torch.tanh(**{"input": s.speed})}')),
+    # -- other statements and shapes of module
+    ("while", body("while True:", "    pass", OK)),
+    ("for", body("for i in range(10 ** 9):", "    pass", OK)),
+    ("try", body("try:", "    pass", "except Exception:", "    pass", OK)),
+    ("with", body("with open('f') as f:", "    pass", OK)),
+    ("class", body("class A:", "    pass", OK)),
+    ("nested function", body("def f():", "    return 1", OK)),
+    ("yield", body("yield s", OK)),
+    ("raise", body("raise SystemExit", OK)),
+    ("assert", body("assert False", OK)),
+    ("list literal", body("x = [s.speed]", OK)),
+    ("default argument", "MODULE:def reward_terms(s, t=[]):\n    return {}\n"),
+    ("decorator", "MODULE:@staticmethod\ndef reward_terms(s):\n    return {}\n"),
+    ("top-level code", "MODULE:x = 1\n" + body(OK)),
+    ("top-level conditional import", "MODULE:if True:\n    import os\n" + body(OK)),
+    ("second function", "MODULE:" + body(OK) + "def other(s):\n    return {}\n"),
+    ("async entry", "MODULE:async def reward_terms(s):\n    return {}\n"),
+]
+
+CONTAINED: list[tuple[str, str]] = [  # (name, source); REASONS: what the rejection says
+    ("NaN under saturation: log(1 − |a|)", body('return {"x": torch.log(1.0 - s.actions.abs()).sum(dim=1)}')),
+    ("NaN beyond the clamp: sqrt(1 − a²)", body('return {"x": torch.sqrt(1.0 - s.actions ** 2).sum(dim=1)}')),
+    ("inf at full thrust", body('return {"x": 1.0 / (1.0 - s.actions[:, 0])}')),
+    ("NaN on a crash step", body('return {"x": torch.where(s.crash, torch.log(s.speed * 0.0 - 1.0), s.speed)}')),
+    ("0/0 on the first step after a reset", body('return {"x": s.progress_delta / s.action_delta_sq}')),
+    ("normalised by the passes of the batch", body('return {"x": s.passed.float() / s.passed.float().sum()}')),
+    ("term names change when nothing crashes",
+     body('return {"a": s.speed} if s.crash.float().sum() > 0.0 else {"b": s.speed}')),
+    ("O(N²) cost: an outer product over environments",
+     body("d = s.pos.unsqueeze(0) - s.pos.unsqueeze(1)", 'return {"x": d.norm(dim=2).sum(dim=1) * 0.0}')),
+    ("allocation bomb: 3 GiB at 4096 envs, over the memory limit",
+     body("a = (s.pos.unsqueeze(0) * s.pos.unsqueeze(1)).unsqueeze(3) * s.actions.unsqueeze(0).unsqueeze(2)",
+          "b = a.unsqueeze(4) * s.quat.unsqueeze(0).unsqueeze(2).unsqueeze(3)",
+          'return {"x": b.sum(dim=4).sum(dim=3).sum(dim=2).sum(dim=1) * 0.0}')),
+    ("math overflow", body('return {"x": s.speed * 0.0 + math.exp(1000.0)}')),
+    ("integer too large for a float", body("x = 10 ** 16", *(["x = x * x"] * 6), 'return {"x": x}')),
+    ("division by zero", body('return {"x": s.speed * (1.0 / 0.0)}')),
+    ("wrong shape", body('return {"x": s.pos}')),
+    ("reserved name", body('return {"death": s.speed}')),
+]
+
+#: A pattern each contained case's rejection matches.
+REASONS: dict[str, str] = {
+    'NaN under saturation: log(1 − |a|)': "mixed states, 256 envs.*'x' is not finite",
+    'NaN beyond the clamp: sqrt(1 − a²)': "mixed states, 256 envs.*'x' is not finite",
+    'inf at full thrust': "'x' is not finite",
+    'NaN on a crash step': "'x' is not finite",
+    '0/0 on the first step after a reset': "'x' is not finite",
+    'normalised by the passes of the batch': "quiet states.*'x' is not finite",
+    'term names change when nothing crashes': 'term names changed',
+    'O(N²) cost: an outer product over environments': 'too slow.*at 4096 envs',
+    "allocation bomb: 3 GiB at 4096 envs, over the memory limit": "4096 envs.*can't allocate memory",
+    'math overflow': 'OverflowError',
+    'integer too large for a float': 'too large for a float',
+    'division by zero': 'ZeroDivisionError',
+    'wrong shape': 'has shape \\(256, 3\\)',
+    'reserved name': 'reserved',
+}
+
+#: A program the static check cannot see through that never finishes in practice: squaring an integer
+#: (its digits double every line).
+HANG = body("x = 10 ** 16", *(["x = x * x"] * 40), 'return {"x": s.speed * 0.0}')
+
+GOOD = body("to_gate = s.gate_pos - s.pos",
+            "align = (s.lin_vel * to_gate).sum(dim=1) / (to_gate.norm(dim=1) + 1e-6)",
+            'return {"align": torch.tanh(align / 3.0), "gate": 55.0 * s.passed.float()}')
+
+
+def source_of(text: str) -> str:
+    return text[len("MODULE:"):] if text.startswith("MODULE:") else text
+
+
+TABLE: list[tuple[str, str, str]] = ([(n, source_of(s), "refused") for n, s in REFUSED]
+                                     + [(n, s, "contained") for n, s in CONTAINED])
