@@ -42,7 +42,7 @@ MAX_LINES = 200
 MAX_STRING = 64
 #: Deepest nesting of the syntax tree (the templates reach about 15; the compiler recurses per level).
 MAX_DEPTH = 64
-#: Largest |exponent| of `**`; the exponent must be a numeric literal.
+#: Largest |exponent| of `**`; the exponent must be a numeric literal (or +, −, ×, ÷ of two, as `1 / 3`).
 MAX_EXPONENT = 16
 #: Largest |integer literal|.
 MAX_INT = 2**31
@@ -214,12 +214,38 @@ def _string_allowed(node: ast.Constant, checker: _Checker) -> bool:
     return False
 
 
-def _small_number(node: ast.AST) -> bool:
-    """A numeric literal (possibly signed) of magnitude at most MAX_EXPONENT."""
+def _literal_value(node: ast.AST, depth: int = 0) -> float | None:
+    """The value of a numeric literal, a signed one or +, −, ×, ÷ of two such (`1 / 3`), each of magnitude
+    at most MAX_EXPONENT; None for anything else (names, calls, powers, larger numbers).
+    """
+    if depth > 3:
+        return None
+    if isinstance(node, ast.Constant):
+        v = node.value
+        ok = isinstance(v, int | float) and not isinstance(v, bool) and abs(v) <= MAX_EXPONENT
+        return float(v) if ok else None
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
-        node = node.operand
-    return (isinstance(node, ast.Constant) and isinstance(node.value, int | float) and not isinstance(node.value, bool)
-            and abs(node.value) <= MAX_EXPONENT)
+        v = _literal_value(node.operand, depth + 1)
+        return None if v is None else (-v if isinstance(node.op, ast.USub) else v)
+    if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Add | ast.Sub | ast.Mult | ast.Div):
+        a, b = _literal_value(node.left, depth + 1), _literal_value(node.right, depth + 1)
+        if a is None or b is None or (isinstance(node.op, ast.Div) and b == 0.0):
+            return None
+        if isinstance(node.op, ast.Add):
+            v = a + b
+        elif isinstance(node.op, ast.Sub):
+            v = a - b
+        elif isinstance(node.op, ast.Mult):
+            v = a * b
+        else:
+            v = a / b
+        return v if abs(v) <= MAX_EXPONENT else None
+    return None
+
+
+def _small_number(node: ast.AST) -> bool:
+    """A numeric literal expression of magnitude at most MAX_EXPONENT (see `_literal_value`)."""
+    return _literal_value(node) is not None
 
 
 def _check_node(node: ast.AST, local_names: set[str], checker: _Checker) -> None:
