@@ -5,6 +5,9 @@ case that runs unrefused fails the test.
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
 import time
 
 import pytest
@@ -76,3 +79,14 @@ def test_a_hang_returns_within_the_limit_and_the_next_check_works():
         assert sb._proc is None  # killed
         assert sb.check(GOOD, train_envs=256) == ["align", "gate"]  # a fresh process serves the next one
         assert sb.starts == 2
+        # Ctrl-C during a hanging check reaches the caller at once, and the computing process is killed.
+        pid = sb._proc.pid
+        timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
+        timer.start()
+        t0 = time.monotonic()
+        with pytest.raises(KeyboardInterrupt):
+            sb.check(HANG, train_envs=256)
+        timer.join()
+        assert time.monotonic() - t0 < limit and sb._proc is None
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
