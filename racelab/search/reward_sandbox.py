@@ -227,7 +227,8 @@ class RewardSandbox:
     def _stderr_tail(self, n: int = 1500) -> str:
         if self._stderr is None:
             return ""
-        self._stderr.seek(0)
+        size = self._stderr.seek(0, os.SEEK_END)
+        self._stderr.seek(max(0, size - 4 * n))
         return self._stderr.read().decode(errors="replace").strip()[-n:]
 
     def _read(self, deadline: float) -> tuple[str, dict]:
@@ -261,7 +262,8 @@ class RewardSandbox:
     # -------------------------------------------------------------------------- the check
     def check(self, source: str, *, train_envs: int = DEFAULT_TRAIN_ENVS) -> list[str]:
         """The static check here, then the numeric check in the check process; returns the term names or
-        raises `RewardCodeError` with the reason (a timeout and a dead check process included).
+        raises `RewardCodeError` with the reason (a timeout and a dead check process included). Raises
+        `SandboxError` only when the check process cannot be started at all.
         """
         check_reward_code(source)  # bounded: it cannot hang or crash this process
         request = {"source": source, "train_envs": int(train_envs), "max_slowdown": self.max_slowdown,

@@ -90,3 +90,11 @@ def test_a_hang_returns_within_the_limit_and_the_next_check_works():
         assert time.monotonic() - t0 < limit and sb._proc is None
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
+        # A check process that dies under a program (a crash of the interpreter, the kernel's OOM killer)
+        # is a rejection naming the signal.
+        sb.check(GOOD, train_envs=256)
+        killer = threading.Timer(0.5, sb._proc.kill)
+        killer.start()
+        with pytest.raises(RewardCodeError, match=r"check process died \(signal 9\)"):
+            sb.check(HANG, train_envs=256)
+        killer.join()
