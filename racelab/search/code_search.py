@@ -188,8 +188,8 @@ def proposer_payload(study: str, round_: int, sample: int, best: Candidate | Non
                      "per-environment float tensors (already weighted; their sum is the step reward). No imports; "
                      "`torch` and `math` are in scope. Read only these fields of s, and only read them: no `x += …`, "
                      "`out=`, in-place methods (`add_`, …) or item/attribute assignment; exponents are numeric "
-                     "literals of at most 16; the cost per call must grow with the number of environments, "
-                     "not faster."),
+                     "literals of at most 16; the cost of a call may grow at most linearly with the number of "
+                     "environments."),
         "state_fields": sorted(STATE_FIELDS),
         "best": {
             **(_summary(best) if best else {"run_id": None, "objective": None}),
