@@ -306,6 +306,33 @@ def eval_policy(
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
 
 
+@app.command("export")
+def export_policy(
+    run: str = typer.Argument(..., help="A run id of the store (--db), a training folder with recipe.json (its "
+                              "last stage) or a run directory."),
+    to: Path = typer.Option(..., "--to", help="The policy folder to write (new or empty)."),
+    db: str = typer.Option(None, help="Run store URL (default: a training folder's own, else $RACELAB_DB_URL or "
+                           "runs/racelab.db)."),
+    protocols: str = typer.Option("flying,race,robust", help="Protocols eval.json flies the policy by, on the "
+                                  "CPU (robust: 1000 envs, about a minute)."),
+    robust_envs: int = typer.Option(None, min=1, help="Environments of the robust protocol (default 1000)."),
+) -> None:
+    """Write a policy folder: policy.pt, policy.onnx (checked against it), config.yaml, lineage.json, eval.json,
+    the metrics summary and the training curve.
+    """
+    from racelab.config import ConfigError
+    from racelab.report.policy_folder import export_policy_folder
+    from racelab.train.onnx_policy import OnnxMismatch
+
+    chosen = tuple(p.strip() for p in protocols.split(",") if p.strip())
+    try:
+        export_policy_folder(run, to, db=db, protocols=chosen, robust_envs=robust_envs, log=typer.echo)
+    except OnnxMismatch as exc:
+        _fail(f"{exc}; no folder written")
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+        _fail(str(exc))
+
+
 runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
 app.add_typer(runs_app, name="runs")
 

@@ -140,10 +140,15 @@ def _column_means(rows: torch.Tensor, width: int) -> list[float | None]:
 class _Policy:
     """A TorchScript actor (observation normaliser included): 36-D policy observation → 4 actions; or the
     actor of an rsl-rl checkpoint (model_<k>.pt), made into the same TorchScript as `platform train`
-    exports (`checkpoint_actor`).
+    exports (`checkpoint_actor`); or a policy.onnx of `platform export` (the same contract, onnxruntime).
     """
 
     def __init__(self, path: Path, device: torch.device, cfg: RaceConfig) -> None:
+        if path.suffix == ".onnx":  # the ONNX export of such an actor, run by onnxruntime on the CPU
+            from racelab.train.onnx_policy import OnnxPolicy
+
+            self.module = OnnxPolicy(path, device)
+            return
         try:
             self.module = torch.jit.load(str(path), map_location=device)
         except RuntimeError:  # not TorchScript: a training checkpoint?
@@ -151,6 +156,8 @@ class _Policy:
         self.module.eval()
 
     def __call__(self, obs) -> torch.Tensor:
+        if not isinstance(self.module, torch.nn.Module):
+            return self.module(obs)
         with torch.inference_mode():
             return self.module(obs["policy"])
 
@@ -189,17 +196,21 @@ def checkpoint_actor(path: str | Path, cfg: RaceConfig) -> torch.jit.ScriptModul
 
 
 def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
-    """PATH is a run directory / policy folder (policy.pt + config.yaml) or a policy file (config.yaml beside
-    it, else the defaults).
+    """PATH is a run directory / policy folder (policy.pt + config.yaml; a folder with policy.onnx alone
+    flies that) or a policy file: TorchScript .pt, a training checkpoint or an ONNX export .onnx
+    (config.yaml beside it, else the defaults).
     """
     path = Path(path)
     if path.is_dir():
         policy = path / "policy.pt"
+        if not policy.is_file() and (path / "policy.onnx").is_file():
+            policy = path / "policy.onnx"
         config = path / "config.yaml"
     else:
         policy, config = path, path.parent / "config.yaml"
     if not policy.is_file():
-        raise FileNotFoundError(f"no policy at {policy} (expected a run directory with policy.pt or a .pt file)")
+        raise FileNotFoundError(f"no policy at {policy} (expected a run directory or policy folder with "
+                                "policy.pt, a .pt file or a policy .onnx file)")
     cfg = load_config(config) if config.is_file() else RaceConfig()
     return policy, cfg
 

@@ -1,0 +1,105 @@
+"""The metrics summary a policy folder keeps (metrics-summary.csv.gz): a run's metrics.csv shrunk to the
+columns a training curve is read by (throughput, reward, std, gates, deaths, curriculum stage and the
+in-training evaluations), every iteration, at 5 significant digits, gzipped: ~40 KiB for 1500 iterations
+where the full file is ~1 MiB. `racelab.report.training_curve` plots either file.
+
+A recipe's whole curve is its last stage's metrics.csv (each stage starts from a copy of its parent's);
+`chain_rows` also joins runs whose files do not repeat the rows before them (a fork of a copied checkpoint).
+
+Usage: python -m racelab.report.metrics_summary RUN/metrics.csv OUT/metrics-summary.csv.gz
+"""
+
+from __future__ import annotations
+
+import csv
+import gzip
+import io
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+COLUMNS = (
+    "iteration", "wall_s", "steps_per_s", "mean_reward", "mean_episode_length", "learning_rate", "action_std",
+    "Episode/gates_passed", "Episode/death_rate", "Curriculum/stage", "Eval/three_lap_time_s",
+    "Eval/success_rate", "Eval/objective",
+)
+SUMMARY_FILE = "metrics-summary.csv.gz"
+
+
+def short(value: str) -> str:
+    """A number at 5 significant digits; text and empty cells as they are."""
+    try:
+        number = float(value)
+    except ValueError:
+        return value
+    return f"{number:.5g}"
+
+
+def read_rows(metrics: str | Path) -> list[dict[str, str]]:
+    """The rows of a racelab metrics.csv (or a gzipped one), one dict per row, in file order."""
+    metrics = Path(metrics)
+    opener = gzip.open if metrics.suffix == ".gz" else open
+    with opener(metrics, "rt", newline="") as f:
+        reader = csv.DictReader(f)
+        if "iteration" not in (reader.fieldnames or []):
+            raise ValueError(f"{metrics}: no 'iteration' column; is this a racelab metrics.csv?")
+        return list(reader)
+
+
+def chain_rows(parts: Sequence[tuple[str, Path]], *, warn=print) -> list[dict[str, str]]:
+    """The whole curve of a chain of runs (name, run directory), each going on from the one before: the last
+    run's metrics rows, preceded by each earlier run's rows before the first iteration the curve holds so far
+    (a run's file may or may not repeat its source's rows). A run without metrics.csv is skipped, with a
+    warning.
+    """
+    rows: list[dict[str, str]] = []
+    for name, run in reversed(parts):
+        metrics = Path(run) / "metrics.csv"
+        if not metrics.is_file():
+            warn(f"part {name}: no metrics.csv in {run}; its iterations are missing from the curve")
+            continue
+        first = int(rows[0]["iteration"]) if rows else None
+        rows = [r for r in read_rows(metrics) if first is None or int(r["iteration"]) < first] + rows
+    return rows
+
+
+def write_summary(rows: Sequence[dict[str, str]], out: str | Path) -> int:
+    """Write the summary of metrics `rows` to `out` (gzipped CSV, `COLUMNS`); returns the number of rows.
+    The gzip header carries no time stamp or name, so the same rows give the same bytes.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with open(out, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
+        with io.TextIOWrapper(gz, newline="", encoding="utf-8") as f:
+            writer = csv.writer(f)
+            writer.writerow(COLUMNS)
+            for row in rows:
+                writer.writerow([short(row.get(c) or "") for c in COLUMNS])
+    return len(rows)
+
+
+def summarise(metrics: str | Path, out: str | Path) -> int:
+    """Write the summary of the file `metrics` to `out`; returns the number of rows."""
+    return write_summary(read_rows(metrics), out)
+
+
+def main(argv: list[str]) -> int:
+    """The command line: METRICS OUT."""
+    if len(argv) != 2:
+        print(__doc__.split("Usage: ")[1].strip(), file=sys.stderr)
+        return 2
+    metrics, out = Path(argv[0]), Path(argv[1])
+    if not metrics.is_file():
+        print(f"{metrics}: no such file", file=sys.stderr)
+        return 1
+    try:
+        n = summarise(metrics, out)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 1
+    print(f"{out}: {n} iterations, {len(COLUMNS)} columns, {out.stat().st_size / 1024:.0f} KiB")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
