@@ -379,6 +379,55 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
     typer.echo(json.dumps(record, indent=2, default=str))
 
 
+@runs_app.command("export")
+def runs_export(
+    ids: list[int] = typer.Argument(None, help="Run ids (with --with-lineage a stage brings its whole recipe)."),
+    to: Path = typer.Option(..., "--to", help="The tar file to write (.tar, or .tar.gz to compress)."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    with_lineage: bool = typer.Option(True, help="Take each run's whole recipe and the runs it goes on from."),
+    all_runs: bool = typer.Option(False, "--all", help="Every run of the store."),
+    study: str = typer.Option(None, help="The runs of this study."),
+    checkpoints: str = typer.Option("last", help="Checkpoints of each run directory: last | all | none."),
+) -> None:
+    """Write runs (store rows, run directories, lineage) to a tar file for `platform runs import`."""
+    from racelab.runs.transfer import export_runs
+
+    try:
+        done = export_runs(_store(db), to, ids or (), all_runs=all_runs, study=study, with_lineage=with_lineage,
+                           checkpoints=checkpoints)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if done.missing_dirs:
+        typer.echo(f"warning: no run directory on this machine for run(s) {', '.join(map(str, done.missing_dirs))}: "
+                   "their rows only", err=True)
+    typer.echo(f"{done.path}: {len(done.runs)} run(s) ({', '.join(map(str, done.runs))}), {done.files} files, "
+               f"{done.bytes / 2**20:.1f} MiB")
+
+
+@runs_app.command("import")
+def runs_import(
+    file: Path = typer.Argument(..., help="A tar file of `platform runs export`."),
+    db: str = typer.Option(None, help="Database URL to import into (default $RACELAB_DB_URL or runs/racelab.db)."),
+    workspace: Path = typer.Option(None, help="Where the run directories go (default $RACELAB_WORKSPACE or runs)."),
+) -> None:
+    """Add the runs of an export file to a store, with new ids; runs it already holds (same uid) are skipped."""
+    from racelab.runs.transfer import import_runs
+
+    if not file.is_file():
+        _fail(f"{file}: no such file")
+    if db and db.startswith("sqlite:///") and len(db) > len("sqlite:///"):  # a new laptop store: make its folder
+        Path(db[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        done = import_runs(_store(db), file, workspace=workspace)
+    except (FileExistsError, ValueError, OSError) as exc:
+        _fail(str(exc))
+    for source, target in done.imported.items():
+        typer.echo(f"run {source} -> {target}" + (f" in {done.dirs[target]}" if target in done.dirs else ""))
+    if done.skipped:
+        typer.echo(f"already here (same uid): {', '.join(f'{a} (as {b})' for a, b in done.skipped.items())}")
+    typer.echo(f"imported {len(done.imported)} run(s), skipped {len(done.skipped)}")
+
+
 @app.command()
 def worker(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),

@@ -1,0 +1,401 @@
+"""Moving runs between machines and run stores (`platform runs export` / `platform runs import`): a tar file
+with the store rows and the run directories, e.g. from a GPU node's PostgreSQL to a laptop's SQLite.
+
+The tar holds
+    manifest.json         {"format", "kind", "exported_at", "checkpoints", "runs": [row, ...]}: every column of
+                          each run's row (datetimes as ISO text), its source id, uid, parent and root, and
+                          `files` (its directory's path in the tar, or null) and `folder` (the training folder
+                          the run's directory sat in, when `platform train` made one)
+    runs/<uid>/...        each run's directory: everything but the lock file and, by `checkpoints`, all, the
+                          last or none of its model_<k>.pt
+Runs are identified by their uid across stores: a row without one gets one at export, written back to the
+source store, so exporting it again gives the same uid. An import adds the rows whose uid the target does not
+have yet, with new ids (parent_id and root_id remapped to them), and unpacks their directories under the
+target workspace at paths no other folder has; a run the target already holds is left as it is, so importing
+the same file twice changes nothing.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import io
+import json
+import os
+import re
+import shutil
+import tarfile
+import tempfile
+import uuid
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import Any
+
+from sqlalchemy import DateTime, or_, select, update
+
+from racelab.runs.store import FOREGROUND, RunRow, RunStore, default_workspace, utcnow
+
+MANIFEST = "manifest.json"
+FORMAT = 1
+KIND = "racelab-runs"
+CHECKPOINTS = ("last", "all", "none")
+#: Files of a run directory that stay behind: the executor's lock and ownership marker (about this machine).
+SKIPPED_FILES = (".lock", ".owner")
+_CHECKPOINT = re.compile(r"model_(\d+)\.pt")
+_COLUMNS = [c.name for c in RunRow.__table__.columns]
+_DATETIMES = {c.name for c in RunRow.__table__.columns if isinstance(c.type, DateTime)}
+
+
+class UnsafeArchive(ValueError):
+    """The tar holds a member that could write outside the workspace (absolute path, `..`, a link)."""
+
+
+# ---------------------------------------------------------------------------------------------- export
+def select_runs(store: RunStore, ids: Sequence[int] = (), *, all_runs: bool = False, study: str | None = None,
+                with_lineage: bool = True) -> list[int]:
+    """The ids of the runs to export, in id order: `ids`, every run (`all_runs`) or a study's; with
+    `with_lineage`, each run's whole recipe (the runs of its root) and the runs it goes on from.
+    """
+    with store.session() as s:
+        q = select(RunRow.id)
+        if not all_runs:
+            conditions = []
+            if ids:
+                conditions.append(RunRow.id.in_(list(ids)))
+            if study:
+                conditions.append(RunRow.study == study)
+            if not conditions:
+                raise ValueError("nothing selected: give run ids, --all or --study NAME")
+            q = q.where(or_(*conditions))
+        chosen = set(s.scalars(q).all())
+        missing = sorted(set(ids) - chosen)
+        if missing:
+            raise ValueError(f"no run {', '.join(map(str, missing))} in {store.url}")
+        if with_lineage:
+            frontier = set(chosen)
+            while frontier:
+                rows = s.scalars(select(RunRow).where(RunRow.id.in_(list(frontier)))).all()
+                roots = {r.root_id for r in rows if r.root_id is not None}
+                parents = {r.parent_id for r in rows if r.parent_id is not None}
+                more: set[int] = set()
+                if roots:
+                    more |= set(s.scalars(select(RunRow.id).where(RunRow.root_id.in_(list(roots)))).all())
+                if parents:
+                    more |= set(s.scalars(select(RunRow.id).where(RunRow.id.in_(list(parents)))).all())
+                frontier = more - chosen
+                chosen |= frontier
+        return sorted(chosen)
+
+
+def ensure_uids(store: RunStore, ids: Iterable[int]) -> dict[int, str]:
+    """The uid of each run; a run without one gets a new one, stored, so that a later export gives the same."""
+    ids = list(ids)
+    with store.session() as s:
+        rows = s.scalars(select(RunRow).where(RunRow.id.in_(ids))).all()
+        for row in rows:
+            if not row.uid:
+                # only where it is still empty: two exports at once agree on the one written first
+                s.execute(update(RunRow).where(RunRow.id == row.id, RunRow.uid.is_(None))
+                          .values(uid=uuid.uuid4().hex))
+    with store.session() as s:
+        return dict(s.execute(select(RunRow.id, RunRow.uid).where(RunRow.id.in_(ids))).all())
+
+
+def _row_record(row: RunRow) -> dict[str, Any]:
+    record = {}
+    for name in _COLUMNS:
+        value = getattr(row, name)
+        if isinstance(value, dt.datetime):
+            if value.tzinfo is None:  # SQLite drops the zone; the store writes UTC
+                value = value.replace(tzinfo=dt.timezone.utc)
+            value = value.isoformat()
+        record[name] = value
+    return record
+
+
+def run_files(run_dir: Path, checkpoints: str = "last") -> list[Path]:
+    """The files of `run_dir` an export takes (relative paths): regular files only, no lock or owner marker,
+    the checkpoints `checkpoints` says (all, the last model_<k>.pt, none).
+    """
+    if checkpoints not in CHECKPOINTS:
+        raise ValueError(f"checkpoints must be one of {', '.join(CHECKPOINTS)} (got {checkpoints!r})")
+    files: list[Path] = []
+    found: list[tuple[int, Path]] = []
+    for path in sorted(run_dir.rglob("*")):
+        if path.is_symlink() or not path.is_file():
+            continue
+        rel = path.relative_to(run_dir)
+        if rel.name in SKIPPED_FILES or rel.name.endswith((".tmp", ".corrupt")):
+            continue
+        m = _CHECKPOINT.fullmatch(rel.name) if len(rel.parts) == 1 else None
+        if m:
+            found.append((int(m.group(1)), rel))
+            continue
+        files.append(rel)
+    found.sort()
+    if checkpoints == "all":
+        files += [rel for _, rel in found]
+    elif checkpoints == "last" and found:
+        files.append(found[-1][1])
+    return sorted(files)
+
+
+def _training_folder(run_dir: Path, run_id: int) -> str | None:
+    """The name of the training folder (`platform train --run-dir`, with recipe.json) a stage's directory is
+    in, where it is in one.
+    """
+    recipe = run_dir.parent / "recipe.json"
+    try:
+        record = json.loads(recipe.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    return run_dir.parent.name if run_id in record.get("runs", []) else None
+
+
+@dataclass
+class ExportSummary:
+    """What an export wrote."""
+
+    path: Path
+    runs: list[int]
+    files: int
+    missing_dirs: list[int] = field(default_factory=list)
+    bytes: int = 0
+
+
+def export_runs(store: RunStore, out: str | Path, ids: Sequence[int] = (), *, all_runs: bool = False,
+                study: str | None = None, with_lineage: bool = True, checkpoints: str = "last") -> ExportSummary:
+    """Write the selected runs (`select_runs`) with their directories to the tar `out` (gzipped when its
+    name ends .gz or .tgz).
+    """
+    if checkpoints not in CHECKPOINTS:
+        raise ValueError(f"--checkpoints must be one of {', '.join(CHECKPOINTS)} (got {checkpoints!r})")
+    chosen = select_runs(store, ids, all_runs=all_runs, study=study, with_lineage=with_lineage)
+    if not chosen:
+        raise ValueError(f"no runs selected in {store.url}")
+    ensure_uids(store, chosen)
+    with store.session() as s:
+        rows = s.scalars(select(RunRow).where(RunRow.id.in_(chosen)).order_by(RunRow.id)).all()
+        records = [_row_record(r) for r in rows]
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    mode = "w:gz" if out.name.endswith((".gz", ".tgz")) else "w"
+    summary = ExportSummary(path=out, runs=[r["id"] for r in records], files=0)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    planned: list[tuple[str, Path, list[Path]]] = []
+    for record in records:
+        run_dir = Path(record["run_dir"]) if record["run_dir"] else None
+        record["files"] = None
+        record["folder"] = None
+        if run_dir is None:
+            continue
+        if not run_dir.is_dir():
+            summary.missing_dirs.append(record["id"])
+            continue
+        arc = f"runs/{record['uid']}"
+        record["files"] = arc
+        record["folder"] = _training_folder(run_dir, record["id"])
+        planned.append((arc, run_dir, run_files(run_dir, checkpoints)))
+    manifest = {"format": FORMAT, "kind": KIND, "exported_at": utcnow().isoformat(), "checkpoints": checkpoints,
+                "source": {"dialect": store.engine.dialect.name}, "runs": records}
+    try:
+        with tarfile.open(tmp, mode) as tar:
+            data = json.dumps(manifest, indent=2, default=str).encode()
+            info = tarfile.TarInfo(MANIFEST)
+            info.size, info.mtime, info.mode = len(data), int(utcnow().timestamp()), 0o644
+            tar.addfile(info, io.BytesIO(data))
+            for arc, run_dir, files in planned:
+                for rel in files:
+                    member = tar.gettarinfo(str(run_dir / rel), arcname=f"{arc}/{rel.as_posix()}")
+                    member.uid = member.gid = 0
+                    member.uname = member.gname = ""
+                    with open(run_dir / rel, "rb") as f:
+                        tar.addfile(member, f)
+                    summary.files += 1
+        tmp.replace(out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    summary.bytes = out.stat().st_size
+    return summary
+
+
+# ---------------------------------------------------------------------------------------------- import
+def check_members(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:
+    """Every member, refusing the whole archive if one is not a plain file or folder at a relative path
+    without `..` (links, devices, absolute paths).
+    """
+    members = tar.getmembers()
+    for m in members:
+        name = PurePosixPath(m.name.replace("\\", "/"))
+        if m.name.startswith(("/", "\\")) or name.is_absolute() or ".." in name.parts or re.match(r"^[A-Za-z]:",
+                                                                                                  m.name):
+            raise UnsafeArchive(f"unsafe member {m.name!r}: an absolute path or one with '..'")
+        if m.issym() or m.islnk():
+            raise UnsafeArchive(f"unsafe member {m.name!r}: a link")
+        if not (m.isfile() or m.isdir()):
+            raise UnsafeArchive(f"unsafe member {m.name!r}: not a regular file or folder")
+    return members
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The manifest of an export file (after checking its members)."""
+    with tarfile.open(path, "r:*") as tar:
+        check_members(tar)
+        return _manifest(tar, path)
+
+
+def _manifest(tar: tarfile.TarFile, path: str | Path) -> dict[str, Any]:
+    try:
+        f = tar.extractfile(MANIFEST)
+    except KeyError:
+        f = None
+    if f is None:
+        raise ValueError(f"{path}: no {MANIFEST}; not a file of `platform runs export`")
+    manifest = json.loads(f.read())
+    if manifest.get("kind") != KIND or manifest.get("format") != FORMAT:
+        raise ValueError(f"{path}: a manifest of kind {manifest.get('kind')!r} format {manifest.get('format')!r}; "
+                         f"expected {KIND!r} format {FORMAT}")
+    for record in manifest["runs"]:
+        if not record.get("uid"):
+            raise ValueError(f"{path}: run {record.get('id')} has no uid")
+        files = record.get("files")
+        if files is not None and (not re.fullmatch(r"runs/[0-9A-Za-z_-]+", files)):
+            raise UnsafeArchive(f"{path}: run {record.get('id')} names the folder {files!r}")
+    return manifest
+
+
+def _safe_name(name: str) -> str:
+    cleaned = "".join(c if c.isalnum() or c in "-_." else "_" for c in name).strip(".")[:100]
+    return cleaned or "run"
+
+
+def _free_path(parent: Path, name: str, uid: str, taken: set[Path]) -> Path:
+    """parent/name, else parent/name-<uid8>, else with a counter: a path no folder has (nor one planned)."""
+    candidates = [parent / name, parent / f"{name}-{uid[:8]}"]
+    candidates += [parent / f"{name}-{uid[:8]}-{k}" for k in range(2, 1000)]
+    for path in candidates:
+        if path not in taken and not path.exists() and not path.is_symlink():
+            taken.add(path)
+            return path
+    raise FileExistsError(f"no free folder for {name} in {parent}")
+
+
+def _parse_row(record: dict[str, Any]) -> dict[str, Any]:
+    values = {k: record.get(k) for k in _COLUMNS if k in record and k not in ("id", "parent_id", "root_id")}
+    for k in _DATETIMES:
+        if isinstance(values.get(k), str):
+            values[k] = dt.datetime.fromisoformat(values[k])
+    return values
+
+
+@dataclass
+class ImportSummary:
+    """What an import added: source id → target id of the new rows, and the uids the target had already."""
+
+    imported: dict[int, int]
+    skipped: dict[int, int]
+    dirs: dict[int, str]
+
+
+def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | None = None) -> ImportSummary:
+    """Add the runs of the export file `path` that `store` does not hold yet (by uid), their directories
+    unpacked under `workspace` (default $RACELAB_WORKSPACE or ./runs) at free paths: a recipe's stages
+    together in a training folder with a recipe.json for this store, a single run in its own folder.
+    """
+    workspace = Path(workspace).resolve() if workspace is not None else default_workspace()
+    path = Path(path)
+    with tarfile.open(path, "r:*") as tar:
+        members = check_members(tar)
+        manifest = _manifest(tar, path)
+        records = sorted(manifest["runs"], key=lambda r: r["id"])
+        uids = [r["uid"] for r in records]
+        with store.session() as s:
+            known = dict(s.execute(select(RunRow.uid, RunRow.id).where(RunRow.uid.in_(uids))).all())
+        new = [r for r in records if r["uid"] not in known]
+        skipped = {r["id"]: known[r["uid"]] for r in records if r["uid"] in known}
+        if not new:
+            return ImportSummary(imported={}, skipped=skipped, dirs={})
+        workspace.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=".import-", dir=workspace))
+        try:
+            wanted = {r["files"] for r in new if r.get("files")}
+            chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
+            tar.extractall(staging, members=chosen, filter="data")
+            return _add_rows(store, new, skipped, staging, workspace)
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+
+
+def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging: Path,
+              workspace: Path) -> ImportSummary:
+    source_ids = {r["id"] for r in new}
+    by_id = {r["id"]: r for r in new}
+    # Where each run's directory goes: a recipe's stages (their training folder in the source) together.
+    taken: set[Path] = set()
+    folders: dict[tuple[str, int], Path] = {}
+    targets: dict[int, Path] = {}
+    for r in new:
+        if not r.get("files") or not (staging / r["files"]).is_dir():
+            continue
+        source_dir = PurePosixPath(str(r.get("run_dir") or "").replace("\\", "/"))
+        name = _safe_name(source_dir.name or f"{r['id']}-{r['name']}")
+        group = r.get("folder")
+        if group and r.get("root_id") is not None:
+            key = (group, r["root_id"])
+            if key not in folders:
+                folders[key] = _free_path(workspace, _safe_name(group), by_id.get(r["root_id"], r)["uid"], taken)
+            targets[r["id"]] = folders[key] / name
+        else:
+            targets[r["id"]] = _free_path(workspace, name, r["uid"], taken)
+    moved: list[Path] = []
+    try:
+        with store.session() as s:
+            rows: dict[int, RunRow] = {}
+            for r in new:
+                row = RunRow(**_parse_row(r))
+                row.run_dir = str(targets[r["id"]]) if r["id"] in targets else ""
+                s.add(row)
+                rows[r["id"]] = row
+            s.flush()
+            ids = {**skipped, **{sid: row.id for sid, row in rows.items()}}
+            for sid, row in rows.items():
+                r = by_id[sid]
+                row.parent_id = ids.get(r["parent_id"]) if r.get("parent_id") is not None else None
+                row.root_id = ids.get(r["root_id"]) if r.get("root_id") is not None else None
+            for folder in set(folders.values()):
+                folder.mkdir(parents=True)
+                moved.append(folder)
+            for sid, target in targets.items():
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.move(str(staging / by_id[sid]["files"]), str(target))
+                if target.parent == workspace:
+                    moved.append(target)
+            # A training folder that holds the whole recipe gets the recipe.json `platform train` writes.
+            for (_, root), folder in folders.items():
+                stages = sorted([sid for sid in source_ids if by_id[sid].get("root_id") == root
+                                 and by_id[sid].get("folder")], key=lambda sid: sid)
+                count = max(int((by_id[sid].get("stage") or {}).get("count", 1)) for sid in stages)
+                for sid in stages:
+                    row = rows[sid]
+                    if (row.owner or "").startswith(FOREGROUND):
+                        row.owner = f"{FOREGROUND}{folder}"[:200]
+                if len(stages) == count:
+                    record = {"db": store.url, "runs": [rows[sid].id for sid in stages],
+                              "dirs": {str(rows[sid].id): str(targets[sid]) for sid in stages}}
+                    (folder / "recipe.json").write_text(json.dumps(record, indent=2))
+            for sid, row in rows.items():
+                if sid not in targets or by_id[sid].get("folder"):
+                    continue
+                if (row.owner or "").startswith(FOREGROUND):
+                    row.owner = f"{FOREGROUND}{targets[sid]}"[:200]
+                if (targets[sid] / "recipe.json").is_file():  # a single run's training folder is its directory
+                    record = {"db": store.url, "runs": [row.id], "dirs": {str(row.id): str(targets[sid])}}
+                    (targets[sid] / "recipe.json").write_text(json.dumps(record, indent=2))
+            s.flush()
+            result = ImportSummary(imported={sid: row.id for sid, row in rows.items()}, skipped=skipped,
+                                   dirs={rows[sid].id: str(t) for sid, t in targets.items()})
+    except BaseException:
+        for folder in moved:
+            shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return result
