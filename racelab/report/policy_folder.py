@@ -3,8 +3,8 @@ or a training folder (a recipe: its last stage, with the whole recipe's lineage 
 
 The folder holds:
     policy.pt               the TorchScript actor with its observation normaliser, as the run directory has it
-    policy.onnx             the same actor as ONNX; its actions match policy.pt's to 1e-5 on 1000
-                            observations, checked before the folder is written (no folder otherwise)
+    policy.onnx             the same actor as ONNX; its actions match policy.pt's to 1e-5 (relative beyond
+                            ±1) on 1000 observations, checked before the folder is written (none otherwise)
     config.yaml             the run's resolved configuration
     train.json              the last stage's training summary (its action std lets `platform train --fork`
                             go on from the folder)
@@ -240,7 +240,7 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
                 shutil.copy2(last / name, tmp / name)
         export_onnx(tmp / "policy.pt", tmp / "policy.onnx")
         parity = check_parity(tmp / "policy.pt", tmp / "policy.onnx")
-        log(f"policy.onnx: max |Δaction| {parity['max_abs_diff']:.2g} against policy.pt on "
+        log(f"policy.onnx: actions within {parity['max_scaled_diff']:.2g}·max(1, |action|) of policy.pt's on "
             f"{parity['observations']} observations")
         records = [stage_record(s) for s in stages]
         cfg = load_config(tmp / "config.yaml")

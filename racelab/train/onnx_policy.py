@@ -16,8 +16,9 @@ import torch
 INPUT, OUTPUT = "obs", "actions"
 OPSET = 17
 PARITY_SAMPLES = 1000
-PARITY_ATOL = 1e-5
-PARITY_RTOL = 1e-5
+#: |onnx − torch| ≤ PARITY_TOL · max(1, |torch|): 1e-5 on the actions the environment applies ([-1, 1]), relative
+#: for the raw outputs beyond (an output of 12 rounds at ~1e-6 in float32; 128-term sums reorder differently).
+PARITY_TOL = 1e-5
 
 
 class OnnxMismatch(RuntimeError):
@@ -96,10 +97,11 @@ class OnnxSession:
         return self.session.run(None, {self.input: np.ascontiguousarray(obs, dtype=np.float32)})[0]
 
 
-def check_parity(policy: str | Path, onnx_path: str | Path, *, n: int = PARITY_SAMPLES, atol: float = PARITY_ATOL,
-                 rtol: float = PARITY_RTOL, seed: int = 0) -> dict:
+def check_parity(policy: str | Path, onnx_path: str | Path, *, n: int = PARITY_SAMPLES, tol: float = PARITY_TOL,
+                 seed: int = 0) -> dict:
     """Compare the ONNX model's actions with the TorchScript actor's on `n` observations; raises
-    `OnnxMismatch` unless |onnx − torch| ≤ atol + rtol·|torch| everywhere. Returns the check's record.
+    `OnnxMismatch` unless |onnx − torch| ≤ tol·max(1, |torch|) everywhere (so within tol on the clamped
+    actions the environment applies). Returns the check's record.
     """
     module = load_torchscript(policy)
     obs = parity_observations(module, n, seed)
@@ -108,14 +110,17 @@ def check_parity(policy: str | Path, onnx_path: str | Path, *, n: int = PARITY_S
     got = OnnxSession(onnx_path)(obs.numpy())
     if got.shape != expected.shape:
         raise OnnxMismatch(f"{onnx_path}: actions of shape {got.shape}, the TorchScript actor gives {expected.shape}")
-    diff = np.abs(got.astype(np.float64) - expected.astype(np.float64))
-    bound = atol + rtol * np.abs(expected.astype(np.float64))
-    record = {"observations": n, "seed": seed, "atol": atol, "rtol": rtol,
-              "max_abs_diff": float(diff.max()), "max_abs_action": float(np.abs(expected).max())}
-    if not np.all(diff <= bound) or not np.all(np.isfinite(got)):
-        worst = int(np.argmax(diff - bound) // diff.shape[1])
-        raise OnnxMismatch(f"{onnx_path} differs from {Path(policy).name}: max |Δaction| {record['max_abs_diff']:.3g} "
-                           f"(allowed {atol:g} + {rtol:g}·|action|; worst at observation {worst} of {n})")
+    a, b = got.astype(np.float64), expected.astype(np.float64)
+    diff = np.abs(a - b)
+    scaled = diff / np.maximum(1.0, np.abs(b))
+    applied = np.abs(np.clip(a, -1.0, 1.0) - np.clip(b, -1.0, 1.0))
+    record = {"observations": n, "seed": seed, "tolerance": tol, "max_abs_diff": float(diff.max()),
+              "max_scaled_diff": float(scaled.max()), "max_abs_diff_applied": float(applied.max()),
+              "max_abs_action": float(np.abs(b).max())}
+    if not np.all(np.isfinite(a)) or not np.all(scaled <= tol):
+        worst = int(np.nanargmax(scaled) // scaled.shape[1])
+        raise OnnxMismatch(f"{onnx_path} differs from {Path(policy).name}: max |Δaction|/max(1, |action|) "
+                           f"{record['max_scaled_diff']:.3g} > {tol:g} (worst at observation {worst} of {n})")
     return record
 
 
