@@ -1,4 +1,5 @@
-"""scripts/metrics_summary.py: the shrunken metrics file kept in docs/runs/ (13 columns, 5 digits, gzip)."""
+"""racelab.report.metrics_summary: the shrunken metrics file of a policy folder (13 columns, 5 digits, gzip),
+and the whole curve of a chain of runs whichever way each part kept it."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from racelab.report.metrics_summary import chain_rows, read_rows, write_summary
 
 
 def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
@@ -21,7 +22,7 @@ def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
         w.writerow({"iteration": 1, "wall_s": 31.0, "Loss/value": 2.0, "steps_per_s": 7.0,
                     "Episode/gates_passed": 0.0834491})
     out = tmp_path / "docs" / "metrics-summary.csv.gz"
-    done = subprocess.run([sys.executable, str(ROOT / "scripts" / "metrics_summary.py"), str(metrics), str(out)],
+    done = subprocess.run([sys.executable, "-m", "racelab.report.metrics_summary", str(metrics), str(out)],
                           capture_output=True, text=True, check=True)
     assert "2 iterations, 13 columns" in done.stdout
     with gzip.open(out, "rt") as f:
@@ -30,6 +31,41 @@ def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
     assert rows[0]["wall_s"] == "30.688" and rows[0]["steps_per_s"] == "5.1954e+05"
     assert rows[0]["Episode/gates_passed"] == "" and rows[1]["Episode/gates_passed"] == "0.083449"
     assert rows[1]["Eval/objective"] == ""  # a column the run did not log stays empty
-    bad = subprocess.run([sys.executable, str(ROOT / "scripts" / "metrics_summary.py"), str(tmp_path / "no.csv"),
+    assert read_rows(out) == rows  # gzipped files read as plain ones
+    first = out.read_bytes()
+    write_summary(read_rows(metrics), out)
+    assert out.read_bytes() == first  # no time stamp in the gzip header: the same rows, the same bytes
+    bad = subprocess.run([sys.executable, "-m", "racelab.report.metrics_summary", str(tmp_path / "no.csv"),
                           str(out)], capture_output=True, text=True)
     assert bad.returncode != 0 and "no.csv: no such file" in bad.stderr
+
+
+def write_metrics(run: Path, iterations: range, reward: float) -> Path:
+    run.mkdir(parents=True)
+    with (run / "metrics.csv").open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=["iteration", "mean_reward"])
+        w.writeheader()
+        for i in iterations:
+            w.writerow({"iteration": i, "mean_reward": reward})
+    return run
+
+
+def test_chain_takes_each_part_up_to_the_next_parts_first_iteration(tmp_path):
+    # explore to 10; its continuation forked at 5 repeats 0..5 (a fork of a whole run dir) and goes to 12;
+    # a settling forked from a copied checkpoint of 8 keeps only its own 9..14; one part kept no metrics.
+    explore = write_metrics(tmp_path / "explore", range(0, 10), 1.0)
+    more = write_metrics(tmp_path / "more", range(0, 13), 2.0)
+    lost = tmp_path / "lost"
+    lost.mkdir()
+    settle = write_metrics(tmp_path / "settle", range(9, 15), 3.0)
+    warnings: list[str] = []
+    rows = chain_rows([("explore", explore), ("more", more), ("lost", lost), ("settle", settle)],
+                      warn=warnings.append)
+    assert [int(r["iteration"]) for r in rows] == list(range(15))
+    assert [float(r["mean_reward"]) for r in rows] == [2.0] * 9 + [3.0] * 6
+    assert len(warnings) == 1 and "part lost: no metrics.csv" in warnings[0]
+
+
+def test_chain_of_one_part_is_its_own_file(tmp_path):
+    run = write_metrics(tmp_path / "run", range(3), 1.0)
+    assert [r["iteration"] for r in chain_rows([("run", run)])] == ["0", "1", "2"]

@@ -1,4 +1,5 @@
-"""scripts/plot_training.py: one run or several (plain and gzipped metrics.csv) into one PNG."""
+"""racelab.report.training_curve: one run or several (plain and gzipped metrics.csv) into one PNG, with a
+recipe's stage boundaries."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from racelab.report import training_curve
 
 
 def _write_metrics(path: Path, gates: list[float]) -> None:
@@ -23,24 +24,37 @@ def _write_metrics(path: Path, gates: list[float]) -> None:
 
 
 def test_plots_several_runs_and_reads_the_last_row_of_each_iteration(tmp_path):
-    sys.path.insert(0, str(ROOT / "scripts"))
-    try:
-        import plot_training
-    finally:
-        sys.path.pop(0)
     a, b = tmp_path / "a" / "metrics.csv", tmp_path / "b" / "metrics.csv.gz"
     a.parent.mkdir(), b.parent.mkdir()
     _write_metrics(a, [0.0, 1.0, 2.0])
     _write_metrics(b, [0.0, 3.0])
-    rows = plot_training.read_rows(str(b))
-    assert plot_training.series(rows, "Episode/gates_passed") == ([0, 1], [5.0, 3.0])
-    assert plot_training.series(rows, "Episode/death_rate") == ([0], [0.5])  # empty cells are skipped
+    rows = training_curve.read_rows(b)
+    assert training_curve.series(rows, "Episode/gates_passed") == ([0, 1], [5.0, 3.0])
+    assert training_curve.series(rows, "Episode/death_rate") == ([0], [0.5])  # empty cells are skipped
     out = tmp_path / "curves.png"
-    subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training.py"), f"{a}=first run", str(b), str(out)],
+    subprocess.run([sys.executable, "-m", "racelab.report.training_curve", f"{a}=first run", str(b), str(out)],
                    check=True, capture_output=True)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    usage = subprocess.run([sys.executable, str(ROOT / "scripts" / "plot_training.py")], capture_output=True, text=True)
-    assert usage.returncode != 0 and "Usage" in usage.stderr
+    usage = subprocess.run([sys.executable, "-m", "racelab.report.training_curve"], capture_output=True, text=True)
+    assert usage.returncode != 0 and "OUT.png" in usage.stderr
+
+
+def test_a_recipes_stage_boundaries_are_drawn_and_named(tmp_path, monkeypatch):
+    a = tmp_path / "metrics.csv"
+    _write_metrics(a, [float(i) for i in range(10)])
+    lines, names = [], []
+    real_axvline = training_curve.plt.Axes.axvline
+    real_annotate = training_curve.plt.Axes.annotate
+    monkeypatch.setattr(training_curve.plt.Axes, "axvline",
+                        lambda self, x, **kw: lines.append((x, kw.get("color"))) or real_axvline(self, x, **kw))
+    monkeypatch.setattr(training_curve.plt.Axes, "annotate",
+                        lambda self, text, **kw: names.append(text) or real_annotate(self, text, **kw))
+    out = training_curve.plot_curves([("run", training_curve.read_rows(a))], tmp_path / "c.png",
+                                     recipe_stages=[("explore", 0), ("settle", 6), ("polish", 8)], title="t")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted({x for x, color in lines if color == "tab:red"}) == [6, 8]  # on each of the three axes
+    assert len([x for x, color in lines if color == "tab:red"]) == 6
+    assert names == ["explore", "settle", "polish"]
 
 
 def test_plots_are_palette_pngs_that_look_like_matplotlibs(tmp_path):
