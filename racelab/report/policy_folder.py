@@ -110,7 +110,9 @@ def resolve_source(source: str | Path, db: str | None = None) -> tuple[list[Stag
                         for r in ancestors(store, last)], store
             # The store is not here (the folder came from another machine): the folder's own files.
             return [Stage(None, _local_stage_dir(path, dirs.get(i))) for i in ids], None
-        store = open_store(db, required=db is not None)
+        # A stage's directory in a training folder: the folder's recipe.json names the store.
+        parent = read_recipe_file(path.resolve().parent)
+        store = open_store(db or (parent or {}).get("db"), required=db is not None)
         run = run_by_dir(store, path) if store is not None else None
         if run is not None:
             return [Stage(r, Path(r.run_dir)) for r in ancestors(store, run)], store
@@ -129,14 +131,14 @@ def resolve_source(source: str | Path, db: str | None = None) -> tuple[list[Stag
 
 
 def _local_stage_dir(folder: Path, recorded: Path | None) -> Path:
-    """Where a training folder's stage is: as recorded, else (the folder was moved or copied from another
-    machine) the folder of the same name in `folder`; a single run's is the folder itself.
+    """Where a training folder's stage is: the folder of its recorded name in `folder` (the training folder
+    may have been moved or copied from another machine), else as recorded; a single run's is the folder.
     """
     if recorded is None:
         return folder
-    if recorded.is_dir():
-        return recorded
-    return folder / recorded.name if (folder / recorded.name).is_dir() else folder
+    if (folder / recorded.name).is_dir():
+        return folder / recorded.name
+    return recorded if recorded.is_dir() else folder
 
 
 def _read_json(path: Path) -> dict | None:

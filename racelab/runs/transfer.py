@@ -326,34 +326,28 @@ def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | No
             shutil.rmtree(staging, ignore_errors=True)
 
 
+def _dir_name(record: dict[str, Any], new_id: int) -> str:
+    """The folder name of an imported run: its source folder's, with the new id where a worker had named it
+    <id>-<name> (racelab.runs.executor.run_directory), so that it does not carry another store's id.
+    """
+    source = PurePosixPath(str(record.get("run_dir") or "").replace("\\", "/")).name
+    worker = re.fullmatch(rf"{record['id']:06d}-(.+)", source)
+    if worker or not source:
+        return _safe_name(f"{new_id:06d}-{worker.group(1) if worker else record.get('name') or 'run'}")
+    return _safe_name(source)
+
+
 def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging: Path,
               workspace: Path) -> ImportSummary:
-    source_ids = {r["id"] for r in new}
     by_id = {r["id"]: r for r in new}
-    # Where each run's directory goes: a recipe's stages (their training folder in the source) together.
     taken: set[Path] = set()
-    folders: dict[tuple[str, int], Path] = {}
-    targets: dict[int, Path] = {}
-    for r in new:
-        if not r.get("files") or not (staging / r["files"]).is_dir():
-            continue
-        source_dir = PurePosixPath(str(r.get("run_dir") or "").replace("\\", "/"))
-        name = _safe_name(source_dir.name or f"{r['id']}-{r['name']}")
-        group = r.get("folder")
-        if group and r.get("root_id") is not None:
-            key = (group, r["root_id"])
-            if key not in folders:
-                folders[key] = _free_path(workspace, _safe_name(group), by_id.get(r["root_id"], r)["uid"], taken)
-            targets[r["id"]] = folders[key] / name
-        else:
-            targets[r["id"]] = _free_path(workspace, name, r["uid"], taken)
     moved: list[Path] = []
     try:
         with store.session() as s:
             rows: dict[int, RunRow] = {}
             for r in new:
                 row = RunRow(**_parse_row(r))
-                row.run_dir = str(targets[r["id"]]) if r["id"] in targets else ""
+                row.run_dir = ""
                 s.add(row)
                 rows[r["id"]] = row
             s.flush()
@@ -362,35 +356,41 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 r = by_id[sid]
                 row.parent_id = ids.get(r["parent_id"]) if r.get("parent_id") is not None else None
                 row.root_id = ids.get(r["root_id"]) if r.get("root_id") is not None else None
-            for folder in set(folders.values()):
-                folder.mkdir(parents=True)
-                moved.append(folder)
-            for sid, target in targets.items():
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.move(str(staging / by_id[sid]["files"]), str(target))
-                if target.parent == workspace:
-                    moved.append(target)
-            # A training folder that holds the whole recipe gets the recipe.json `platform train` writes.
-            for (_, root), folder in folders.items():
-                stages = sorted([sid for sid in source_ids if by_id[sid].get("root_id") == root
-                                 and by_id[sid].get("folder")], key=lambda sid: sid)
-                count = max(int((by_id[sid].get("stage") or {}).get("count", 1)) for sid in stages)
-                for sid in stages:
-                    row = rows[sid]
-                    if (row.owner or "").startswith(FOREGROUND):
-                        row.owner = f"{FOREGROUND}{folder}"[:200]
-                if len(stages) == count:
-                    record = {"db": store.url, "runs": [rows[sid].id for sid in stages],
-                              "dirs": {str(rows[sid].id): str(targets[sid]) for sid in stages}}
-                    (folder / "recipe.json").write_text(json.dumps(record, indent=2))
+            # Where each directory goes: a recipe's stages (their training folder in the source) together.
+            folders: dict[tuple[str, int], Path] = {}
+            targets: dict[int, Path] = {}
             for sid, row in rows.items():
-                if sid not in targets or by_id[sid].get("folder"):
+                r = by_id[sid]
+                if not r.get("files") or not (staging / r["files"]).is_dir():
                     continue
-                if (row.owner or "").startswith(FOREGROUND):
-                    row.owner = f"{FOREGROUND}{targets[sid]}"[:200]
-                if (targets[sid] / "recipe.json").is_file():  # a single run's training folder is its directory
-                    record = {"db": store.url, "runs": [row.id], "dirs": {str(row.id): str(targets[sid])}}
-                    (targets[sid] / "recipe.json").write_text(json.dumps(record, indent=2))
+                group = r.get("folder")
+                if group and r.get("root_id") is not None:
+                    key = (group, r["root_id"])
+                    if key not in folders:
+                        uid = by_id.get(r["root_id"], r)["uid"]
+                        folders[key] = _free_path(workspace, _safe_name(group), uid, taken)
+                        folders[key].mkdir(parents=True)
+                        moved.append(folders[key])
+                    targets[sid] = folders[key] / _dir_name(r, row.id)
+                else:
+                    targets[sid] = _free_path(workspace, _dir_name(r, row.id), r["uid"], taken)
+                shutil.move(str(staging / r["files"]), str(targets[sid]))
+                if not group:
+                    moved.append(targets[sid])
+                row.run_dir = str(targets[sid])
+                if (row.owner or "").startswith(FOREGROUND):  # a training folder's: this machine's path
+                    row.owner = f"{FOREGROUND}{targets[sid].parent if group else targets[sid]}"[:200]
+            # A training folder that holds the whole recipe gets the recipe.json `platform train` writes;
+            # a single run's training folder is its own directory.
+            for (_, root), folder in folders.items():
+                stages = sorted(sid for sid in targets
+                                if by_id[sid].get("root_id") == root and by_id[sid].get("folder"))
+                count = max(int((by_id[sid].get("stage") or {}).get("count", 1)) for sid in stages)
+                if len(stages) == count:
+                    _write_recipe(folder, store, [(rows[sid].id, targets[sid]) for sid in stages])
+            for sid, target in targets.items():
+                if not by_id[sid].get("folder") and (target / "recipe.json").is_file():
+                    _write_recipe(target, store, [(rows[sid].id, target)])
             s.flush()
             result = ImportSummary(imported={sid: row.id for sid, row in rows.items()}, skipped=skipped,
                                    dirs={rows[sid].id: str(t) for sid, t in targets.items()})
@@ -399,3 +399,8 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
             shutil.rmtree(folder, ignore_errors=True)
         raise
     return result
+
+
+def _write_recipe(folder: Path, store: RunStore, runs: list[tuple[int, Path]]) -> None:
+    record = {"db": store.url, "runs": [i for i, _ in runs], "dirs": {str(i): str(d) for i, d in runs}}
+    (folder / "recipe.json").write_text(json.dumps(record, indent=2))

@@ -153,3 +153,21 @@ def test_export_writes_no_folder_when_the_onnx_differs(trained_recipe, tmp_path,
     with pytest.raises(OnnxMismatch):
         export_policy_folder(trained_recipe.folder, out, protocols=("flying",), log=lambda _: None)
     assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_a_training_folder_moved_without_its_store_exports_from_its_files(trained_recipe, tmp_path):
+    moved = tmp_path / "moved"
+    shutil.copytree(trained_recipe.folder, moved)
+    record = json.loads((moved / "recipe.json").read_text())
+    record["db"] = f"sqlite:///{tmp_path / 'elsewhere' / 'racelab.db'}"  # a store of another machine
+    (moved / "recipe.json").write_text(json.dumps(record))
+    (moved / "2-polish" / "train.json").write_text(
+        (moved / "2-polish" / "train.json").read_text().replace('"num_envs": 16', '"num_envs": 17'))
+    out = tmp_path / "policy"
+    summary = export_policy_folder(moved, out, protocols=("flying",), log=lambda _: None)
+    assert summary["stages"] == 2 and not (tmp_path / "elsewhere").exists()
+    lineage = json.loads((out / "lineage.json").read_text())
+    assert [s["run_id"] for s in lineage["stages"]] == trained_recipe.ids
+    assert [s["stage"] for s in lineage["stages"]] == ["explore", "polish"]
+    assert [s["env_steps"] for s in lineage["stages"]] == [3 * 8 * 16, 2 * 8 * 16]
+    assert [s["num_envs"] for s in lineage["stages"]] == [16, 17]  # the moved folder's files, not the originals

@@ -170,3 +170,21 @@ def test_unsafe_members_refuse_the_archive(tmp_path, kind):
     with target.session() as s:
         assert s.scalars(select(RunRow)).all() == []
     assert not (tmp_path / "ws").exists() and not (tmp_path / "evil.txt").exists()
+
+
+def test_a_workers_run_directory_is_named_by_its_new_id(tmp_path):
+    source = RunStore(f"sqlite:///{tmp_path / 'gpu.db'}")
+    run = source.create_run(name="racing", config={}, seed=0)
+    run_dir = tmp_path / "gpu-runs" / f"{run.id:06d}-racing"  # as racelab.runs.executor.run_directory names it
+    run_dir.mkdir(parents=True)
+    (run_dir / "metrics.csv").write_text("iteration\n0\n")
+    (run_dir / ".lock").write_text("")
+    source.set_run_dir(run.id, str(run_dir))
+    export_runs(source, tmp_path / "gpu.tar", [run.id])
+    target = RunStore(f"sqlite:///{tmp_path / 'laptop.db'}")
+    for k in range(6):
+        target.create_run(name=f"mine-{k}", config={}, seed=k)
+    done = import_runs(target, tmp_path / "gpu.tar", workspace=tmp_path / "ws")
+    imported = target.get(done.imported[run.id])
+    assert imported.id == 7 and Path(imported.run_dir) == tmp_path / "ws" / "000007-racing"
+    assert sorted(p.name for p in Path(imported.run_dir).iterdir()) == ["metrics.csv"]  # no lock file
