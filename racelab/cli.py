@@ -278,8 +278,9 @@ def _train_in_foreground(store, folder: Path, runs):
 
 @app.command("eval")
 def eval_policy(
-    path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file or a run's training "
-                                "checkpoint (model_<k>.pt: its actor, built as the run's config.yaml says)."),
+    path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file, a policy .onnx (of "
+                                "`platform export`, run by onnxruntime) or a run's training checkpoint "
+                                "(model_<k>.pt: its actor, built as the run's config.yaml says)."),
     protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
     envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
     seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
@@ -411,10 +412,14 @@ def runs_import(
     workspace: Path = typer.Option(None, help="Where the run directories go (default $RACELAB_WORKSPACE or runs)."),
 ) -> None:
     """Add the runs of an export file to a store, with new ids; runs it already holds (same uid) are skipped."""
-    from racelab.runs.transfer import import_runs
+    from racelab.runs.transfer import import_runs, read_manifest
 
     if not file.is_file():
         _fail(f"{file}: no such file")
+    try:
+        read_manifest(file)  # a file that is no export (or an unsafe one) is refused before a store is made
+    except ValueError as exc:
+        _fail(str(exc))
     if db and db.startswith("sqlite:///") and len(db) > len("sqlite:///"):  # a new laptop store: make its folder
         Path(db[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
     try:

@@ -237,9 +237,16 @@ def check_members(tar: tarfile.TarFile) -> list[tarfile.TarInfo]:
     return members
 
 
+def _open(path: str | Path) -> tarfile.TarFile:
+    try:
+        return tarfile.open(path, "r:*")
+    except tarfile.TarError as exc:
+        raise ValueError(f"{path}: not a tar file of `platform runs export` ({exc})") from None
+
+
 def read_manifest(path: str | Path) -> dict[str, Any]:
     """The manifest of an export file (after checking its members)."""
-    with tarfile.open(path, "r:*") as tar:
+    with _open(path) as tar:
         check_members(tar)
         return _manifest(tar, path)
 
@@ -304,7 +311,7 @@ def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | No
     """
     workspace = Path(workspace).resolve() if workspace is not None else default_workspace()
     path = Path(path)
-    with tarfile.open(path, "r:*") as tar:
+    with _open(path) as tar:
         members = check_members(tar)
         manifest = _manifest(tar, path)
         records = sorted(manifest["runs"], key=lambda r: r["id"])
@@ -321,7 +328,7 @@ def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | No
             wanted = {r["files"] for r in new if r.get("files")}
             chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
             tar.extractall(staging, members=chosen, filter="data")
-            return _add_rows(store, new, skipped, staging, workspace)
+            return _add_rows(store, new, skipped, staging, workspace, records)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
 
@@ -337,8 +344,8 @@ def _dir_name(record: dict[str, Any], new_id: int) -> str:
     return _safe_name(source)
 
 
-def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging: Path,
-              workspace: Path) -> ImportSummary:
+def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging: Path, workspace: Path,
+              records: list[dict]) -> ImportSummary:
     by_id = {r["id"]: r for r in new}
     taken: set[Path] = set()
     moved: list[Path] = []
@@ -356,6 +363,14 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 r = by_id[sid]
                 row.parent_id = ids.get(r["parent_id"]) if r.get("parent_id") is not None else None
                 row.root_id = ids.get(r["root_id"]) if r.get("root_id") is not None else None
+            # A run imported before without the runs it goes on from (--no-with-lineage) gets its links now.
+            for r in records:
+                if r["id"] in skipped and (r.get("parent_id") in rows or r.get("root_id") in rows):
+                    held = s.get(RunRow, skipped[r["id"]])
+                    if held.parent_id is None and r.get("parent_id") in rows:
+                        held.parent_id = rows[r["parent_id"]].id
+                    if held.root_id is None and r.get("root_id") in rows:
+                        held.root_id = rows[r["root_id"]].id
             # Where each directory goes: a recipe's stages (their training folder in the source) together.
             folders: dict[tuple[str, int], Path] = {}
             targets: dict[int, Path] = {}

@@ -117,12 +117,16 @@ def test_the_cli_round_trip_and_checkpoint_options(trained_recipe, tmp_path, mon
     assert [r["id"] for r in read_manifest(alone)["runs"]] == [trained_recipe.ids[-1]]
     monkeypatch.setenv("RACELAB_WORKSPACE", str(tmp_path / "laptop"))
     db = f"sqlite:///{tmp_path / 'laptop' / 'racelab.db'}"
+    result = cli("runs", "import", str(alone), "--db", db)  # the last stage alone: no parent to point at
+    assert result.exit_code == 0 and "imported 1 run(s), skipped 0" in result.output, result.output
+    assert RunStore(db).get(1).parent_id is None
+    assert (tmp_path / "laptop" / trained_recipe.folder.name / "2-polish" / "policy.pt").is_file()
     result = cli("runs", "import", str(tmp_path / "none.tar.gz"), "--db", db)
     assert result.exit_code == 0, result.output
-    assert "imported 2 run(s), skipped 0" in result.output
-    assert (tmp_path / "laptop" / trained_recipe.folder.name / "2-polish" / "policy.pt").is_file()
-    result = cli("runs", "import", str(alone), "--db", db)  # the same run: already there
-    assert result.exit_code == 0 and "imported 0 run(s), skipped 1" in result.output
+    assert "imported 1 run(s), skipped 1" in result.output  # the stage is there; its parent comes now
+    store = RunStore(db)
+    assert store.get(2).stage_name == "explore" and store.get(1).parent_id == 2 == store.get(1).root_id
+    assert sorted(s["id"] for s in store.lineage(1)["stages"]) == [1, 2]
 
 
 def test_a_run_without_uid_gets_one_that_the_next_export_repeats(tmp_path):
