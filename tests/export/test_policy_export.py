@@ -14,7 +14,6 @@ import torch
 from racelab.report.policy_folder import export_policy_folder
 from racelab.runs import RunStore
 from racelab.train import onnx_policy
-from racelab.train.evaluate import evaluate
 from racelab.train.onnx_policy import OnnxMismatch, check_parity, export_onnx
 
 from .conftest import ROOT, cli
@@ -116,11 +115,16 @@ def test_an_onnx_policy_flies_the_same_laps_as_its_torchscript(tmp_path):
     record = check_parity(tmp_path / "policy.pt", tmp_path / "policy.onnx")
     assert record["observations"] == 1000 and record["max_scaled_diff"] <= 1e-5
     assert record["max_abs_diff_applied"] <= 1e-5 and record["max_abs_action"] > 1  # raw outputs beyond ±1 too
-    pt = evaluate(tmp_path / "policy.pt", protocol="flying")
-    ox = evaluate(tmp_path / "policy.onnx", protocol="flying")
-    assert pt.three_lap_time_s is not None and pt.success_rate == 1.0
-    assert (ox.three_lap_time_s, ox.race_time_s, ox.steps, ox.lap_times_s) == \
-        (pt.three_lap_time_s, pt.race_time_s, pt.steps, pt.lap_times_s)
+    runs = {}
+    for name, target in (("pt", tmp_path), ("onnx", tmp_path / "policy.onnx")):  # the folder flies its policy.pt
+        result = cli("eval", str(target), "--json", "--trajectories", str(tmp_path / f"{name}.npz"))
+        assert result.exit_code == 0, result.output
+        runs[name] = _json_line(result.stdout)
+    pt, ox = runs["pt"], runs["onnx"]
+    assert pt["policy"].endswith("policy.pt") and ox["policy"].endswith("policy.onnx")
+    assert pt["three_lap_time_s"] is not None and pt["success_rate"] == 1.0
+    for key in ("three_lap_time_s", "race_time_s", "steps", "lap_times_s", "split_times_s"):
+        assert ox[key] == pt[key], key
 
 
 def _perturbed_copy(policy: Path, out: Path, delta: float) -> Path:
