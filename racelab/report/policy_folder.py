@@ -24,7 +24,6 @@ import datetime as dt
 import json
 import os
 import shutil
-import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -290,7 +289,3 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
         f"({len(records)} stage{'s' if len(records) > 1 else ''})")
     return {"out": str(out), "run_id": records[-1]["run_id"], "stages": len(records), "onnx": parity,
             "eval": {p: evaluations[p].get("three_lap_time_s") for p in evaluations}, "files": files}
-
-
-if __name__ == "__main__":  # pragma: no cover - `platform export` is the command
-    sys.exit("use `platform export RUN --to DIR`")
