@@ -192,3 +192,22 @@ def test_a_workers_run_directory_is_named_by_its_new_id(tmp_path):
     imported = target.get(done.imported[run.id])
     assert imported.id == 7 and Path(imported.run_dir) == tmp_path / "ws" / "000007-racing"
     assert sorted(p.name for p in Path(imported.run_dir).iterdir()) == ["metrics.csv"]  # no lock file
+
+
+def test_selection_by_study_all_and_lineage(tmp_path):
+    from racelab.runs.transfer import select_runs
+
+    store = RunStore(f"sqlite:///{tmp_path / 's.db'}")
+    a = store.create_run(name="a", config={}, seed=0, study="weights", trial=0)
+    store.create_run(name="b", config={}, seed=0)
+    recipe = store.create_recipe(name="r", seed=0, stages=[{"name": n, "config": {}, "stage": {"name": n}}
+                                                         for n in ("explore", "settle", "polish")])
+    assert select_runs(store, study="weights") == [a.id]
+    assert select_runs(store, all_runs=True) == list(range(1, 6))
+    assert select_runs(store, [recipe[1].id]) == [r.id for r in recipe]  # a stage brings its whole recipe
+    assert select_runs(store, [recipe[1].id], with_lineage=False) == [recipe[1].id]
+    assert select_runs(store, [a.id], study="weights") == [a.id]
+    with pytest.raises(ValueError, match="no run 99"):
+        select_runs(store, [99])
+    with pytest.raises(ValueError, match="nothing selected"):
+        select_runs(store)
