@@ -278,8 +278,9 @@ def _train_in_foreground(store, folder: Path, runs):
 
 @app.command("eval")
 def eval_policy(
-    path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file or a run's training "
-                                "checkpoint (model_<k>.pt: its actor, built as the run's config.yaml says)."),
+    path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file, a policy .onnx (of "
+                                "`platform export`, run by onnxruntime) or a run's training checkpoint "
+                                "(model_<k>.pt: its actor, built as the run's config.yaml says)."),
     protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
     envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
     seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
@@ -304,6 +305,33 @@ def eval_policy(
     except (ConfigError, FileNotFoundError, RuntimeError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
+
+
+@app.command("export")
+def export_policy(
+    run: str = typer.Argument(..., help="A run id of the store (--db), a training folder with recipe.json (its "
+                              "last stage) or a run directory."),
+    to: Path = typer.Option(..., "--to", help="The policy folder to write (new or empty)."),
+    db: str = typer.Option(None, help="Run store URL (default: a training folder's own, else $RACELAB_DB_URL or "
+                           "runs/racelab.db)."),
+    protocols: str = typer.Option("flying,race,robust", help="Protocols eval.json flies the policy by, on the "
+                                  "CPU (robust: 1000 envs, about a minute)."),
+    robust_envs: int = typer.Option(None, min=1, help="Environments of the robust protocol (default 1000)."),
+) -> None:
+    """Write a policy folder: policy.pt, policy.onnx (checked against it), config.yaml, lineage.json, eval.json,
+    the metrics summary and the training curve.
+    """
+    from racelab.config import ConfigError
+    from racelab.report.policy_folder import export_policy_folder
+    from racelab.train.onnx_policy import OnnxMismatch
+
+    chosen = tuple(p.strip() for p in protocols.split(",") if p.strip())
+    try:
+        export_policy_folder(run, to, db=db, protocols=chosen, robust_envs=robust_envs, log=typer.echo)
+    except OnnxMismatch as exc:
+        _fail(f"{exc}; no folder written")
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+        _fail(str(exc))
 
 
 runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
@@ -350,6 +378,59 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
     record = run.to_dict()
     record["lineage"] = store.lineage(run_id)
     typer.echo(json.dumps(record, indent=2, default=str))
+
+
+@runs_app.command("export")
+def runs_export(
+    ids: list[int] = typer.Argument(None, help="Run ids (with --with-lineage a stage brings its whole recipe)."),
+    to: Path = typer.Option(..., "--to", help="The tar file to write (.tar, or .tar.gz to compress)."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    with_lineage: bool = typer.Option(True, help="Take each run's whole recipe and the runs it goes on from."),
+    all_runs: bool = typer.Option(False, "--all", help="Every run of the store."),
+    study: str = typer.Option(None, help="The runs of this study."),
+    checkpoints: str = typer.Option("last", help="Checkpoints of each run directory: last | all | none."),
+) -> None:
+    """Write runs (store rows, run directories, lineage) to a tar file for `platform runs import`."""
+    from racelab.runs.transfer import export_runs
+
+    try:
+        done = export_runs(_store(db), to, ids or (), all_runs=all_runs, study=study, with_lineage=with_lineage,
+                           checkpoints=checkpoints)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if done.missing_dirs:
+        typer.echo(f"warning: no run directory on this machine for run(s) {', '.join(map(str, done.missing_dirs))}: "
+                   "their rows only", err=True)
+    typer.echo(f"{done.path}: {len(done.runs)} run(s) ({', '.join(map(str, done.runs))}), {done.files} files, "
+               f"{done.bytes / 2**20:.1f} MiB")
+
+
+@runs_app.command("import")
+def runs_import(
+    file: Path = typer.Argument(..., help="A tar file of `platform runs export`."),
+    db: str = typer.Option(None, help="Database URL to import into (default $RACELAB_DB_URL or runs/racelab.db)."),
+    workspace: Path = typer.Option(None, help="Where the run directories go (default $RACELAB_WORKSPACE or runs)."),
+) -> None:
+    """Add the runs of an export file to a store, with new ids; runs it already holds (same uid) are skipped."""
+    from racelab.runs.transfer import import_runs, read_manifest
+
+    if not file.is_file():
+        _fail(f"{file}: no such file")
+    try:
+        read_manifest(file)  # a file that is no export (or an unsafe one) is refused before a store is made
+    except ValueError as exc:
+        _fail(str(exc))
+    if db and db.startswith("sqlite:///") and len(db) > len("sqlite:///"):  # a new laptop store: make its folder
+        Path(db[len("sqlite:///"):]).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        done = import_runs(_store(db), file, workspace=workspace)
+    except (FileExistsError, ValueError, OSError) as exc:
+        _fail(str(exc))
+    for source, target in done.imported.items():
+        typer.echo(f"run {source} -> {target}" + (f" in {done.dirs[target]}" if target in done.dirs else ""))
+    if done.skipped:
+        typer.echo(f"already here (same uid): {', '.join(f'{a} (as {b})' for a, b in done.skipped.items())}")
+    typer.echo(f"imported {len(done.imported)} run(s), skipped {len(done.skipped)}")
 
 
 @app.command()
