@@ -225,7 +225,7 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise FileExistsError(f"{out} exists and is not empty: a policy folder is written whole into a new one")
-    stages, _ = resolve_source(source, db)
+    stages, store = resolve_source(source, db)
     last = stages[-1].run_dir
     for name in ("policy.pt", "config.yaml"):
         if not (last / name).is_file():
@@ -283,6 +283,9 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    if store is not None and stages[-1].run is not None:
+        # The exported policy's evaluations join its run's results, so tables over the store show them.
+        store.add_results(stages[-1].run.id, {"evaluations": evaluations})
     files = sorted(p.name for p in out.iterdir())
     size = sum(p.stat().st_size for p in out.iterdir())
     log(f"{out}: {len(files)} files, {size / 1024:.0f} KiB, run {records[-1]['run_id']} "
