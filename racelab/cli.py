@@ -31,7 +31,10 @@ def bench_sim(
     cuda_graph: bool = typer.Option(True, help="Replay the step as a captured CUDA graph."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
-    """Time the fused Warp step against a plain eager-torch step of the same model."""
+    """Time the Warp step against an eager-torch step.
+
+    The fused Warp step against a plain eager-torch step of the same model.
+    """
     import torch
 
     from racelab.sim.bench import run_sim_benchmark
@@ -74,6 +77,38 @@ def _overrides(device: str | None, envs: int | None, iterations: int | None, see
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+def _study_presets(study: str | None = None) -> list[str]:
+    """Preset names of the study files found (of one study, by name), for the help of --preset."""
+    folders = [Path.cwd() / "experiments" / "studies", Path(__file__).resolve().parents[1] / "experiments" / "studies"]
+    names: dict[str, None] = {}
+    for folder in folders:
+        for path in sorted(folder.glob("*.yaml")) if folder.is_dir() else []:
+            if study is not None and path.stem != study:
+                continue
+            try:
+                raw = yaml.safe_load(path.read_text())
+            except (OSError, yaml.YAMLError):
+                continue
+            if isinstance(raw, dict) and isinstance(raw.get("presets"), dict):
+                names.update(dict.fromkeys(raw["presets"]))
+        if study is not None and names:
+            break
+    return list(names)
+
+
+def _check_device(device: str | None) -> None:
+    """--device cuda on a machine without CUDA (or a name that is no device): one line, exit 2."""
+    if device is None:
+        return
+    from racelab.config import ConfigError
+    from racelab.search.study import check_device
+
+    try:
+        check_device(device)
+    except ConfigError as exc:
+        _fail(str(exc))
 
 
 def _parse_sets(items: list[str] | None) -> dict:
@@ -129,9 +164,10 @@ def train(
         None, "--set", help="Override a config key: KEY=VALUE, dotted key, YAML value (repeatable)."
     ),
 ) -> None:
-    """Train a policy (or a recipe's stages, one after another) with rsl-rl-lib's PPO.
+    """Train a policy (or a recipe's stages) with PPO.
 
-    Every stage is a run in the run store; the folder keeps its checkpoints, metrics and TensorBoard logs.
+    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another. Every stage is a run in the run
+    store; the folder keeps its checkpoints, metrics and TensorBoard logs.
     """
     from racelab.config import ConfigError
     from racelab.runs.foreground import Cancelled
@@ -199,6 +235,10 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     if is_recipe(cfg) and fork_of is not None:
         raise ConfigError("--fork: the configuration to fork into cannot be a recipe")
     plans = plan_recipe(cfg, origin=str(config))
+    from racelab.sim.track import check_track
+
+    for plan in plans:  # a bad track is one line now, not a traceback in a run directory later
+        check_track(plan.config)
     folder = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
     if read_recipe_file(folder) is not None or latest_checkpoint(folder) is not None:
         raise FileExistsError(f"{folder} already holds a training; use --resume {folder} or another --run-dir")
@@ -280,30 +320,61 @@ def _train_in_foreground(store, folder: Path, runs):
 def eval_policy(
     path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file or a run's training "
                                 "checkpoint (model_<k>.pt: its actor, built as the run's config.yaml says)."),
-    protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
+    protocol: str = typer.Option("flying", help="flying | race | robust (racelab/train/evaluate.py)."),
     envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
     seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
     device: str = typer.Option("cpu", help="cpu or cuda[:N]."),
-    trajectories: Path = typer.Option(
-        None, help="Write flown positions per step (.npz); default PATH/eval-<protocol>.npz."
+    out: Path = typer.Option(
+        None, help="Output folder (default runs/eval/<policy>-<protocol>; never the policy's folder)."
     ),
+    trajectories: Path = typer.Option(
+        None, help="Write the flown positions per step to this .npz (default OUT/eval-<protocol>.npz)."
+    ),
+    plot: bool = typer.Option(False, "--plot", help="Also draw the flown path (OUT/flight-<protocol>.png)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Fly a policy by a named lap-time protocol and print its times."""
+    """Fly a policy by a lap-time protocol and print its times.
+
+    The outputs (trajectories, the result as JSON, with --plot the path's picture) go to --out, never into
+    the policy's folder; the command prints where.
+    """
     from racelab.config import ConfigError
-    from racelab.train.evaluate import PROTOCOLS, evaluate, format_table
+    from racelab.sim.track import TrackError
+    from racelab.train.evaluate import PROTOCOLS, evaluate, format_table, write_result
 
     if protocol not in PROTOCOLS:
         raise typer.BadParameter(f"{protocol!r}: choose one of {', '.join(PROTOCOLS)}", param_hint="--protocol")
+    if out is None:
+        out = trajectories.parent if trajectories is not None else _eval_folder(path, protocol)
     if trajectories is None:
-        folder = path if path.is_dir() else path.parent
-        trajectories = folder / f"eval-{protocol}.npz"
+        trajectories = out / f"eval-{protocol}.npz"
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        trajectories.parent.mkdir(parents=True, exist_ok=True)
         result = evaluate(path, protocol=protocol, num_envs=envs, seed=seed, device=device,
                           trajectory_path=trajectories)
-    except (ConfigError, FileNotFoundError, RuntimeError) as exc:
+        write_result(result, out / f"eval-{protocol}.json")
+        picture = None
+        if plot:
+            from racelab.report.flight_plot import plot_flight
+
+            picture = plot_flight(trajectories, out / f"flight-{protocol}.png",
+                                  title=f"{path.name}: {protocol}, three laps "
+                                  + ("—" if result.three_lap_time_s is None else f"{result.three_lap_time_s:.2f} s"))
+    except (ConfigError, TrackError, FileNotFoundError, RuntimeError, OSError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
+    typer.echo(f"written to {out}: {trajectories.name}, eval-{protocol}.json"
+               + (f", {picture.name}" if picture else ""), err=as_json)
+
+
+def _eval_folder(path: Path, protocol: str) -> Path:
+    """Where `platform eval` writes by default: <workspace>/eval/<policy>-<protocol>."""
+    from racelab.runs.store import default_workspace
+
+    resolved = path.resolve()
+    name = resolved.name if resolved.is_dir() else f"{resolved.parent.name}-{resolved.stem}"
+    return default_workspace() / "eval" / f"{name}-{protocol}"
 
 
 runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
@@ -323,7 +394,10 @@ def runs_list(
     study: str = typer.Option(None, help="Only runs of this study."),
     limit: int = typer.Option(50, min=1, max=1000),
 ) -> None:
-    """List runs, newest first (a recipe's stages with their parent and stage name)."""
+    """List runs, newest first.
+
+    A recipe's stages show with their parent and stage name.
+    """
     from racelab.runs import STATUSES
 
     if status is not None and status not in STATUSES:
@@ -342,7 +416,10 @@ def runs_list(
 
 @runs_app.command("show")
 def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, help="Database URL.")) -> None:
-    """One run in full (JSON), with its lineage: parent, children, stage, and the recipe's stages."""
+    """Show one run in full (JSON) with its lineage.
+
+    The lineage: parent, children, stage, and the recipe's stages.
+    """
     store = _store(db)
     run = store.get(run_id)
     if run is None:
@@ -350,6 +427,83 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
     record = run.to_dict()
     record["lineage"] = store.lineage(run_id)
     typer.echo(json.dumps(record, indent=2, default=str))
+
+
+@runs_app.command("cancel")
+def runs_cancel(
+    run_ids: list[int] = typer.Argument(None, help="Ids of the runs to cancel."),
+    study: str = typer.Option(None, help="Every run of this study that has not finished."),
+    queued: bool = typer.Option(False, "--queued", help="Every run that has not started (queued, waiting)."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+) -> None:
+    """Cancel runs: by id, a study's, or every queued one.
+
+    A queued or waiting run is cancelled at once; a running one is stopped by its worker (within a
+    heartbeat or two).
+    """
+    if sum(bool(x) for x in (run_ids, study, queued)) != 1:
+        _fail("name the runs to cancel: run ids, --study NAME or --queued (one of them)")
+    store = _store(db)
+    if queued:
+        pending = [r.id for status in ("queued", "waiting") for r in store.list(status=status, limit=10**6)[0]]
+        done = store.cancel_pending(run_ids=pending) if pending else []
+        typer.echo(f"cancelled {len(done)} run(s) that had not started" + (f": {_ids(done)}" if done else ""))
+        return
+    if study:
+        runs = [r for r in store.list(study=study, limit=10**6)[0] if r.status not in ("succeeded", "failed",
+                                                                                         "cancelled")]
+        if not runs:
+            typer.echo(f"study {study!r} has no run that has not finished")
+            return
+        run_ids = sorted(r.id for r in runs)
+    missing = [i for i in run_ids if store.get(i) is None]
+    if missing:
+        _fail(f"no run {_ids(missing)} in {store.url}")
+    for run_id in run_ids:
+        before = store.get(run_id)
+        after = store.request_cancel(run_id)
+        if before.status == "running":
+            typer.echo(f"run {run_id}: running; its worker stops it")
+        elif after.status == "cancelled" and before.status != "cancelled":
+            typer.echo(f"run {run_id}: cancelled")
+        else:
+            typer.echo(f"run {run_id}: already {before.status}")
+
+
+def _ids(ids: list[int]) -> str:
+    return ", ".join(map(str, ids))
+
+
+@runs_app.command("delete")
+def runs_delete(
+    run_ids: list[int] = typer.Argument(..., help="Ids of the runs to delete."),
+    files: bool = typer.Option(False, "--files", help="Also remove their run directories."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+) -> None:
+    """Delete runs from the store (with --files, their folders).
+
+    A running run is refused: cancel it first (`platform runs cancel ID`).
+    """
+    import shutil
+
+    store = _store(db)
+    try:
+        deleted = store.delete(run_ids)
+    except ValueError as exc:
+        _fail(str(exc))
+    gone = {r.id for r in deleted}
+    for run in deleted:
+        note = ""
+        if files and run.run_dir:
+            folder = Path(run.run_dir)
+            shared = [r.id for r in store.list(limit=10**6)[0] if r.id not in gone and r.run_dir
+                      and (Path(r.run_dir) == folder or folder in Path(r.run_dir).parents)]
+            if shared:
+                note = f"; kept {folder} (run {_ids(shared)} uses it)"
+            elif folder.is_dir():
+                shutil.rmtree(folder)
+                note = f"; removed {folder}"
+        typer.echo(f"run {run.id} ({run.name}, {run.status}) deleted{note}")
 
 
 @app.command()
@@ -361,7 +515,11 @@ def worker(
     heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
     stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
 ) -> None:
-    """Perform queued runs, each in its own process; heartbeats, cancellation, stale-run recovery."""
+    """Perform queued runs, each in its own process.
+
+    Serves the whole queue (any command's runs but a foreground `platform train`'s): heartbeats,
+    cancellation, stale-run recovery.
+    """
     from racelab.runs import Worker
 
     w = Worker(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s)
@@ -386,19 +544,31 @@ def search(
     proposer_timeout: float = typer.Option(
         None, min=1, help="Reward-code studies: seconds the proposer may take (default: the study's)."
     ),
-    preset: str = typer.Option(None, help="Budget preset of the study (quick, full)."),
+    preset: str = typer.Option(
+        None, help="Budget preset of the study file (presets in the study files: "
+        f"{', '.join(_study_presets()) or 'none'})."
+    ),
     db: str = typer.Option(None, help="Database URL for runs and the Optuna study."),
-    device: str = typer.Option(None, help="Override train.device of every run."),
+    device: str = typer.Option(None, help="Override train.device of every run (cpu, cuda[:N])."),
     slots: int = typer.Option(1, min=1, help="Trials (candidates) at a time (embedded worker slots)."),
-    no_worker: bool = typer.Option(False, help="Only queue runs; separate `platform worker`s perform them."),
+    embedded: bool = typer.Option(
+        True, "--worker/--no-worker", help="Perform the study's runs here (--no-worker: only queue them for "
+        "separate `platform worker`s)."
+    ),
     output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
 ) -> None:
-    """Run (or resume) a study: an Optuna study over reward weights or curricula, or a reward-code search
-    (Eureka-style, `--study reward_code`); writes the best configuration as YAML.
+    """Run or resume a study (Optuna, or a reward-code search).
+
+    An Optuna study over reward weights or curricula, or a reward-code search (Eureka-style, `--study
+    reward_code`); writes the best configuration as YAML. Its embedded worker performs only the study's own
+    runs; Ctrl-C cancels those that have not finished, and the same command resumes.
     """
     from racelab.config import ConfigError
     from racelab.search.study import find_study, load_study, study_kind
+    from racelab.sim.track import TrackError
 
+    if embedded:
+        _check_device(device)
     try:
         kind = study_kind(find_study(study))
         if kind == "reward_code":
@@ -409,7 +579,7 @@ def search(
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
                             proposer_timeout_s=proposer_timeout, device=device, slots=slots,
-                            embedded_worker=not no_worker, output=output)
+                            embedded_worker=embedded, output=output)
             return
         for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
                             ("--proposer-timeout", proposer_timeout)):
@@ -419,9 +589,11 @@ def search(
 
         spec, _ = load_study(study)
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
-                   embedded_worker=not no_worker, output=output)
-    except ConfigError as exc:
+                   embedded_worker=embedded, output=output)
+    except (ConfigError, TrackError) as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:  # the search has cancelled its unfinished runs and said so
+        raise typer.Exit(130) from None
 
 
 report_app = typer.Typer(help="HTML reports (reports/).", no_args_is_help=True)
@@ -430,23 +602,34 @@ app.add_typer(report_app, name="report")
 
 @report_app.command("ablations")
 def report_ablations(
-    preset: str = typer.Option("quick", help="Budget: quick (2 CPU cores) or full (the seed's, on a GPU)."),
+    preset: str = typer.Option(
+        "quick", help="Budget preset of the reward_weights study file "
+        f"({', '.join(_study_presets('reward_weights')) or 'none'})."
+    ),
     seeds: int = typer.Option(1, min=1, help="Seeds per variant."),
     db: str = typer.Option(None, help="Database URL."),
-    device: str = typer.Option(None, help="Override train.device."),
+    device: str = typer.Option(None, help="Override train.device (cpu, cuda[:N])."),
     slots: int = typer.Option(1, min=1, help="Runs at a time."),
     out: Path = typer.Option(Path("reports/ablations.html"), help="Output file."),
 ) -> None:
-    """Run (or reuse) the baseline and the paper's ablations, then render reports/ablations.html."""
+    """Run the ablations and render reports/ablations.html.
+
+    Runs (or reuses the finished runs of) the baseline and the paper's ablations, seeds × variants, with an
+    embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
+    """
     from racelab.config import ConfigError
     from racelab.report.ablations import ablation_runs
     from racelab.report.build import build_ablation_report
+    from racelab.sim.track import TrackError
 
+    _check_device(device)
     store = _store(db)
     try:
         runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
-    except ConfigError as exc:
+    except (ConfigError, TrackError) as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
     first = next(iter(runs.values()))[0].config
     budget = (f"preset {preset}: {first['train']['iterations']} iterations × {first['env']['num_envs']} envs "
               f"({first['train']['iterations'] * first['env']['num_envs'] * first['ppo']['num_steps_per_env']:,} "
@@ -461,8 +644,10 @@ def report_study(
     db: str = typer.Option(None, help="Database URL."),
     out: Path = typer.Option(None, help="Output file (default reports/study-<name>.html)."),
 ) -> None:
-    """Render a study: optimisation history, parameter importances, best parameters, links to the runs; for a
-    reward-code study its rounds, candidates, the best program and per-term reflection plots.
+    """Render a study's report (HTML).
+
+    Optimisation history, parameter importances, best parameters, links to the runs; for a reward-code
+    study its rounds, candidates, the best program and per-term reflection plots.
     """
     from racelab.config import ConfigError
     from racelab.report.build import build_code_study_report, build_study_report
@@ -486,7 +671,10 @@ def serve(
     workers_embedded: int = typer.Option(1, min=0, help="Slots of the worker inside the server (0: none)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
 ) -> None:
-    """Serve the REST API (OpenAPI at /openapi.json, docs at /docs) with an embedded worker."""
+    """Serve the REST API with an embedded worker.
+
+    OpenAPI at /openapi.json, docs at /docs; the embedded worker serves the whole queue.
+    """
     import os
     import secrets
 

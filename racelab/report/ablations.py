@@ -1,17 +1,27 @@
-"""Run (or reuse) the ablation variants, K seeds each, through the run store."""
+"""Run (or reuse) the ablation variants, K seeds each, through the run store.
+
+The runs are owned by "report:ablations" (the embedded worker performs only them). Interrupted (Ctrl-C),
+the runs that had not finished are cancelled; the next `platform report ablations` queues them again.
+"""
 
 from __future__ import annotations
 
+import sys
 import time
 from pathlib import Path
 
 from racelab.config import resolve
 from racelab.report.build import ABLATIONS
 from racelab.runs import FINAL, Run, RunStore, Worker
-from racelab.search.study import apply_preset, base_config, load_study
+from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
+from racelab.runs.store import INTERRUPTED
+from racelab.search.study import apply_preset, base_config, check_device, load_study
+from racelab.sim.track import check_track
 
 #: Ablations share the budgets of the reward_weights study (quick: 2 CPU cores; full: the seed's, on a GPU).
 BUDGET_STUDY = "reward_weights"
+#: The owner of the ablation runs in the run store.
+OWNER = "report:ablations"
 
 
 def ablation_runs(
@@ -37,6 +47,8 @@ def ablation_runs(
     wanted: dict[str, list[int]] = {}
     for variant in ABLATIONS:
         cfg = resolve({**variant["overrides"], **preset_overrides}, base)
+        check_track(cfg)
+        check_device(cfg.train.device, "train.device")
         slug = variant["name"].replace(" ", "_")
         ids = []
         for seed in range(seeds):
@@ -44,9 +56,14 @@ def ablation_runs(
             config = {**cfg.model_dump(mode="json")}
             config["name"] = name
             config["train"]["seed"] = seed
-            done = [r for r in existing if r.name == name and r.status == "succeeded" and r.config == config]
+            same = [r for r in existing if r.name == name and r.config == config]
+            done = [r for r in same if r.status == "succeeded"]
             if done:
                 ids.append(done[0].id)
+                continue
+            stopped = [r for r in same if r.status == "cancelled" and (r.error or "").startswith(INTERRUPTED)]
+            if stopped and store.requeue_interrupted([stopped[-1].id], OWNER):
+                ids.append(stopped[-1].id)  # goes on from its last checkpoint
                 continue
             run = store.create_run(
                 name=name,
@@ -56,16 +73,39 @@ def ablation_runs(
                 study="ablations",
                 device=cfg.train.device,
                 evaluation=spec.evaluation.model_dump(),
+                owner=OWNER,
             )
             ids.append(run.id)
         wanted[variant["name"]] = ids
     all_ids = [i for ids in wanted.values() for i in ids]
-    worker = Worker(store, slots=slots, workspace=workspace, name="report:ablations")
+    worker = Worker(store, slots=slots, workspace=workspace, name="report:ablations", owner=OWNER)
+    labels = {i: f"{variant} s{k}" for variant, ids in wanted.items() for k, i in enumerate(ids)}
     try:
-        while not all(store.get(i).status in FINAL for i in all_ids):
-            worker.poll()
-            time.sleep(poll_s)
+        with RunProgress("ablations") as progress:
+            while True:
+                runs = [store.get(i) for i in all_ids]
+                if all(r.status in FINAL for r in runs):
+                    break
+                worker.poll()
+                progress.update(runs, labels, header=ablation_header(runs, slots))
+                time.sleep(poll_s)
+    except KeyboardInterrupt:
+        worker.stop()
+        worker.serve()  # the running runs go back to the queue, and are cancelled with the others
+        cancelled = store.cancel_pending(owner=OWNER, run_ids=all_ids, reason=f"{INTERRUPTED} the report was stopped")
+        print(f"\ninterrupted: cancelled {len(cancelled)} ablation run(s) that had not finished"
+              + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
+              + "; run the same command again to go on", file=sys.stderr, flush=True)
+        raise
     finally:
         worker.stop()
         worker.serve()
     return {k: [store.get(i) for i in ids] for k, ids in wanted.items()}, spec.evaluation.model_dump()
+
+
+def ablation_header(runs: list[Run], slots: int = 1) -> str:
+    """The batch's place: run k of n (k: the first run not finished), with the ETA of the whole batch."""
+    finished = sum(r.status in FINAL for r in runs)
+    eta = batch_eta_s(runs, slots)
+    return (f"run {min(finished + 1, len(runs))} of {len(runs)}"
+            + (f", ETA {format_duration(eta)}" if eta is not None else ""))

@@ -95,6 +95,43 @@ def _common(title: str, store: RunStore) -> dict[str, Any]:
     }
 
 
+def run_state(run, *, stale_s: float = 120.0) -> str:
+    """A run's status as a report shows it: "interrupted" for one cancelled by an interrupted command or left
+    running by a killed one (no heartbeat for `stale_s`).
+    """
+    import datetime as dt
+
+    from racelab.runs.store import INTERRUPTED
+
+    if run.status == "cancelled" and (run.error or "").startswith(INTERRUPTED):
+        return "interrupted"
+    if run.status == "running":
+        beat = run.heartbeat_at
+        if beat is None or (dt.datetime.now(dt.timezone.utc) - beat).total_seconds() >= stale_s:
+            return "interrupted"
+    return run.status
+
+
+def trial_state(trial, runs: list, *, stale_s: float = 120.0) -> str:
+    """A trial's state as the report shows it: Optuna's, but a trial Optuna still has running whose runs are
+    not queued or running any more (cancelled by an interrupted search, or left by a search that was
+    killed: no heartbeat for `stale_s`) is "interrupted"; the same command resumes it.
+    """
+    import datetime as dt
+
+    state = trial.state.name.lower()
+    if state != "running":
+        return state
+    now = dt.datetime.now(dt.timezone.utc)
+
+    def live(r) -> bool:
+        if r.status in ("queued", "waiting"):
+            return True
+        return r.status == "running" and r.heartbeat_at is not None and (now - r.heartbeat_at).total_seconds() < stale_s
+
+    return "running" if any(live(r) for r in runs) else "interrupted"
+
+
 def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     """`reports/study-<name>.html`: optimisation history, importances, best parameters, runs."""
     import optuna
@@ -117,7 +154,7 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
         trials.append(
             {
                 "number": t.number,
-                "state": t.state.name.lower(),
+                "state": trial_state(t, mine),
                 "value_s": _fmt(t.value),
                 "gates": _fmt(statistics.mean(gates) if gates else None),
                 "time": _fmt(min(times) if times else None),
@@ -270,7 +307,7 @@ def build_code_study_report(store: RunStore, name: str, out: Path) -> Path:
             "sample": c.sample,
             "round": c.round,
             "run": _run_refs([c.run], out.parent)[0],
-            "status": c.run.status,
+            "status": run_state(c.run),
             "objective": _fmt(c.objective),
             "time": _fmt(res.get("three_lap_time_s")),
             "success": "—" if succ is None else f"{100 * succ:.0f} %",

@@ -248,8 +248,10 @@ class Worker:
                 print(f"[worker {self.name}] run {run.id} could not start: {exc}", flush=True)
 
     def _store_idle(self) -> bool:
-        """No run queued, and none running anywhere (a running one may yet be requeued from a dead worker)."""
-        return not self.store.list(status="queued", limit=1)[1] and not self.store.list(status="running", limit=1)[1]
+        """No run queued, and none running anywhere (a running one may yet be requeued from a dead worker);
+        for a worker with an owner, no run of its owner.
+        """
+        return not any(self.store.list(status=status, owner=self.owner, limit=1)[1] for status in ("queued", "running"))
 
     def serve(self, *, until_idle: bool = False, poll_s: float | None = None) -> None:
         """Poll until `stop()` (or, with `until_idle`, until the store has no queued or running run)."""

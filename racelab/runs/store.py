@@ -48,6 +48,9 @@ FINAL = ("succeeded", "failed", "cancelled")
 FOREGROUND = "foreground:"
 #: Not started yet: a cancel ends these at once.
 PENDING = ("waiting", "queued")
+#: The error of a run cancelled because the command that queued it was interrupted (Ctrl-C): running the
+#: command again queues it again (`RunStore.requeue_interrupted`).
+INTERRUPTED = "interrupted:"
 DEFAULT_DB_ENV = "RACELAB_DB_URL"
 
 
@@ -376,9 +379,10 @@ class RunStore:
             return Run.of(row) if row else None
 
     def list(
-        self, *, status: str | None = None, study: str | None = None, limit: int = 100, offset: int = 0
+        self, *, status: str | None = None, study: str | None = None, limit: int = 100, offset: int = 0,
+        owner: str | None = None,
     ) -> tuple[list[Run], int]:
-        """Runs newest first, filtered; returns (page, total count)."""
+        """Runs newest first, filtered (by status, study, owner); returns (page, total count)."""
         if status is not None and status not in STATUSES:
             raise ValueError(f"status must be one of {', '.join(STATUSES)} (got {status!r})")
         with self.session() as s:
@@ -388,6 +392,8 @@ class RunStore:
                 q, c = q.where(RunRow.status == status), c.where(RunRow.status == status)
             if study:
                 q, c = q.where(RunRow.study == study), c.where(RunRow.study == study)
+            if owner:
+                q, c = q.where(RunRow.owner == owner), c.where(RunRow.owner == owner)
             rows = s.scalars(q.order_by(RunRow.id.desc()).limit(limit).offset(offset)).all()
             return [Run.of(r) for r in rows], int(s.scalar(c) or 0)
 
@@ -525,6 +531,65 @@ class RunStore:
                     other.error = f"cancelled with run {row.id} of its recipe"
             s.flush()
             return Run.of(row)
+
+    def cancel_pending(self, *, owner: str | None = None, study: str | None = None,
+                       run_ids: list[int] | None = None, reason: str = "cancelled on request") -> list[int]:
+        """Cancel at once the runs that have not started (waiting, queued), of `owner`, of `study` and/or among
+        `run_ids` (at least one filter); returns their ids.
+        """
+        if owner is None and study is None and run_ids is None:
+            raise ValueError("cancel_pending needs an owner, a study or run ids")
+        with self.session() as s:
+            q = select(RunRow).where(RunRow.status.in_(PENDING))
+            if owner is not None:
+                q = q.where(RunRow.owner == owner)
+            if study is not None:
+                q = q.where(RunRow.study == study)
+            if run_ids is not None:
+                q = q.where(RunRow.id.in_(list(run_ids)))
+            rows = s.scalars(q.order_by(RunRow.id)).all()
+            now = utcnow()
+            for row in rows:
+                row.status, row.finished_at, row.error = "cancelled", now, reason
+            return [row.id for row in rows]
+
+    def requeue_interrupted(self, run_ids: list[int], owner: str | None = None) -> list[int]:
+        """Queue again the runs among `run_ids` that were cancelled because their command was interrupted
+        (error starting with INTERRUPTED), and give the runs among them that have not started and have no owner
+        `owner` (a database of before owners), so that the command's worker performs them; returns the ids
+        queued again.
+        """
+        if not run_ids:
+            return []
+        with self.session() as s:
+            rows = s.scalars(select(RunRow).where(RunRow.id.in_(list(run_ids)))).all()
+            again = []
+            for row in rows:
+                if row.status == "cancelled" and (row.error or "").startswith(INTERRUPTED):
+                    row.status, row.worker, row.started_at, row.finished_at = "queued", None, None, None
+                    row.cancel_requested, row.error = 0, None
+                    again.append(row.id)
+                if owner is not None and row.owner is None and row.status in PENDING:
+                    row.owner = owner
+            return sorted(again)
+
+    def delete(self, run_ids: list[int]) -> list[Run]:
+        """Delete the rows of `run_ids` (not their files); returns the deleted runs. Refused (ValueError, nothing
+        deleted) when one of them is running or does not exist.
+        """
+        with self.session() as s:
+            rows = s.scalars(select(RunRow).where(RunRow.id.in_(list(run_ids)))).all()
+            missing = sorted(set(run_ids) - {r.id for r in rows})
+            if missing:
+                raise ValueError(f"no run {', '.join(map(str, missing))}")
+            running = [r.id for r in rows if r.status == "running"]
+            if running:
+                raise ValueError(f"run {', '.join(map(str, running))} is running: cancel it first "
+                                 f"(`platform runs cancel {' '.join(map(str, running))}`)")
+            out = [Run.of(r) for r in rows]
+            for row in rows:
+                s.delete(row)
+            return sorted(out, key=lambda r: r.id)
 
     def cancel_requested(self, run_id: int) -> bool:
         """Whether someone asked to cancel this run."""

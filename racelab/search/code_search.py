@@ -17,7 +17,9 @@ reward reflection (racelab.search.reflection) and objective (racelab.search.stud
 added to its results. The best program over all rounds so far is carried forward.
 
 Resumable: the candidates are found again in the run store by (round, sample); rerunning the command
-continues with the missing ones and never trains a finished candidate twice.
+continues with the missing ones and never trains a finished candidate twice. The candidates' runs are owned
+by the study (`owner` "study:NAME": the embedded worker performs only them); interrupted (Ctrl-C), the
+search cancels those that had not finished, and the next run of the command queues them again.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from __future__ import annotations
 import json
 import shlex
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +37,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore, Worker
+from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
+from racelab.runs.store import INTERRUPTED
 from racelab.search.reflection import format_reflection, reflect_run
 from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
@@ -42,11 +47,13 @@ from racelab.search.study import (
     PresetBase,
     apply_preset,
     base_config,
+    check_device,
     find_study,
     objective_value,
     study_kind,
     validate_study_file,
 )
+from racelab.sim.track import check_track
 
 
 class CodePreset(PresetBase):
@@ -235,10 +242,16 @@ class CodeSearch:
         self.store = store
         self.proposer = proposer
         self.base: RaceConfig = resolve(self.overrides, base_config(self.spec))
+        check_track(self.base)
+        if embedded_worker:
+            check_device(self.base.train.device, "train.device")
         self.output = output or Path("experiments") / "generated" / f"{self.spec.name}_best.yaml"
         self.poll_s = poll_s
-        self.worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}")
-                       if embedded_worker else None)
+        self.slots = slots
+        self.owner = f"study:{self.spec.name}"[:200]
+        self.worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
+                              owner=self.owner) if embedded_worker else None)
+        self.progress: RunProgress | None = None
         self.reported: set[int] = set()
 
     # -------------------------------------------------------------------------- making candidates
@@ -263,7 +276,7 @@ class CodeSearch:
         run = self.store.create_run(name=cfg.name, config=cfg.model_dump(mode="json"), seed=self.spec.train_seed,
                                     experiment=self.spec.base, study=self.spec.name, trial=trial,
                                     device=cfg.train.device, evaluation=self.spec.evaluation.model_dump(),
-                                    origin=origin, failed=error)
+                                    origin=origin, failed=error, owner=self.owner)
         return Candidate(run)
 
     def _from_templates(self, round_: int, sample: int, parents: list[tuple[ProgramSpec, Candidate | None]],
@@ -346,6 +359,13 @@ class CodeSearch:
                     self._report(have[k])
             if all(have[k].run.status in FINAL for k in keys):
                 return
+            if self.progress is not None:
+                runs = [have[k].run for k in keys]
+                done = sum(r.status in FINAL for r in runs)
+                eta = batch_eta_s(runs, self.slots)
+                self.progress.update(runs, {c.run.id: f"round {r} cand {j}" for (r, j), c in have.items()},
+                                     header=f"round {round_}: {done} of {len(keys)} candidates finished"
+                                     + (f", the rest in {format_duration(eta)}" if eta is not None else ""))
             time.sleep(self.poll_s)
 
     def _requeue_orphans(self) -> None:
@@ -366,19 +386,36 @@ class CodeSearch:
               f"{self.preset or 'none'}, database {self.store.url}", flush=True)
         self._requeue_orphans()
         have = load_candidates(self.store, s.name)
+        again = self.store.requeue_interrupted([c.run.id for c in have.values()], self.owner)
+        if again:
+            print(f"run {', '.join(map(str, again))} queued again (interrupted before)", flush=True)
+            have = load_candidates(self.store, s.name)
+        self.progress = RunProgress(f"study {s.name}")
         try:
-            for r in range(1, s.rounds + 1):
-                self.queue_round(r, have)
-                self._wait(r, have)
-                best = ranked(list(have.values()))
-                if best:
-                    print(f"after round {r}: best run {best[0].run.id} (objective {best[0].objective:.2f}): "
-                          f"{best[0].run.origin.get('how')}", flush=True)
+            with self.progress:
+                for r in range(1, s.rounds + 1):
+                    self.queue_round(r, have)
+                    self._wait(r, have)
+                    best = ranked(list(have.values()))
+                    if best:
+                        print(f"after round {r}: best run {best[0].run.id} (objective {best[0].objective:.2f}): "
+                              f"{best[0].run.origin.get('how')}", flush=True)
+        except KeyboardInterrupt:
+            self._stop_worker()
+            cancelled = self.store.cancel_pending(owner=self.owner, reason=f"{INTERRUPTED} the search was stopped")
+            print(f"\ninterrupted: cancelled {len(cancelled)} run(s) of study {s.name!r} that had not finished"
+                  + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
+                  + "; run the same command again to resume", file=sys.stderr, flush=True)
+            raise
         finally:
-            if self.worker is not None:
-                self.worker.stop()
-                self.worker.serve()  # hands unfinished runs back to the queue
+            self._stop_worker()
         return self._finish([c for (r, k), c in sorted(have.items()) if r <= s.rounds and k < s.samples])
+
+    def _stop_worker(self) -> None:
+        """Stop the embedded worker: its running runs are killed and handed back to the queue."""
+        if self.worker is not None:
+            self.worker.stop()
+            self.worker.serve()
 
     def _finish(self, candidates: list[Candidate]) -> dict[str, Any]:
         print("\n" + "\n".join(format_candidate(c) for c in candidates), flush=True)

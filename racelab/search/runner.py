@@ -4,12 +4,16 @@ The Optuna study lives in the same database as the runs (so `optuna-dashboard <d
 trial queues `seeds_per_trial` runs (study name and trial number recorded on them); a worker performs
 them (embedded here, or separate `platform worker` processes on the same database). Trials finish when
 their runs do; a trial whose training progress falls below the median of earlier trials at the same
-iteration is pruned (its runs cancelled). An interrupted search resumes: finished trials stay, trials that
-were in flight are told again from their runs, or marked failed when their runs are gone.
+iteration is pruned (its runs cancelled). The runs are owned by the study (`owner` "study:NAME"): the
+embedded worker performs only them. Interrupted (Ctrl-C), the search cancels its runs that had not finished
+(error "interrupted: …"); run again, it resumes: finished trials stay, trials that were in flight get their
+interrupted runs queued again (training goes on from their last checkpoints), or are marked failed when
+their runs are gone.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,16 +23,20 @@ import optuna
 
 from racelab.config import resolve
 from racelab.runs import FINAL, RunStore, Worker
+from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
+from racelab.runs.store import INTERRUPTED
 from racelab.search.study import (
     StudySpec,
     apply_preset,
     base_config,
+    check_device,
     intermediate_value,
     objective_value,
     params_from_optuna,
     suggest,
     write_best_config,
 )
+from racelab.sim.track import check_track
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -79,8 +87,14 @@ def _format_row(number: int, state: str, value: float | None, runs: list, params
     )
 
 
-def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str, Any], store: RunStore) -> _Pending:
-    """Ask Optuna for a trial and queue its runs (one per seed)."""
+def study_owner(name: str) -> str:
+    """The `owner` of a study's runs in the run store."""
+    return f"study:{name}"[:200]
+
+
+def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str, Any], store: RunStore,
+                owner: str | None = None) -> _Pending:
+    """Ask Optuna for a trial and queue its runs (one per seed), owned by `owner` (default the study's)."""
     trial = study.ask()
     params = suggest(trial, spec)
     cfg = resolve({**params, **overrides}, base)
@@ -89,7 +103,8 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
     for k in range(spec.seeds_per_trial):
         run = store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), seed=k,
                                experiment=spec.base, study=spec.name, trial=trial.number,
-                               device=cfg.train.device, evaluation=spec.evaluation.model_dump())
+                               device=cfg.train.device, evaluation=spec.evaluation.model_dump(),
+                               owner=owner or study_owner(spec.name))
         ids.append(run.id)
     return _Pending(trial, ids, params)
 
@@ -118,17 +133,19 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
         _tell(study, p.trial, state=optuna.trial.TrialState.FAIL)
         return "failed"
     runs = [store.get(i) for i in p.run_ids]
-    # Pruning on training progress (gates per episode), reported once per iteration seen.
-    its = [int(r.progress["iteration"]) for r in runs if (r.progress or {}).get("iteration") is not None]
-    gates = [r.progress.get("Episode/gates_passed") for r in runs if r.progress]
-    gates = [g for g in gates if g is not None]
-    if its and gates and min(its) not in p.reported and all(r.status == "running" for r in runs):
+    # Pruning on training progress (gates per episode) of the trial's running runs, reported once per iteration
+    # seen; a pruned trial's runs that have not finished are cancelled (the queued ones at once).
+    live = [r for r in runs if r.status == "running" and r.progress]
+    its = [int(r.progress["iteration"]) for r in live if r.progress.get("iteration") is not None]
+    gates = [g for r in live if (g := r.progress.get("Episode/gates_passed")) is not None]
+    if its and gates and min(its) not in p.reported and not any(r.status in FINAL for r in runs):
         step = min(its)
         p.trial.report(intermediate_value(sum(gates) / len(gates)), step)
         p.reported.add(step)
         if p.trial.should_prune():
             for r in runs:
-                store.request_cancel(r.id)
+                store.request_cancel(r.id, "cancelled: its trial was pruned")
+            runs = [store.get(i) for i in p.run_ids]
             if _tell(study, p.trial, state=optuna.trial.TrialState.PRUNED):
                 print(_format_row(number, "pruned", None, runs, p.params), flush=True)
             return "pruned"
@@ -153,6 +170,27 @@ def reconcile(store: RunStore, spec: StudySpec) -> None:
         settle_trial(study, number, p, store)
 
 
+def _stop(worker: Worker | None) -> None:
+    """Stop the embedded worker: its running runs are killed and handed back to the queue."""
+    if worker is not None:
+        worker.stop()
+        worker.serve()
+
+
+def _show_progress(progress: RunProgress, store: RunStore, pending: dict[int, _Pending], finished: int,
+                   trials: int, slots: int) -> None:
+    """The running trials' iteration, gates per episode and ETA (from the runs' heartbeat progress)."""
+    runs, labels = [], {}
+    for number, p in pending.items():
+        for rid in p.run_ids:
+            if (run := store.get(rid)) is not None:
+                runs.append(run)
+                labels[rid] = f"trial {number}" + (f" s{run.seed}" if len(p.run_ids) > 1 else "")
+    eta = batch_eta_s(runs, slots)
+    progress.update(runs, labels, header=f"{finished} of {trials} trials finished"
+                    + (f", these in {format_duration(eta)}" if eta is not None else ""))
+
+
 def run_search(
     spec: StudySpec,
     *,
@@ -166,15 +204,25 @@ def run_search(
     output: Path | None = None,
     poll_s: float = 2.0,
 ) -> dict[str, Any]:
-    """Run (or resume) the study until it has `trials` finished trials; returns the best trial."""
+    """Run (or resume) the study until it has `trials` finished trials; returns the best trial.
+
+    Interrupted (KeyboardInterrupt), the runs it queued that have not finished are cancelled (and queued
+    again by the next run_search of the study) and the KeyboardInterrupt goes on to the caller.
+    """
     spec, preset_overrides = apply_preset(spec, preset)
     if trials is not None:
         spec.trials = trials
     if device is not None:
         preset_overrides["train.device"] = device
     base = base_config(spec)
-    study = make_study(spec, store.url, resolve(preset_overrides, base).train.iterations)
-    worker = Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}") if embedded_worker else None
+    resolved = resolve(preset_overrides, base)
+    check_track(resolved)
+    if embedded_worker:
+        check_device(resolved.train.device, "train.device")
+    study = make_study(spec, store.url, resolved.train.iterations)
+    owner = study_owner(spec.name)
+    worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}", owner=owner)
+              if embedded_worker else None)
 
     # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
     pending = open_trials(study, spec, store)
@@ -183,6 +231,10 @@ def run_search(
             run = store.get(rid)
             if run and run.status == "running" and worker is not None and run.worker == worker.name:
                 store.requeue(rid, run.worker, "requeued: the search resumed")
+        again = store.requeue_interrupted(p.run_ids, owner)
+        if again:
+            print(f"trial {p.trial.number}: run {', '.join(map(str, again))} queued again (interrupted before)",
+                  flush=True)
     print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), preset {preset or 'none'}, "
           f"database {store.url}", flush=True)
 
@@ -190,21 +242,29 @@ def run_search(
         done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
         return len(study.get_trials(deepcopy=False, states=done))
 
+    progress = RunProgress(f"study {spec.name}")
     try:
-        while finished() < spec.trials or pending:
-            while len(pending) < slots and finished() + len(pending) < spec.trials:
-                p = queue_trial(study, spec, base, preset_overrides, store)
-                pending[p.trial.number] = p
-            if worker is not None:
-                worker.poll()
-            for number, p in list(pending.items()):
-                if settle_trial(study, number, p, store) is not None:
-                    del pending[number]
-            time.sleep(poll_s)
+        with progress:
+            while finished() < spec.trials or pending:
+                while len(pending) < slots and finished() + len(pending) < spec.trials:
+                    p = queue_trial(study, spec, base, preset_overrides, store, owner)
+                    pending[p.trial.number] = p
+                if worker is not None:
+                    worker.poll()
+                for number, p in list(pending.items()):
+                    if settle_trial(study, number, p, store) is not None:
+                        del pending[number]
+                _show_progress(progress, store, pending, finished(), spec.trials, slots)
+                time.sleep(poll_s)
+    except KeyboardInterrupt:
+        _stop(worker)
+        cancelled = store.cancel_pending(owner=owner, reason=f"{INTERRUPTED} the search was stopped")
+        print(f"\ninterrupted: cancelled {len(cancelled)} run(s) of study {spec.name!r} that had not finished"
+              + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
+              + "; run the same command again to resume", file=sys.stderr, flush=True)
+        raise
     finally:
-        if worker is not None:
-            worker.stop()
-            worker.serve()  # hands unfinished runs back to the queue
+        _stop(worker)
 
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:

@@ -183,6 +183,21 @@ def base_config(spec: StudySpec) -> RaceConfig:
     return load_config(path)
 
 
+def check_device(device: str, key: str = "--device") -> None:
+    """Refuse up front a device this machine cannot run (a ConfigError naming `key`): cuda without a CUDA
+    device visible to torch, or a name that is neither cpu nor cuda[:N].
+    """
+    kind, _, index = device.partition(":")
+    if kind not in ("cpu", "cuda") or (index and (kind != "cuda" or not index.isdigit())):
+        raise ConfigError(f"{key}: {device!r} is not a device (cpu, cuda or cuda:N)")
+    if kind == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ConfigError(f"{key}: {device!r} was asked for but torch sees no CUDA device on this machine "
+                              "(use --device cpu)")
+
+
 def suggest(trial, spec: StudySpec) -> dict[str, Any]:
     """Draw one point of the search space through an Optuna trial; returns dotted key → value."""
     params: dict[str, Any] = {}

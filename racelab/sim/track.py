@@ -163,13 +163,30 @@ def resolve_track_path(name_or_path: str | os.PathLike[str]) -> Path:
     )
 
 
+def yaml_problem(exc: yaml.YAMLError) -> str:
+    """A YAML error in one line: what is wrong and where (line, column)."""
+    mark = getattr(exc, "problem_mark", None)
+    what = " ".join(str(getattr(exc, "problem", None) or exc).split())
+    return what + (f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else "")
+
+
+def check_track(cfg) -> None:
+    """Load the track of a configuration (`cfg.env.track`) before anything is queued or written: a bad track
+    is one TrackError naming the key and the file.
+    """
+    try:
+        load_track(cfg.env.track)
+    except TrackError as exc:
+        raise TrackError(f"env.track: {exc}") from None
+
+
 def load_track(name_or_path: str | os.PathLike[str]) -> Track:
     """Load and validate a track file; errors name the file and the offending key."""
     path = resolve_track_path(name_or_path)
     try:
         raw = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
-        raise TrackError(f"{path}: not valid YAML: {exc}") from exc
+        raise TrackError(f"{path}: not valid YAML: {yaml_problem(exc)}") from exc
     if not isinstance(raw, dict):
         raise TrackError(f"{path}: expected a mapping with keys name, gates (got {type(raw).__name__})")
     raw.setdefault("name", path.stem)

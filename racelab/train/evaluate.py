@@ -291,6 +291,7 @@ def evaluate(
             gate_corners=env.gate_corners.cpu().numpy(),
             pass_steps=timer.pass_steps[:k].cpu().numpy(),
             dt=env.dt,
+            track=np.asarray(str(cfg.env.track)),  # name or path: racelab.report.flight_plot draws its gates
         )
         result.trajectories = str(trajectory_path)
     return result

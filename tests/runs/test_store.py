@@ -198,21 +198,38 @@ def test_runs_sharing_a_machine_share_its_cores():
     assert child_environment(slots=1, base={})["PYTHONUNBUFFERED"] == "1"
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/self/environ"), reason="reads a child's environment from /proc")
 def test_a_worker_with_two_slots_starts_its_runs_with_half_the_threads(tmp_path, store, monkeypatch):
+    # The environment handed to each run process's Popen, not read back from /proc (a child that has not
+    # exec'd yet shows an empty environ there, so that depended on the machine's load).
+    import subprocess
+    import sys
+
+    from racelab.runs import executor
+
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     monkeypatch.delenv("MKL_NUM_THREADS", raising=False)
+    started: list[dict] = []
+    real_popen = subprocess.Popen
+
+    def popen(args, **kwargs):  # record the environment; a sleeping process stands in for the training
+        if "racelab.runs.child" not in args:  # git (provenance) and others
+            return real_popen(args, **kwargs)
+        started.append({"args": args, "env": kwargs["env"]})
+        return real_popen([sys.executable, "-c", "import time; time.sleep(60)"], **kwargs)
+
+    monkeypatch.setattr(executor.subprocess, "Popen", popen)
     runs = [store.create_run(name=f"r{i}", config=tiny_config(iterations=400), seed=i) for i in range(2)]
     w = Worker(store, slots=2, workspace=tmp_path / "ws", heartbeat_s=0.2)
     w.poll()
     try:
-        for run in runs:
-            child = w.children[run.id]
-            environ = open(f"/proc/{child.proc.pid}/environ", "rb").read().split(b"\0")
-            assert child.proc.poll() is None, child.log_path.read_text()  # read while it was alive
-            want = max(1, usable_cpus() // 2)
-            assert f"OMP_NUM_THREADS={want}".encode() in environ
+        assert len(started) == 2 and all(run.id in w.children for run in runs)
+        want = str(max(1, usable_cpus() // 2))
+        for call in started:
+            assert call["args"][1:3] == ["-m", "racelab.runs.child"]
+            assert call["env"]["OMP_NUM_THREADS"] == call["env"]["MKL_NUM_THREADS"] == want
+            assert call["env"][executor.WORKER_PID_ENV] == str(os.getpid())
     finally:
         for run in runs:
             store.request_cancel(run.id)
         w.poll()
+    assert all(store.get(run.id).status == "cancelled" for run in runs)
