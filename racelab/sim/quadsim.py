@@ -53,8 +53,41 @@ from racelab.sim.track import Track, load_track  # noqa: E402
 _FRICTION = 0.5
 
 
-def _init_warp() -> None:
-    wp.init()
+_WARP_READY = False
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+
+
+def _init_warp(device: str | torch.device = "cpu") -> None:
+    """Initialise Warp once. For a CPU run, Warp's native library would print "Could not find or load the
+    NVIDIA CUDA driver" on a machine without one (straight to file descriptor 2, so warnings filters do not
+    reach it): that line is held back; anything else it writes there is passed on.
+    """
+    global _WARP_READY
+    if _WARP_READY:
+        return
+    _WARP_READY = True
+    if torch.device(device).type != "cpu":
+        wp.init()
+        return
+    import os
+    import sys
+    import tempfile
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as captured:
+        os.dup2(captured.fileno(), 2)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            captured.seek(0)
+            text = captured.read().decode(errors="replace")
+    kept = [line for line in text.splitlines(keepends=True) if _NO_DRIVER not in line]
+    if kept:
+        sys.stderr.write("".join(kept))
+        sys.stderr.flush()
 
 
 def _warp_device(device: torch.device) -> str:
@@ -132,7 +165,7 @@ class QuadSim:
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1 (got {num_envs})")
-        _init_warp()
+        _init_warp(device)
         self.num_envs = num_envs
         self.device = torch.device(device)
         if self.device.type == "cuda":
