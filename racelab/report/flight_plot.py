@@ -2,8 +2,8 @@
 
 Reads the trajectory file `platform eval` writes (eval-<protocol>.npz: positions, velocities, pass steps,
 dt, the track's name) and the track's gates (racelab.sim.track: positions, yaws, opening corners). The
-path of the first recorded environment is coloured by speed; every gate pass is a small tick and each
-pass of gate 0 that starts or ends a flying lap is marked with the lap's time.
+path of the first recorded environment is coloured by speed; every gate pass is a red dot, each pass of
+gate 0 that starts or ends a flying lap a diamond, and a box lists the lap times.
 """
 
 from __future__ import annotations
@@ -70,6 +70,7 @@ def plot_flight(trajectories: str | Path, out: str | Path, *, track: str | Track
     trk = track if isinstance(track, Track) else load_track(track)
     pass_steps = np.asarray(data["pass_steps"])[env] if "pass_steps" in data.files else np.zeros(0, dtype=int)
 
+    marks = lap_marks(pass_steps, trk.num_gates, dt)
     alive = ~np.isnan(pos).any(axis=1)
     pos, speed = pos[alive], np.linalg.norm(vel[alive], axis=1)
     fig, (top, side) = plt.subplots(2, 1, figsize=(8, 8.5), gridspec_kw={"height_ratios": [2.2, 1]})
@@ -87,20 +88,24 @@ def plot_flight(trajectories: str | Path, out: str | Path, *, track: str | Track
             if passes:
                 p = pos[passes][:, list(axes)]
                 ax.scatter(p[:, 0], p[:, 1], s=10, color="tab:red", zorder=5, linewidths=0)
-            for step, lap in lap_marks(pass_steps, trk.num_gates, dt):
-                if step >= len(pos):
-                    continue
-                at = pos[step][list(axes)]
-                ax.scatter([at[0]], [at[1]], s=60, marker="D", facecolor="none", edgecolor="tab:red", zorder=6)
-                text = f"t={step * dt:.2f} s" if lap is None else f"lap {lap:.2f} s"
-                ax.annotate(text, at, textcoords="offset points", xytext=(6, -12), fontsize=7, color="tab:red")
+            for step, _ in marks:
+                if step < len(pos):
+                    at = pos[step][list(axes)]
+                    ax.scatter([at[0]], [at[1]], s=60, marker="D", facecolor="none", edgecolor="tab:red", zorder=6)
             ax.scatter([xy[0, 0]], [xy[0, 1]], s=40, marker="o", color="black", zorder=6)
         ax.set_xlabel("x [m]")
         ax.set_ylabel(label)
         ax.set_aspect("equal", adjustable="datalim")
         ax.autoscale_view()
         ax.grid(True, alpha=0.3)
-    top.set_title(title or f"{trk.name}: top view (flight direction →, start ●, lap marks ◇)", fontsize=10)
+    laps = [lap for _, lap in marks if lap is not None]
+    if marks:
+        lines = [f"flying start t = {marks[0][0] * dt:.2f} s"] + [f"lap {i + 1}: {t:.2f} s" for i, t in enumerate(laps)]
+        if laps:
+            lines.append(f"{len(laps)} laps: {sum(laps):.2f} s")
+        top.text(0.01, 0.99, "\n".join(lines), transform=top.transAxes, va="top", ha="left", fontsize=8,
+                 color="tab:red", bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.8"})
+    top.set_title(title or f"{trk.name}: top view (arrows: through each gate, ● start, ◇ lap marks)", fontsize=10)
     side.set_title("side view", fontsize=10)
     if line is not None:
         fig.colorbar(line, ax=[top, side], label="speed [m/s]", shrink=0.8)
