@@ -344,6 +344,8 @@ def eval_policy(
 
     if protocol not in PROTOCOLS:
         raise typer.BadParameter(f"{protocol!r}: choose one of {', '.join(PROTOCOLS)}", param_hint="--protocol")
+    if not path.exists():
+        _fail(f"{path} does not exist (expected a run directory, a policy folder or a .pt file)")
     if out is None:
         out = trajectories.parent if trajectories is not None else _eval_folder(path, protocol)
     if trajectories is None:

@@ -131,3 +131,8 @@ def test_lap_marks_are_the_passes_of_gate_zero():
 
     steps = np.array([10, 20, 30, 40, 50, 60, 70, -1, -1, -1])  # 3 gates: passes 1, 4, 7 happened
     assert lap_marks(steps, 3, 0.02) == [(10, None), (40, pytest.approx(0.6)), (70, pytest.approx(0.6))]
+
+
+def test_eval_of_a_missing_policy_is_one_line_and_writes_nothing(tmp_path):
+    line = one_error_line(invoke("eval", str(tmp_path / "nope"), RACELAB_WORKSPACE=str(tmp_path / "ws")))
+    assert "nope does not exist" in line and not (tmp_path / "ws").exists()

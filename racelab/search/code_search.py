@@ -382,8 +382,9 @@ class CodeSearch:
         """Perform (or resume) all rounds; returns the best candidate (None if none finished)."""
         s = self.spec
         source = f"proposer {self.proposer!r}" if self.proposer else "templates"
-        print(f"study {s.name!r}: {s.rounds} rounds × {s.samples} candidates from {source}, preset "
-              f"{self.preset or 'none'}, database {self.store.url}", flush=True)
+        shown = self.preset or f"none (--preset: {', '.join(s.presets) or 'none'})"
+        print(f"study {s.name!r}: {s.rounds} rounds × {s.samples} candidates from {source}, preset {shown}, "
+              f"database {self.store.url}", flush=True)
         self._requeue_orphans()
         have = load_candidates(self.store, s.name)
         again = self.store.requeue_interrupted([c.run.id for c in have.values()], self.owner)

@@ -235,7 +235,8 @@ def run_search(
         if again:
             print(f"trial {p.trial.number}: run {', '.join(map(str, again))} queued again (interrupted before)",
                   flush=True)
-    print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), preset {preset or 'none'}, "
+    shown = preset or f"none (--preset: {', '.join(spec.presets) or 'none'})"
+    print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), preset {shown}, "
           f"database {store.url}", flush=True)
 
     def finished() -> int:
