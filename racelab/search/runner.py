@@ -127,6 +127,10 @@ def _tell(study: optuna.Study, trial, **kwargs) -> bool:
         return False
 
 
+def _interrupted(run) -> bool:
+    return run.status == "cancelled" and (run.error or "").startswith(INTERRUPTED)
+
+
 def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore) -> str | None:
     """Report progress, prune, or tell the result of one trial; returns its final state or None."""
     if not p.run_ids:
@@ -149,8 +153,8 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
             if _tell(study, p.trial, state=optuna.trial.TrialState.PRUNED):
                 print(_format_row(number, "pruned", None, runs, p.params), flush=True)
             return "pruned"
-    if not all(r.status in FINAL for r in runs):
-        return None
+    if not all(r.status in FINAL for r in runs) or any(_interrupted(r) for r in runs):
+        return None  # an interrupted run waits for the search to resume (not a failed trial)
     ok = [r for r in runs if r.status == "succeeded" and r.results]
     if len(ok) == len(runs):
         value = objective_value([r.results for r in ok])

@@ -214,3 +214,13 @@ def test_a_pruned_trial_cancels_its_queued_runs(store):
     assert state == "pruned" and study.told["state"].name == "PRUNED"
     assert store.get(waiting.id).status == "cancelled"  # queued: cancelled at once
     assert store.get(running.id).cancel_requested  # running: its worker stops it
+
+
+def test_a_trial_whose_runs_were_interrupted_stays_open_for_the_search_to_resume(store):
+    from racelab.search.runner import _Pending, settle_trial
+
+    r = _run(store, "t0-s0", study="s", trial=0, owner="study:s")
+    store.cancel_pending(owner="study:s", reason=f"{INTERRUPTED} the search was stopped")
+    study = _Study()
+    assert settle_trial(study, 0, _Pending(_PrunedTrial(), [r.id], {}), store) is None  # not failed
+    assert not hasattr(study, "told")
