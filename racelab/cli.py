@@ -8,13 +8,39 @@ from pathlib import Path
 import typer
 import yaml
 
-app = typer.Typer(
+
+class _Typer(typer.Typer):
+    """typer.Typer whose commands' help is their docstring with each paragraph's lines joined: typer keeps
+    the line breaks of the paragraphs after the first, which then break at odd places in a terminal.
+    """
+
+    def command(self, *args, **kwargs):
+        decorate = super().command(*args, **kwargs)
+
+        def register(f):
+            if kwargs.get("help") is None and f.__doc__:
+                decorate_with = super(_Typer, self).command(*args, **{**kwargs, "help": _reflow(f.__doc__)})
+                return decorate_with(f)
+            return decorate(f)
+
+        return register
+
+
+def _reflow(doc: str) -> str:
+    """A docstring's paragraphs, each on one line (a paragraph starting with a backspace keeps its lines)."""
+    import inspect
+
+    paragraphs = inspect.cleandoc(doc).split("\n\n")
+    return "\n\n".join(p if p.startswith("\b") else " ".join(p.split()) for p in paragraphs)
+
+
+app = _Typer(
     name="platform",
     help="racelab: batched drone-racing simulation, training, search and reports.",
     no_args_is_help=True,
     add_completion=False,
 )
-bench_app = typer.Typer(help="Benchmarks (numbers for docs/PERFORMANCE.md).", no_args_is_help=True)
+bench_app = _Typer(help="Benchmarks (numbers for docs/PERFORMANCE.md).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 
 
@@ -379,7 +405,7 @@ def _eval_folder(path: Path, protocol: str) -> Path:
     return default_workspace() / "eval" / f"{name}-{protocol}"
 
 
-runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
+runs_app = _Typer(help="Runs in the run store.", no_args_is_help=True)
 app.add_typer(runs_app, name="runs")
 
 
@@ -598,7 +624,7 @@ def search(
         raise typer.Exit(130) from None
 
 
-report_app = typer.Typer(help="HTML reports (reports/).", no_args_is_help=True)
+report_app = _Typer(help="HTML reports (reports/).", no_args_is_help=True)
 app.add_typer(report_app, name="report")
 
 

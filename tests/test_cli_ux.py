@@ -105,6 +105,8 @@ def test_every_command_has_a_short_first_help_line_and_help_fits_80_columns():
         out = invoke(*args, COLUMNS="80")
         assert all(len(line) <= 80 for line in out.output.splitlines()), (args, out.output)
         assert "REFERENCE" not in out.output and "--no-no-" not in out.output
+    # A paragraph of a docstring is one paragraph of the help, wrapped by the terminal, not by the source.
+    assert "go to --out, never into the policy's folder" in invoke("eval", "--help", COLUMNS="200").output
     search_help = invoke("search", "--help", COLUMNS="200").output
     assert "--worker" in search_help and "--no-worker" in search_help and "quick, full" in search_help
 
