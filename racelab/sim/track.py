@@ -159,7 +159,7 @@ def resolve_track_path(name_or_path: str | os.PathLike[str]) -> Path:
             return path
     raise TrackError(
         f"unknown track {str(name_or_path)!r}; available: {', '.join(available_tracks()) or 'none'} "
-        f"(searched {', '.join(str(p) for p in track_search_path())})"
+        f"(searched {', '.join(dict.fromkeys(str(p) for p in track_search_path()))})"
     )
 
 
