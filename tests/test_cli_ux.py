@@ -138,3 +138,15 @@ def test_lap_marks_are_the_passes_of_gate_zero():
 def test_eval_of_a_missing_policy_is_one_line_and_writes_nothing(tmp_path):
     line = one_error_line(invoke("eval", str(tmp_path / "nope"), RACELAB_WORKSPACE=str(tmp_path / "ws")))
     assert "nope does not exist" in line and not (tmp_path / "ws").exists()
+
+
+def test_no_warp_cuda_driver_warning_on_a_cpu_run():
+    import subprocess
+    import sys
+
+    code = ("import sys; from racelab.sim.quadsim import _init_warp; _init_warp('cpu'); "
+            "sys.stderr.write('still writes to stderr\\n')")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "Could not find or load the NVIDIA CUDA driver" not in out.stderr + out.stdout
+    assert "still writes to stderr" in out.stderr
