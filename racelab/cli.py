@@ -459,7 +459,7 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
 
 @runs_app.command("cancel")
 def runs_cancel(
-    run_ids: list[int] = typer.Argument(None, help="Ids of the runs to cancel."),
+    run_ids: list[int] = typer.Argument(None, metavar="ID...", help="Ids of the runs to cancel."),
     study: str = typer.Option(None, help="Every run of this study that has not finished."),
     queued: bool = typer.Option(False, "--queued", help="Every run that has not started (queued, waiting)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
@@ -504,7 +504,7 @@ def _ids(ids: list[int]) -> str:
 
 @runs_app.command("delete")
 def runs_delete(
-    run_ids: list[int] = typer.Argument(..., help="Ids of the runs to delete."),
+    run_ids: list[int] = typer.Argument(..., metavar="ID...", help="Ids of the runs to delete."),
     files: bool = typer.Option(False, "--files", help="Also remove their run directories."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
 ) -> None:

@@ -224,3 +224,32 @@ def test_a_trial_whose_runs_were_interrupted_stays_open_for_the_search_to_resume
     study = _Study()
     assert settle_trial(study, 0, _Pending(_PrunedTrial(), [r.id], {}), store) is None  # not failed
     assert not hasattr(study, "told")
+
+
+def test_an_interrupted_code_search_cancels_its_candidates_and_resumes_them(tmp_path, monkeypatch, capsys,
+                                                                            sleeping_children):
+    from racelab.search import code_search
+    from racelab.search.code_search import CodePreset, CodeSearch, load_code_study
+    from racelab.search.study import Evaluation
+
+    spec, _ = load_code_study("reward_code")
+    spec.presets["tiny"] = CodePreset(evaluation=Evaluation(num_envs=2), overrides=TINY)
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    other = _run(store, "someone-elses", owner="report:ablations")
+
+    def sleep(_s):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(code_search, "time", types.SimpleNamespace(sleep=sleep, strftime=lambda *a: ""))
+    with pytest.raises(KeyboardInterrupt):
+        CodeSearch(spec, store=store, preset="tiny", rounds=1, samples=2, workspace=tmp_path / "ws").run()
+    runs, total = store.list(study="reward_code")
+    assert total == 2 and len(sleeping_children) == 1  # one slot, its own candidates only
+    assert all(r.status == "cancelled" and r.error.startswith(INTERRUPTED) and r.owner == "study:reward_code"
+               for r in runs)
+    assert store.get(other.id).status == "queued"
+    assert "run the same command again to resume" in capsys.readouterr().err
+    with pytest.raises(KeyboardInterrupt):
+        CodeSearch(spec, store=store, preset="tiny", rounds=1, samples=2, embedded_worker=False).run()
+    assert "queued again (interrupted before)" in capsys.readouterr().out
+    assert store.list(study="reward_code")[1] == 2  # the same candidates, not new ones
