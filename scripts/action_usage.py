@@ -1,8 +1,9 @@
 """How a policy uses its actions over three flying laps: the share of steps at each command's limit.
 
 Usage: python scripts/action_usage.py EVAL.npz [--env K] [--json]
-(EVAL.npz is the trajectory file `platform eval` writes beside the policy, eval-<protocol>.npz; files
-written before the actions were recorded lack them: run `platform eval` again.)
+(EVAL.npz is the trajectory file `platform eval` writes, eval-<protocol>.npz in its output folder, by
+default runs/eval/<policy>-<protocol>/; files written before the actions were recorded lack them: run
+`platform eval` again.)
 
 The window is the flying protocol's: from the first pass of gate 0 to the pass that completes lap 3.
 Actions are as applied (clamped to [-1, 1]): collective thrust (T/W = (a0 + 1) / 2 * 3.15), roll and
