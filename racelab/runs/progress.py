@@ -147,7 +147,7 @@ class RunProgress:
             if it is None or it == self._last_it.get(r.id) or now - self._last_line.get(r.id, -1e9) < self.interval_s:
                 continue
             self._last_line[r.id], self._last_it[r.id] = now, it
-            print((f"{header}: " if header else "") + progress_line(labels.get(r.id, r.name), r).strip(), flush=True)
+            print(progress_line(labels.get(r.id, r.name), r).strip() + (f" ({header})" if header else ""), flush=True)
 
     def _table(self, running: list[Run], labels: dict[int, str], header: str | None):
         from rich.table import Table

@@ -56,7 +56,7 @@ def test_plain_progress_lines_are_throttled(capsys):
         p.update([r], {7: "trial 0"}, header="run 1 of 3")
         p.update([dataclasses.replace(r, progress={"iteration": 10, "wall_s": 11.0})], {7: "trial 0"})
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["run 1 of 3: trial 0: run 7 iteration 10/100, gates/episode 1.00, ETA 1m30s"]
+    assert lines == ["trial 0: run 7 iteration 10/100, gates/episode 1.00, ETA 1m30s (run 1 of 3)"]
 
 
 def test_the_live_table_shows_each_running_run():
