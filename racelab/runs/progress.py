@@ -81,19 +81,21 @@ def _gates(run: Run) -> float | None:
     return None if g is None else float(g)
 
 
-def progress_cells(run: Run) -> tuple[str, str, str]:
-    """(iteration k/N, gates per episode, ETA) of a run."""
+def progress_cells(run: Run, gates: float | None = None) -> tuple[str, str, str]:
+    """(iteration k/N, gates per episode, ETA) of a run (`gates`: the last value seen, for an iteration in
+    which no episode ended).
+    """
     p = run.progress or {}
     total = run_iterations(run)
     it = p.get("iteration")
     iteration = "—" if it is None else f"{int(it) + 1}/{total if total is not None else '?'}"
-    gates = _gates(run)
+    gates = _gates(run) if _gates(run) is not None else gates
     return iteration, "—" if gates is None else f"{gates:.2f}", format_duration(run_eta_s(run))
 
 
-def progress_line(label: str, run: Run) -> str:
+def progress_line(label: str, run: Run, gates: float | None = None) -> str:
     """One plain line of a running run's progress."""
-    iteration, gates, eta = progress_cells(run)
+    iteration, gates, eta = progress_cells(run, gates)
     return f"  {label}: run {run.id} iteration {iteration}, gates/episode {gates}, ETA {eta}"
 
 
@@ -114,6 +116,7 @@ class RunProgress:
         self._live = None
         self._last_line: dict[int, float] = {}
         self._last_it: dict[int, object] = {}
+        self._gates: dict[int, float] = {}
 
     def __enter__(self) -> RunProgress:
         if self.live_wanted:
@@ -138,6 +141,9 @@ class RunProgress:
         """Show the running runs of `runs` (`labels`: run id → label; `header`: e.g. "run 3 of 12, ETA 4m")."""
         labels = labels or {}
         running = [r for r in runs if r.status == "running"]
+        for r in running:  # an iteration in which no episode ended has no gates: show the last value seen
+            if (g := _gates(r)) is not None:
+                self._gates[r.id] = g
         if self._live is not None:
             self._live.update(self._table(running, labels, header))
             return
@@ -147,7 +153,8 @@ class RunProgress:
             if it is None or it == self._last_it.get(r.id) or now - self._last_line.get(r.id, -1e9) < self.interval_s:
                 continue
             self._last_line[r.id], self._last_it[r.id] = now, it
-            print(progress_line(labels.get(r.id, r.name), r).strip() + (f" ({header})" if header else ""), flush=True)
+            line = progress_line(labels.get(r.id, r.name), r, self._gates.get(r.id)).strip()
+            print(line + (f" ({header})" if header else ""), flush=True)
 
     def _table(self, running: list[Run], labels: dict[int, str], header: str | None):
         from rich.table import Table
@@ -158,7 +165,7 @@ class RunProgress:
                               ("ETA", "right")):
             table.add_column(name, justify=justify)
         for r in running:
-            table.add_row(labels.get(r.id, r.name), str(r.id), *progress_cells(r))
+            table.add_row(labels.get(r.id, r.name), str(r.id), *progress_cells(r, self._gates.get(r.id)))
         if not running:
             table.add_row("waiting for a worker…", "", "", "", "")
         return table

@@ -57,6 +57,11 @@ def test_plain_progress_lines_are_throttled(capsys):
         p.update([dataclasses.replace(r, progress={"iteration": 10, "wall_s": 11.0})], {7: "trial 0"})
     lines = capsys.readouterr().out.splitlines()
     assert lines == ["trial 0: run 7 iteration 10/100, gates/episode 1.00, ETA 1m30s (run 1 of 3)"]
+    # No episode ended in the last iteration (no gates in its row): the last value seen is shown.
+    p = RunProgress("study s", interval_s=0, live=False)
+    p.update([r], {7: "trial 0"})
+    p.update([dataclasses.replace(r, progress={"iteration": 10, "wall_s": 11.0})], {7: "trial 0"})
+    assert capsys.readouterr().out.splitlines()[-1] == "trial 0: run 7 iteration 11/100, gates/episode 1.00, ETA 1m29s"
 
 
 def test_the_live_table_shows_each_running_run():
