@@ -8,13 +8,39 @@ from pathlib import Path
 import typer
 import yaml
 
-app = typer.Typer(
+
+class _Typer(typer.Typer):
+    """typer.Typer whose commands' help is their docstring with each paragraph's lines joined: typer keeps
+    the line breaks of the paragraphs after the first, which then break at odd places in a terminal.
+    """
+
+    def command(self, *args, **kwargs):
+        decorate = super().command(*args, **kwargs)
+
+        def register(f):
+            if kwargs.get("help") is None and f.__doc__:
+                decorate_with = super(_Typer, self).command(*args, **{**kwargs, "help": _reflow(f.__doc__)})
+                return decorate_with(f)
+            return decorate(f)
+
+        return register
+
+
+def _reflow(doc: str) -> str:
+    """A docstring's paragraphs, each on one line (a paragraph starting with a backspace keeps its lines)."""
+    import inspect
+
+    paragraphs = inspect.cleandoc(doc).split("\n\n")
+    return "\n\n".join(p if p.startswith("\b") else " ".join(p.split()) for p in paragraphs)
+
+
+app = _Typer(
     name="platform",
     help="racelab: batched drone-racing simulation, training, search and reports.",
     no_args_is_help=True,
     add_completion=False,
 )
-bench_app = typer.Typer(help="Benchmarks (numbers for docs/PERFORMANCE.md).", no_args_is_help=True)
+bench_app = _Typer(help="Benchmarks (numbers for docs/PERFORMANCE.md).", no_args_is_help=True)
 app.add_typer(bench_app, name="bench")
 
 
@@ -31,7 +57,10 @@ def bench_sim(
     cuda_graph: bool = typer.Option(True, help="Replay the step as a captured CUDA graph."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
 ) -> None:
-    """Time the fused Warp step against a plain eager-torch step of the same model."""
+    """Time the Warp step against an eager-torch step.
+
+    The fused Warp step against a plain eager-torch step of the same model.
+    """
     import torch
 
     from racelab.sim.bench import run_sim_benchmark
@@ -74,6 +103,38 @@ def _overrides(device: str | None, envs: int | None, iterations: int | None, see
 def _fail(message: str) -> None:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(2)
+
+
+def _study_presets(study: str | None = None) -> list[str]:
+    """Preset names of the study files found (of one study, by name), for the help of --preset."""
+    folders = [Path.cwd() / "experiments" / "studies", Path(__file__).resolve().parents[1] / "experiments" / "studies"]
+    names: dict[str, None] = {}
+    for folder in folders:
+        for path in sorted(folder.glob("*.yaml")) if folder.is_dir() else []:
+            if study is not None and path.stem != study:
+                continue
+            try:
+                raw = yaml.safe_load(path.read_text())
+            except (OSError, yaml.YAMLError):
+                continue
+            if isinstance(raw, dict) and isinstance(raw.get("presets"), dict):
+                names.update(dict.fromkeys(raw["presets"]))
+        if study is not None and names:
+            break
+    return list(names)
+
+
+def _check_device(device: str | None) -> None:
+    """--device cuda on a machine without CUDA (or a name that is no device): one line, exit 2."""
+    if device is None:
+        return
+    from racelab.config import ConfigError
+    from racelab.search.study import check_device
+
+    try:
+        check_device(device)
+    except ConfigError as exc:
+        _fail(str(exc))
 
 
 def _parse_sets(items: list[str] | None) -> dict:
@@ -129,9 +190,10 @@ def train(
         None, "--set", help="Override a config key: KEY=VALUE, dotted key, YAML value (repeatable)."
     ),
 ) -> None:
-    """Train a policy (or a recipe's stages, one after another) with rsl-rl-lib's PPO.
+    """Train a policy (or a recipe's stages) with PPO.
 
-    Every stage is a run in the run store; the folder keeps its checkpoints, metrics and TensorBoard logs.
+    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another. Every stage is a run in the run
+    store; the folder keeps its checkpoints, metrics and TensorBoard logs.
     """
     from racelab.config import ConfigError
     from racelab.runs.foreground import Cancelled
@@ -199,6 +261,10 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     if is_recipe(cfg) and fork_of is not None:
         raise ConfigError("--fork: the configuration to fork into cannot be a recipe")
     plans = plan_recipe(cfg, origin=str(config))
+    from racelab.sim.track import check_track
+
+    for plan in plans:  # a bad track is one line now, not a traceback in a run directory later
+        check_track(plan.config)
     folder = run_dir or Path("runs") / f"{cfg.name}-s{cfg.train.seed}"
     if read_recipe_file(folder) is not None or latest_checkpoint(folder) is not None:
         raise FileExistsError(f"{folder} already holds a training; use --resume {folder} or another --run-dir")
@@ -281,30 +347,54 @@ def eval_policy(
     path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file, a policy .onnx (of "
                                 "`platform export`, run by onnxruntime) or a run's training checkpoint "
                                 "(model_<k>.pt: its actor, built as the run's config.yaml says)."),
-    protocol: str = typer.Option("flying", help="flying | race | robust (REFERENCE §6)."),
+    protocol: str = typer.Option("flying", help="flying | race | robust (docs/MODEL.md)."),
     envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
     seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
     device: str = typer.Option("cpu", help="cpu or cuda[:N]."),
-    trajectories: Path = typer.Option(
-        None, help="Write flown positions per step (.npz); default PATH/eval-<protocol>.npz."
+    out: Path = typer.Option(
+        None, help="Output folder (default runs/eval/<policy>-<protocol>; never the policy's folder)."
     ),
+    trajectories: Path = typer.Option(
+        None, help="Write the flown positions per step to this .npz (default OUT/eval-<protocol>.npz)."
+    ),
+    plot: bool = typer.Option(False, "--plot", help="Also draw the flown path (OUT/flight-<protocol>.png)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON object."),
 ) -> None:
-    """Fly a policy by a named lap-time protocol and print its times."""
+    """Fly a policy by a lap-time protocol and print its times.
+
+    The outputs (trajectories, the result as JSON, with --plot the path's picture) go to --out, never into
+    the policy's folder; the command prints where.
+    """
     from racelab.config import ConfigError
-    from racelab.train.evaluate import PROTOCOLS, evaluate, format_table
+    from racelab.sim.track import TrackError
+    from racelab.train.evaluate import PROTOCOLS, evaluate, format_table, write_result
 
     if protocol not in PROTOCOLS:
         raise typer.BadParameter(f"{protocol!r}: choose one of {', '.join(PROTOCOLS)}", param_hint="--protocol")
+    if not path.exists():
+        _fail(f"{path} does not exist (expected a run directory, a policy folder or a .pt file)")
+    if out is None:
+        out = trajectories.parent if trajectories is not None else _eval_folder(path, protocol)
     if trajectories is None:
-        folder = path if path.is_dir() else path.parent
-        trajectories = folder / f"eval-{protocol}.npz"
+        trajectories = out / f"eval-{protocol}.npz"
     try:
+        out.mkdir(parents=True, exist_ok=True)
+        trajectories.parent.mkdir(parents=True, exist_ok=True)
         result = evaluate(path, protocol=protocol, num_envs=envs, seed=seed, device=device,
                           trajectory_path=trajectories)
-    except (ConfigError, FileNotFoundError, RuntimeError) as exc:
+        write_result(result, out / f"eval-{protocol}.json")
+        picture = None
+        if plot:
+            from racelab.report.flight_plot import plot_flight
+
+            picture = plot_flight(trajectories, out / f"flight-{protocol}.png",
+                                  title=f"{path.name}: {protocol}, three laps "
+                                  + ("—" if result.three_lap_time_s is None else f"{result.three_lap_time_s:.2f} s"))
+    except (ConfigError, TrackError, FileNotFoundError, RuntimeError, OSError) as exc:
         _fail(str(exc))
     typer.echo(json.dumps(result.to_dict()) if as_json else format_table(result))
+    typer.echo(f"written to {out}: {trajectories.name}, eval-{protocol}.json"
+               + (f", {picture.name}" if picture else ""), err=as_json)
 
 
 @app.command("export")
@@ -318,8 +408,10 @@ def export_policy(
                                   "CPU (robust: 1000 envs, about a minute)."),
     robust_envs: int = typer.Option(None, min=1, help="Environments of the robust protocol (default 1000)."),
 ) -> None:
-    """Write a policy folder: policy.pt, policy.onnx (checked against it), config.yaml, lineage.json, eval.json,
-    the metrics summary and the training curve.
+    """Write a policy folder of a run: TorchScript and ONNX actors, evaluations.
+
+    The folder holds policy.pt, policy.onnx (checked against it), config.yaml, lineage.json, eval.json, the
+    metrics summary and the training curve.
     """
     from racelab.config import ConfigError
     from racelab.report.policy_folder import export_policy_folder
@@ -334,7 +426,16 @@ def export_policy(
         _fail(str(exc))
 
 
-runs_app = typer.Typer(help="Runs in the run store.", no_args_is_help=True)
+def _eval_folder(path: Path, protocol: str) -> Path:
+    """Where `platform eval` writes by default: <workspace>/eval/<policy>-<protocol>."""
+    from racelab.runs.store import default_workspace
+
+    resolved = path.resolve()
+    name = resolved.name if resolved.is_dir() else f"{resolved.parent.name}-{resolved.stem}"
+    return default_workspace() / "eval" / f"{name}-{protocol}"
+
+
+runs_app = _Typer(help="Runs in the run store.", no_args_is_help=True)
 app.add_typer(runs_app, name="runs")
 
 
@@ -351,7 +452,10 @@ def runs_list(
     study: str = typer.Option(None, help="Only runs of this study."),
     limit: int = typer.Option(50, min=1, max=1000),
 ) -> None:
-    """List runs, newest first (a recipe's stages with their parent and stage name)."""
+    """List runs, newest first.
+
+    A recipe's stages show with their parent and stage name.
+    """
     from racelab.runs import STATUSES
 
     if status is not None and status not in STATUSES:
@@ -370,7 +474,10 @@ def runs_list(
 
 @runs_app.command("show")
 def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, help="Database URL.")) -> None:
-    """One run in full (JSON), with its lineage: parent, children, stage, and the recipe's stages."""
+    """Show one run in full (JSON) with its lineage.
+
+    The lineage: parent, children, stage, and the recipe's stages.
+    """
     store = _store(db)
     run = store.get(run_id)
     if run is None:
@@ -390,7 +497,10 @@ def runs_export(
     study: str = typer.Option(None, help="The runs of this study."),
     checkpoints: str = typer.Option("last", help="Checkpoints of each run directory: last | all | none."),
 ) -> None:
-    """Write runs (store rows, run directories, lineage) to a tar file for `platform runs import`."""
+    """Write runs (rows, run directories, lineage) to a tar file.
+
+    `platform runs import` adds them to another store.
+    """
     from racelab.runs.transfer import export_runs
 
     try:
@@ -411,7 +521,10 @@ def runs_import(
     db: str = typer.Option(None, help="Database URL to import into (default $RACELAB_DB_URL or runs/racelab.db)."),
     workspace: Path = typer.Option(None, help="Where the run directories go (default $RACELAB_WORKSPACE or runs)."),
 ) -> None:
-    """Add the runs of an export file to a store, with new ids; runs it already holds (same uid) are skipped."""
+    """Add the runs of an export file to a store, under new ids.
+
+    Runs it already holds (same uid) are skipped, so importing twice changes nothing.
+    """
     from racelab.runs.transfer import import_runs, read_manifest
 
     if not file.is_file():
@@ -433,6 +546,83 @@ def runs_import(
     typer.echo(f"imported {len(done.imported)} run(s), skipped {len(done.skipped)}")
 
 
+@runs_app.command("cancel")
+def runs_cancel(
+    run_ids: list[int] = typer.Argument(None, metavar="ID...", help="Ids of the runs to cancel."),
+    study: str = typer.Option(None, help="Every run of this study that has not finished."),
+    queued: bool = typer.Option(False, "--queued", help="Every run that has not started (queued, waiting)."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+) -> None:
+    """Cancel runs: by id, a study's, or every queued one.
+
+    A queued or waiting run is cancelled at once; a running one is stopped by its worker (within a
+    heartbeat or two).
+    """
+    if sum(bool(x) for x in (run_ids, study, queued)) != 1:
+        _fail("name the runs to cancel: run ids, --study NAME or --queued (one of them)")
+    store = _store(db)
+    if queued:
+        pending = [r.id for status in ("queued", "waiting") for r in store.list(status=status, limit=10**6)[0]]
+        done = store.cancel_pending(run_ids=pending) if pending else []
+        typer.echo(f"cancelled {len(done)} run(s) that had not started" + (f": {_ids(done)}" if done else ""))
+        return
+    if study:
+        runs = [r for r in store.list(study=study, limit=10**6)[0] if r.status not in ("succeeded", "failed",
+                                                                                         "cancelled")]
+        if not runs:
+            typer.echo(f"study {study!r} has no run that has not finished")
+            return
+        run_ids = sorted(r.id for r in runs)
+    missing = [i for i in run_ids if store.get(i) is None]
+    if missing:
+        _fail(f"no run {_ids(missing)} in {store.url}")
+    for run_id in run_ids:
+        before = store.get(run_id)
+        after = store.request_cancel(run_id)
+        if before.status == "running":
+            typer.echo(f"run {run_id}: running; its worker stops it")
+        elif after.status == "cancelled" and before.status != "cancelled":
+            typer.echo(f"run {run_id}: cancelled")
+        else:
+            typer.echo(f"run {run_id}: already {before.status}")
+
+
+def _ids(ids: list[int]) -> str:
+    return ", ".join(map(str, ids))
+
+
+@runs_app.command("delete")
+def runs_delete(
+    run_ids: list[int] = typer.Argument(..., metavar="ID...", help="Ids of the runs to delete."),
+    files: bool = typer.Option(False, "--files", help="Also remove their run directories."),
+    db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+) -> None:
+    """Delete runs from the store (with --files, their folders).
+
+    A running run is refused: cancel it first (`platform runs cancel ID`).
+    """
+    import shutil
+
+    store = _store(db)
+    try:
+        deleted = store.delete(run_ids)
+    except ValueError as exc:
+        _fail(str(exc))
+    gone = {r.id for r in deleted}
+    for run in deleted:
+        note = ""
+        if files and run.run_dir:
+            folder = Path(run.run_dir)
+            shared = [r.id for r in store.list(limit=10**6)[0] if r.id not in gone and r.run_dir
+                      and (Path(r.run_dir) == folder or folder in Path(r.run_dir).parents)]
+            if shared:
+                note = f"; kept {folder} (run {_ids(shared)} uses it)"
+            elif folder.is_dir():
+                shutil.rmtree(folder)
+                note = f"; removed {folder}"
+        typer.echo(f"run {run.id} ({run.name}, {run.status}) deleted{note}")
+
+
 @app.command()
 def worker(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
@@ -442,7 +632,11 @@ def worker(
     heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
     stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
 ) -> None:
-    """Perform queued runs, each in its own process; heartbeats, cancellation, stale-run recovery."""
+    """Perform queued runs, each in its own process.
+
+    Serves the whole queue (any command's runs but a foreground `platform train`'s): heartbeats,
+    cancellation, stale-run recovery.
+    """
     from racelab.runs import Worker
 
     w = Worker(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s)
@@ -467,19 +661,31 @@ def search(
     proposer_timeout: float = typer.Option(
         None, min=1, help="Reward-code studies: seconds the proposer may take (default: the study's)."
     ),
-    preset: str = typer.Option(None, help="Budget preset of the study (quick, full)."),
+    preset: str = typer.Option(
+        None, help="Budget preset of the study file (presets in the study files: "
+        f"{', '.join(_study_presets()) or 'none'})."
+    ),
     db: str = typer.Option(None, help="Database URL for runs and the Optuna study."),
-    device: str = typer.Option(None, help="Override train.device of every run."),
+    device: str = typer.Option(None, help="Override train.device of every run (cpu, cuda[:N])."),
     slots: int = typer.Option(1, min=1, help="Trials (candidates) at a time (embedded worker slots)."),
-    no_worker: bool = typer.Option(False, help="Only queue runs; separate `platform worker`s perform them."),
+    embedded: bool = typer.Option(
+        True, "--worker/--no-worker", help="Perform the study's runs here (--no-worker: only queue them for "
+        "separate `platform worker`s)."
+    ),
     output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
 ) -> None:
-    """Run (or resume) a study: an Optuna study over reward weights or curricula, or a reward-code search
-    (Eureka-style, `--study reward_code`); writes the best configuration as YAML.
+    """Run or resume a study (Optuna, or a reward-code search).
+
+    An Optuna study over reward weights or curricula, or a reward-code search (Eureka-style, `--study
+    reward_code`); writes the best configuration as YAML. Its embedded worker performs only the study's own
+    runs; Ctrl-C cancels those that have not finished, and the same command resumes.
     """
     from racelab.config import ConfigError
     from racelab.search.study import find_study, load_study, study_kind
+    from racelab.sim.track import TrackError
 
+    if embedded:
+        _check_device(device)
     try:
         kind = study_kind(find_study(study))
         if kind == "reward_code":
@@ -490,7 +696,7 @@ def search(
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
                             proposer_timeout_s=proposer_timeout, device=device, slots=slots,
-                            embedded_worker=not no_worker, output=output)
+                            embedded_worker=embedded, output=output)
             return
         for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
                             ("--proposer-timeout", proposer_timeout)):
@@ -500,34 +706,47 @@ def search(
 
         spec, _ = load_study(study)
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
-                   embedded_worker=not no_worker, output=output)
-    except ConfigError as exc:
+                   embedded_worker=embedded, output=output)
+    except (ConfigError, TrackError) as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:  # the search has cancelled its unfinished runs and said so
+        raise typer.Exit(130) from None
 
 
-report_app = typer.Typer(help="HTML reports (reports/).", no_args_is_help=True)
+report_app = _Typer(help="HTML reports (reports/).", no_args_is_help=True)
 app.add_typer(report_app, name="report")
 
 
 @report_app.command("ablations")
 def report_ablations(
-    preset: str = typer.Option("quick", help="Budget: quick (2 CPU cores) or full (the seed's, on a GPU)."),
+    preset: str = typer.Option(
+        "quick", help="Budget preset of the reward_weights study file "
+        f"({', '.join(_study_presets('reward_weights')) or 'none'})."
+    ),
     seeds: int = typer.Option(1, min=1, help="Seeds per variant."),
     db: str = typer.Option(None, help="Database URL."),
-    device: str = typer.Option(None, help="Override train.device."),
+    device: str = typer.Option(None, help="Override train.device (cpu, cuda[:N])."),
     slots: int = typer.Option(1, min=1, help="Runs at a time."),
     out: Path = typer.Option(Path("reports/ablations.html"), help="Output file."),
 ) -> None:
-    """Run (or reuse) the baseline and the paper's ablations, then render reports/ablations.html."""
+    """Run the ablations and render reports/ablations.html.
+
+    Runs (or reuses the finished runs of) the baseline and the paper's ablations, seeds × variants, with an
+    embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
+    """
     from racelab.config import ConfigError
     from racelab.report.ablations import ablation_runs
     from racelab.report.build import build_ablation_report
+    from racelab.sim.track import TrackError
 
+    _check_device(device)
     store = _store(db)
     try:
         runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
-    except ConfigError as exc:
+    except (ConfigError, TrackError) as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        raise typer.Exit(130) from None
     first = next(iter(runs.values()))[0].config
     budget = (f"preset {preset}: {first['train']['iterations']} iterations × {first['env']['num_envs']} envs "
               f"({first['train']['iterations'] * first['env']['num_envs'] * first['ppo']['num_steps_per_env']:,} "
@@ -542,7 +761,10 @@ def report_recipes(
     root: list[int] = typer.Option(None, help="Only these recipes (their first stage's run id; repeatable)."),
     out: Path = typer.Option(None, help="Write the Markdown table here instead of printing it."),
 ) -> None:
-    """The recipes in the run store as a Markdown table: stages, lap times, card, commit, wall time."""
+    """The recipes in the run store as a Markdown table.
+
+    Stages, lap times, card, commit and wall time of each recipe whose stages all succeeded.
+    """
     from racelab.report.recipes import markdown_table, recipe_rows
 
     table = markdown_table(recipe_rows(_store(db), root_ids=root or None))
@@ -559,8 +781,10 @@ def report_study(
     db: str = typer.Option(None, help="Database URL."),
     out: Path = typer.Option(None, help="Output file (default reports/study-<name>.html)."),
 ) -> None:
-    """Render a study: optimisation history, parameter importances, best parameters, links to the runs; for a
-    reward-code study its rounds, candidates, the best program and per-term reflection plots.
+    """Render a study's report (HTML).
+
+    Optimisation history, parameter importances, best parameters, links to the runs; for a reward-code
+    study its rounds, candidates, the best program and per-term reflection plots.
     """
     from racelab.config import ConfigError
     from racelab.report.build import build_code_study_report, build_study_report
@@ -584,7 +808,10 @@ def serve(
     workers_embedded: int = typer.Option(1, min=0, help="Slots of the worker inside the server (0: none)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
 ) -> None:
-    """Serve the REST API (OpenAPI at /openapi.json, docs at /docs) with an embedded worker."""
+    """Serve the REST API with an embedded worker.
+
+    OpenAPI at /openapi.json, docs at /docs; the embedded worker serves the whole queue.
+    """
     import os
     import secrets
 
