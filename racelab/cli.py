@@ -378,14 +378,17 @@ def serve(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
 ) -> None:
     """Serve the REST API (OpenAPI at /openapi.json, docs at /docs) with an embedded worker."""
-    import os
     import secrets
 
     import uvicorn
 
     from racelab.api import Settings, create_app
+    from racelab.api.settings import write_secret
 
-    settings = Settings() if db is None else Settings(db_url=db)
+    try:
+        settings = Settings(host=host) if db is None else Settings(host=host, db_url=db)
+    except ValueError as exc:  # a RACELAB_API_* limit that is not a number
+        _fail(str(exc))
     if not settings.token:
         if host not in _LOCAL_HOSTS:
             _fail(f"refusing to bind {host}: set RACELAB_API_TOKEN to serve beyond localhost")
@@ -393,9 +396,10 @@ def serve(
         settings.token = secrets.token_urlsafe(24)
         settings.workspace.mkdir(parents=True, exist_ok=True)
         token_file = settings.workspace / "api-token"
-        token_file.write_text(settings.token + "\n")
-        os.chmod(token_file, 0o600)
+        write_secret(token_file, settings.token + "\n")
         typer.echo(f"no RACELAB_API_TOKEN set: this server's token is in {token_file}")
+    if settings.reads_need_token:
+        typer.echo("reads need a bearer token too (RACELAB_API_READ_TOKEN or RACELAB_API_TOKEN)")
     typer.echo(f"racelab API on http://{host}:{port} (docs /docs), database {settings.db_url}, "
                f"{workers_embedded} embedded worker slot(s)")
     uvicorn.run(create_app(settings, embedded_workers=workers_embedded), host=host, port=port, log_level="warning")

@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
-import hmac
 from typing import Annotated
 
-from fastapi import Depends, Header, HTTPException, Request, status
+from fastapi import Depends, HTTPException, Request, status
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from racelab.api.guard import UNAUTHORIZED, token_matches
 from racelab.api.settings import Settings
 from racelab.runs import RunStore
+
+#: The bearer scheme of the OpenAPI document ("bearer"). The Guard middleware checks the token before the
+#: body is read; this dependency checks it again and declares it on the routes that change state.
+bearer_scheme = HTTPBearer(scheme_name="bearer", auto_error=False,
+                           description="Authorization: Bearer <RACELAB_API_TOKEN> (reads beyond loopback: "
+                           "RACELAB_API_READ_TOKEN or RACELAB_API_TOKEN).")
 
 
 def get_settings(request: Request) -> Settings:
@@ -23,17 +30,12 @@ def get_store(request: Request) -> RunStore:
 
 def require_token(
     settings: Annotated[Settings, Depends(get_settings)],
-    authorization: Annotated[str | None, Header(description="Bearer <RACELAB_API_TOKEN>")] = None,
+    credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(bearer_scheme)] = None,
 ) -> None:
     """Every state-changing request carries the bearer token."""
-    expected = settings.token
-    given = authorization[7:] if authorization and authorization.lower().startswith("bearer ") else None
-    if not expected or not given or not hmac.compare_digest(given.encode(), expected.encode()):
-        raise HTTPException(
-            status_code=status.HTTP_401_UNAUTHORIZED,
-            detail="a valid bearer token is required (Authorization: Bearer <RACELAB_API_TOKEN>)",
-            headers={"WWW-Authenticate": "Bearer"},
-        )
+    if credentials is None or not token_matches(credentials.credentials, settings.token):
+        raise HTTPException(status_code=status.HTTP_401_UNAUTHORIZED, detail=UNAUTHORIZED,
+                            headers={"WWW-Authenticate": "Bearer"})
 
 
 SettingsDep = Annotated[Settings, Depends(get_settings)]

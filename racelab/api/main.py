@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import threading
 import time
 from contextlib import asynccontextmanager
@@ -9,7 +11,9 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 
 from racelab import __version__
+from racelab.api import errors
 from racelab.api.deps import StoreDep
+from racelab.api.guard import Guard
 from racelab.api.models import Health
 from racelab.api.routes import reports, runs, studies
 from racelab.api.settings import Settings
@@ -59,6 +63,20 @@ class Background:
             self._stop.wait(self.poll_s)
 
 
+async def reap_forever(store: RunStore, settings: Settings) -> None:
+    """Requeue (or fail) running runs whose worker stopped sending heartbeats, every
+    `settings.reap_interval_s`: the server does it whether or not any worker runs.
+    """
+    while True:
+        try:
+            touched = await asyncio.to_thread(store.reap_stale, timeout_s=settings.stale_s)
+            if touched:
+                print(f"[reaper] runs without heartbeats for {settings.stale_s:.0f} s: {touched}", flush=True)
+        except Exception as exc:  # keep serving; the error is in the log
+            print(f"[reaper] {type(exc).__name__}: {exc}", flush=True)
+        await asyncio.sleep(settings.reap_interval_s)
+
+
 def create_app(settings: Settings | None = None, *, embedded_workers: int = 1) -> FastAPI:
     """Build the app. `embedded_workers`: slots of the worker inside the server (0: none)."""
     settings = settings or Settings()
@@ -68,23 +86,34 @@ def create_app(settings: Settings | None = None, *, embedded_workers: int = 1) -
     @asynccontextmanager
     async def lifespan(_app: FastAPI):
         background.start()
-        yield
-        background.stop()
+        reaper = asyncio.create_task(reap_forever(store, settings))
+        try:
+            yield
+        finally:
+            reaper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await reaper
+            background.stop()
 
     app = FastAPI(
         title="racelab",
         version=__version__,
         description="Queue drone-racing training runs, follow them, read results, studies and reports. "
-        "Requests that change state need `Authorization: Bearer <RACELAB_API_TOKEN>`.",
+        "Requests that change state need `Authorization: Bearer <RACELAB_API_TOKEN>`; on a server bound "
+        "beyond loopback, reads need it too (or RACELAB_API_READ_TOKEN). Bodies are limited in size and runs in "
+        "cost; the queue has a quota (429). The limits are RACELAB_API_* environment variables (README).",
         lifespan=lifespan,
+        default_response_class=errors.SafeJSONResponse,
     )
     app.state.settings = settings
     app.state.store = store
     app.include_router(runs.router)
     app.include_router(studies.router)
     app.include_router(reports.router)
+    errors.install(app, settings)
+    app.add_middleware(Guard, settings=settings)
 
-    @app.get("/healthz", response_model=Health, tags=["health"])
+    @app.get("/healthz", response_model=Health, tags=["health"], responses=errors.responses(400))
     def healthz(store: StoreDep) -> Health:
         """Liveness: the database answers."""
         store.list(limit=1)

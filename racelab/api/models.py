@@ -3,35 +3,49 @@
 from __future__ import annotations
 
 import datetime as dt
+import math
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator
 
 Scalar = float | int | bool | str
+#: Request models: unknown fields, NaN and ±Infinity (and 1e400, which JSON parsing makes infinite) are 422s.
+REQUEST = ConfigDict(extra="forbid", allow_inf_nan=False)
+NOT_FINITE = "must be a finite number (NaN, Infinity and numbers beyond ±1.8e308 such as 1e400 are not)"
 
 
 class EvaluationIn(BaseModel):
     """Evaluation after training."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
     protocol: Literal["flying", "race", "robust"] = "flying"
-    num_envs: int = Field(1, ge=1, le=1000)
+    num_envs: StrictInt = Field(1, ge=1, le=1000)
 
 
 class RunCreate(BaseModel):
     """Queue a run: an experiment of experiments/, validated overrides and a seed."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
-    experiment: str = Field("racing", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="experiments/<name>.yaml")
+    experiment: str = Field("racing", pattern=r"^[A-Za-z0-9_-]{1,64}$", description="experiments/<name>.yaml",
+                            examples=["racing"])
     overrides: dict[str, Scalar] = Field(
         default_factory=dict, max_length=64,
         description='Dotted config keys to values, e.g. {"env.reward.w_gate": 40, "train.iterations": 200}.',
     )
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
     name: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,80}$")
     evaluation: EvaluationIn = Field(default_factory=EvaluationIn)
+
+    @field_validator("overrides", mode="before")
+    @classmethod
+    def _finite(cls, value: Any) -> Any:
+        if isinstance(value, dict):
+            for key, v in value.items():
+                if isinstance(v, float) and not math.isfinite(v):
+                    raise ValueError(f"{key}: {NOT_FINITE}")
+        return value
 
 
 class RunPublic(BaseModel):
@@ -117,9 +131,9 @@ class StudiesPublic(BaseModel):
 class TrialsCreate(BaseModel):
     """Queue more trials of a study."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = REQUEST
 
-    n: int = Field(1, ge=1, le=50, description="Trials to queue.")
+    n: StrictInt = Field(1, ge=1, le=50, description="Trials to queue.")
     preset: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,32}$", description="Budget preset of the study.")
 
 
@@ -137,3 +151,9 @@ class Health(BaseModel):
     database: str
     embedded_workers: int
     version: str
+
+
+class ErrorPublic(BaseModel):
+    """An error other than a validation error: 400, 401, 404, 413, 429."""
+
+    detail: str

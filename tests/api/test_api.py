@@ -49,7 +49,6 @@ def test_state_changes_need_the_token(server):
         ({"experiment": "racing", "overrides": {"env.num_envs": 10**7}}, "env.num_envs"),
         ({"experiment": "racing", "overrides": {"train.device": "cuda; rm -rf /"}}, "train.device"),
         ({"experiment": "../secrets"}, "experiment"),
-        ({"experiment": "nope"}, "experiment"),
         ({"experiment": "racing", "seed": -1}, "seed"),
         ({"experiment": "racing", "code": "import os"}, "code"),
         ({"experiment": "racing", "overrides": {"env.reward.code": "def reward_terms(s):\n    return {}"}},

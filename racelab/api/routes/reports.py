@@ -6,11 +6,13 @@ from fastapi import APIRouter, HTTPException, Path, status
 from fastapi.responses import FileResponse
 
 from racelab.api.deps import SettingsDep
+from racelab.api.errors import READ_ERRORS, responses
 
 router = APIRouter(prefix="/reports", tags=["reports"])
 
 
-@router.get("/{name}", response_class=FileResponse, responses={200: {"content": {"text/html": {}}}})
+@router.get("/{name}", response_class=FileResponse,
+            responses={200: {"content": {"text/html": {}}}, **READ_ERRORS, **responses(404)})
 def read_report(settings: SettingsDep, name: str = Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")) -> FileResponse:
     """The report `<reports>/<name>.html` (names only: no paths reach the file system)."""
     path = settings.reports_dir / f"{name}.html"

@@ -12,6 +12,8 @@ from fastapi import APIRouter, HTTPException, Query, status
 from fastapi import Path as PathParam
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
+from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
+from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota, env_steps
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
 from racelab.config import ConfigError, load_config, resolve
 from racelab.runs import STATUSES, Run
@@ -35,14 +37,44 @@ def unprocessable(field: list[Any], message: str) -> HTTPException:
                          detail=[{"loc": ["body", *field], "msg": message, "type": "value_error"}])
 
 
+def _kind(value: Any) -> str:
+    return "a boolean" if isinstance(value, bool) else "an integer" if isinstance(value, int) else \
+        "a number" if isinstance(value, float) else "a string" if isinstance(value, str) else "a list or mapping"
+
+
+def _check_type(key: str, value: Any, base: dict) -> None:
+    """An override has the type of the field it sets: no `true` for an integer, no "8" for a number."""
+    node: Any = base
+    for part in key.split("."):
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
+        else:
+            return  # not a field: resolve() names it
+    if node is None or isinstance(node, (dict, list)):
+        return
+    if isinstance(node, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(node, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(node, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, str)
+    if not ok:
+        raise unprocessable(["overrides", key], f"{key} expects {_kind(node)}, not {_kind(value)}")
+
+
 def validated_config(body: RunCreate, settings) -> dict:
-    """The experiment with the overrides applied; only known fields within their ranges, plus the API's
-    own limits (track names only, bounded budgets).
+    """The experiment with the overrides applied; only known fields of the right type within their ranges,
+    plus the API's own limits (track names only, bounded cost multipliers and budget: racelab.api.limits).
     """
     path = settings.experiments_dir / f"{body.experiment}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in settings.experiments_dir.glob("*.yaml"))
-        raise unprocessable(["experiment"], f"unknown experiment {body.experiment!r}; known: {', '.join(known)}")
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND,
+                            detail=f"unknown experiment {body.experiment!r}; known: {', '.join(known)}")
     for key, value in body.overrides.items():
         if key == "env.reward.code":  # the API never runs code it received
             raise unprocessable(["overrides", key], "reward programs cannot be submitted through the API")
@@ -51,7 +83,11 @@ def validated_config(body: RunCreate, settings) -> dict:
         if isinstance(value, float) and not math.isfinite(value):
             raise unprocessable(["overrides", key], "must be a finite number")
     try:
-        cfg = resolve(dict(body.overrides), load_config(path))
+        base = load_config(path)
+        raw = base.model_dump(mode="json")
+        for key, value in body.overrides.items():
+            _check_type(key, value, raw)
+        cfg = resolve(dict(body.overrides), base)
     except ConfigError as exc:
         key = next((k for k in body.overrides if k in str(exc)), None)
         raise unprocessable(["overrides", *([key] if key else [])], str(exc)) from None
@@ -59,30 +95,35 @@ def validated_config(body: RunCreate, settings) -> dict:
         raise unprocessable(["overrides", "env.track"], f"unknown track; available: {', '.join(available_tracks())}")
     if not _DEVICE.fullmatch(cfg.train.device):
         raise unprocessable(["overrides", "train.device"], "must be cpu, cuda or cuda:N")
-    if cfg.env.num_envs > settings.max_envs:
-        raise unprocessable(["overrides", "env.num_envs"], f"at most {settings.max_envs} through the API")
-    if cfg.train.iterations > settings.max_iterations:
-        raise unprocessable(["overrides", "train.iterations"], f"at most {settings.max_iterations} through the API")
+    try:
+        check_config(cfg, settings)
+    except LimitError as exc:
+        raise unprocessable(["overrides", exc.key], exc.message) from None
     cfg.train.seed = body.seed
     return cfg.model_dump(mode="json")
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic)
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic,
+             responses={**WRITE_ERRORS, **responses(404, 429)})
 def create_run(body: RunCreate, store: StoreDep, settings: SettingsDep, _: TokenDep) -> RunPublic:
-    """Queue a run; it starts when a worker claims it."""
+    """Queue a run; it starts when a worker claims it. 404: unknown experiment; 422: an override that is not
+    a known field of the right type within its range and the API's limits; 429: the queue quota is reached.
+    """
     config = validated_config(body, settings)
-    run = store.create_run(
-        name=body.name or f"{body.experiment}-s{body.seed}",
-        config=config,
-        seed=body.seed,
-        experiment=f"experiments/{body.experiment}.yaml",
-        device=config["train"]["device"].split(":")[0],
-        evaluation=body.evaluation.model_dump(),
-    )
+    with QUEUE_LOCK:
+        check_quota(store, settings, 1, env_steps(config))
+        run = store.create_run(
+            name=body.name or f"{body.experiment}-s{body.seed}",
+            config=config,
+            seed=body.seed,
+            experiment=f"experiments/{body.experiment}.yaml",
+            device=config["train"]["device"].split(":")[0],
+            evaluation=body.evaluation.model_dump(),
+        )
     return to_public(run)
 
 
-@router.get("", response_model=RunsPublic)
+@router.get("", response_model=RunsPublic, responses=READ_ERRORS)
 def list_runs(
     store: StoreDep,
     status_: str | None = Query(None, alias="status", pattern="^(" + "|".join(STATUSES) + ")$"),
@@ -102,13 +143,13 @@ def _get(store, run_id: int) -> Run:
     return run
 
 
-@router.get("/{run_id}", response_model=RunPublic)
+@router.get("/{run_id}", response_model=RunPublic, responses={**READ_ERRORS, **responses(404)})
 def read_run(run_id: RunId, store: StoreDep) -> RunPublic:
     """Status, timestamps, results and error of one run."""
     return to_public(_get(store, run_id))
 
 
-@router.get("/{run_id}/metrics", response_model=MetricsPublic)
+@router.get("/{run_id}/metrics", response_model=MetricsPublic, responses={**READ_ERRORS, **responses(404)})
 def read_metrics(run_id: RunId, store: StoreDep) -> MetricsPublic:
     """The training curve (metrics.csv of the run directory); empty while the run is queued."""
     run = _get(store, run_id)
@@ -131,7 +172,7 @@ def read_metrics(run_id: RunId, store: StoreDep) -> MetricsPublic:
     return MetricsPublic(run_id=run_id, columns=columns, rows=rows)
 
 
-@router.post("/{run_id}/cancel", response_model=RunPublic)
+@router.post("/{run_id}/cancel", response_model=RunPublic, responses={**WRITE_ERRORS, **responses(404)})
 def cancel_run(run_id: RunId, store: StoreDep, _: TokenDep) -> RunPublic:
     """Cancel: a queued run at once, a running one as soon as its worker sees the request."""
     _get(store, run_id)

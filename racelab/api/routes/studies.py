@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import optuna
 from fastapi import APIRouter, HTTPException, Path, status
+from sqlalchemy import inspect
 
-from racelab.api.deps import StoreDep, TokenDep
+from racelab.api.deps import SettingsDep, StoreDep, TokenDep
+from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
+from racelab.api.limits import COST_KEYS, QUEUE_LOCK, LimitError, check_config, check_quota
 from racelab.api.models import StudiesPublic, StudyPublic, StudySummary, TrialPublic, TrialsCreate, TrialsQueued
 from racelab.config import ConfigError, resolve
 from racelab.search.runner import make_study, optuna_storage, queue_trial
@@ -23,6 +26,11 @@ def _spec(name: str):
 
 
 def _optuna(store, name: str) -> optuna.Study | None:
+    """The Optuna study, or None. Reads create nothing: without Optuna's tables there is no study (opening
+    Optuna's storage would create them).
+    """
+    if not inspect(store.engine).has_table("studies"):
+        return None
     try:
         return optuna.load_study(study_name=name, storage=optuna_storage(store.url))
     except KeyError:
@@ -41,7 +49,7 @@ def _trials(store, spec, study: optuna.Study | None) -> list[TrialPublic]:
     return out
 
 
-@router.get("", response_model=StudiesPublic)
+@router.get("", response_model=StudiesPublic, responses=READ_ERRORS)
 def list_studies(store: StoreDep) -> StudiesPublic:
     """The study files and how far each has got."""
     data = []
@@ -55,7 +63,7 @@ def list_studies(store: StoreDep) -> StudiesPublic:
     return StudiesPublic(data=data, count=len(data))
 
 
-@router.get("/{name}", response_model=StudyPublic)
+@router.get("/{name}", response_model=StudyPublic, responses={**READ_ERRORS, **responses(404)})
 def read_study(store: StoreDep, name: str = NamePath) -> StudyPublic:
     """Trials (with their runs) and the best trial."""
     spec = _spec(name)
@@ -67,22 +75,49 @@ def read_study(store: StoreDep, name: str = NamePath) -> StudyPublic:
                        trials=trials, best=best)
 
 
-@router.post("/{name}/trials", status_code=status.HTTP_201_CREATED, response_model=TrialsQueued)
-def queue_trials(body: TrialsCreate, store: StoreDep, _: TokenDep, name: str = NamePath) -> TrialsQueued:
+def _costliest(spec, base, overrides: dict):
+    """The trial configuration at the top of the search space's cost keys (what one trial may cost)."""
+    top = {}
+    for key, p in spec.space.items():
+        if key in COST_KEYS:
+            values = [v for v in (p.choices or [p.high]) if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            if values:
+                top[key] = int(max(values))
+    return resolve({**top, **overrides}, base)
+
+
+@router.post("/{name}/trials", status_code=status.HTTP_201_CREATED, response_model=TrialsQueued,
+             responses={**WRITE_ERRORS, **responses(404, 429)})
+def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: TokenDep,
+                 name: str = NamePath) -> TrialsQueued:
     """Ask the study for `n` more trials and queue their runs; workers perform them, the server tells
-    Optuna the results as they finish.
+    Optuna the results as they finish. 404: unknown study or preset; 422: the preset's runs are beyond the
+    API's limits; 429: the queue quota is reached.
     """
     spec = _spec(name)
+    if body.preset is not None and body.preset not in spec.presets:
+        raise HTTPException(status_code=status.HTTP_404_NOT_FOUND,
+                            detail=f"study {spec.name!r} has no preset {body.preset!r}; presets: "
+                                   f"{', '.join(spec.presets) or 'none'}")
     try:
         spec, overrides = apply_preset(spec, body.preset)
         base = base_config(spec)
+        top = _costliest(spec, base, overrides)
+        check_config(top, settings)
     except ConfigError as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail=[{"loc": ["body", "preset"], "msg": str(exc), "type": "value_error"}]) from None
-    study = make_study(spec, store.url, resolve(overrides, base).train.iterations)
-    queued = []
-    for _i in range(body.n):
-        p = queue_trial(study, spec, base, overrides, store)
-        queued.append(TrialPublic(number=p.trial.number, state="running", value=None, params=p.params,
-                                  run_ids=p.run_ids))
+    except LimitError as exc:
+        raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
+                            detail=[{"loc": ["body", "preset"], "msg": f"the study's runs: {exc.message}",
+                                     "type": "value_error"}]) from None
+    runs = body.n * spec.seeds_per_trial
+    with QUEUE_LOCK:
+        check_quota(store, settings, runs, runs * top.env.num_envs * top.train.iterations * top.ppo.num_steps_per_env)
+        study = make_study(spec, store.url, resolve(overrides, base).train.iterations)
+        queued = []
+        for _i in range(body.n):
+            p = queue_trial(study, spec, base, overrides, store)
+            queued.append(TrialPublic(number=p.trial.number, state="running", value=None, params=p.params,
+                                      run_ids=p.run_ids))
     return TrialsQueued(study=spec.name, trials=queued)
