@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request, status
@@ -84,11 +85,28 @@ READ_ERRORS = responses(400, 401)
 WRITE_ERRORS = responses(400, 401, 413)
 
 
+async def method_not_allowed(request: Request, _exc: Exception) -> JSONResponse:
+    """405 with an Allow header naming every documented method of the path (Starlette names only those of
+    the first route that matches the path).
+    """
+    path = request.url.path
+    allowed = set()
+    for template, ops in request.app.openapi().get("paths", {}).items():
+        if re.fullmatch(re.sub(r"\\{[^/}]+\\}", "[^/]+", re.escape(template)), path):
+            allowed |= {m.upper() for m in ops if m in _METHODS}
+    return SafeJSONResponse(status_code=status.HTTP_405_METHOD_NOT_ALLOWED, content={"detail": "Method Not Allowed"},
+                            headers={"Allow": ", ".join(sorted(allowed))})
+
+
+_METHODS = {"get", "put", "post", "delete", "options", "head", "patch", "trace"}
+
+
 def install(app: FastAPI, settings: Settings) -> None:
-    """The 422 handler, and an OpenAPI document whose read operations require the bearer scheme when the
-    server needs a token for reads.
+    """The 422 and 405 handlers, and an OpenAPI document whose read operations require the bearer scheme when
+    the server needs a token for reads.
     """
     app.add_exception_handler(RequestValidationError, validation_error)
+    app.add_exception_handler(status.HTTP_405_METHOD_NOT_ALLOWED, method_not_allowed)
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema:

@@ -4,13 +4,23 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, StrictInt, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
 Scalar = float | int | bool | str
 #: Request models: unknown fields, NaN and ±Infinity (and 1e400, which JSON parsing makes infinite) are 422s.
 REQUEST = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def _no_bool_or_str(value: Any) -> Any:
+    if isinstance(value, (bool, str)):
+        raise ValueError(f"must be an integer, not {'a boolean' if isinstance(value, bool) else 'a string'}")
+    return value
+
+
+#: An integer as JSON Schema has it: 3 or 3.0, never true, false or "3".
+JsonInt = Annotated[int, BeforeValidator(_no_bool_or_str)]
 NOT_FINITE = "must be a finite number (NaN, Infinity and numbers beyond ±1.8e308 such as 1e400 are not)"
 
 
@@ -20,7 +30,7 @@ class EvaluationIn(BaseModel):
     model_config = REQUEST
 
     protocol: Literal["flying", "race", "robust"] = "flying"
-    num_envs: StrictInt = Field(1, ge=1, le=1000)
+    num_envs: JsonInt = Field(1, ge=1, le=1000)
 
 
 class RunCreate(BaseModel):
@@ -34,7 +44,7 @@ class RunCreate(BaseModel):
         default_factory=dict, max_length=64,
         description='Dotted config keys to values, e.g. {"env.reward.w_gate": 40, "train.iterations": 200}.',
     )
-    seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
+    seed: JsonInt = Field(0, ge=0, le=2**31 - 1)
     name: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,80}$")
     evaluation: EvaluationIn = Field(default_factory=EvaluationIn)
 
@@ -133,7 +143,7 @@ class TrialsCreate(BaseModel):
 
     model_config = REQUEST
 
-    n: StrictInt = Field(1, ge=1, le=50, description="Trials to queue.")
+    n: JsonInt = Field(1, ge=1, le=50, description="Trials to queue.")
     preset: str | None = Field(None, pattern=r"^[A-Za-z0-9_-]{1,32}$", description="Budget preset of the study.")
 
 

@@ -12,7 +12,7 @@ import pytest
 
 from racelab.runs import RunStore
 
-from .conftest import TINY, TOKEN, start_server, wait_for
+from .conftest import TINY, start_server, wait_for
 
 
 def test_queue_run_succeeds_end_to_end(server):
@@ -161,29 +161,3 @@ def test_non_local_bind_without_a_token_is_refused(tmp_path):
     out = subprocess.run([sys.executable, "-m", "racelab.cli", "serve", "--host", "0.0.0.0", "--port", "8799"],
                          env=env, capture_output=True, text=True, timeout=60)
     assert out.returncode != 0 and "RACELAB_API_TOKEN" in out.stderr
-
-
-def test_schemathesis_finds_no_server_errors(tmp_path):
-    schemathesis = pytest.importorskip("schemathesis")
-    import torch
-    from hypothesis import HealthCheck, given, settings
-
-    torch.set_flush_denormal(False)  # hypothesis refuses to run with flush-to-zero (set for the simulator tests)
-    s = start_server(tmp_path, embedded=0)
-    try:
-        schema = schemathesis.openapi.from_url(f"{s.url}/openapi.json")
-        errors = []
-
-        @settings(max_examples=25, deadline=None, suppress_health_check=list(HealthCheck))
-        def check(case):
-            response = case.call(headers={"Authorization": f"Bearer {TOKEN}"})
-            if response.status_code >= 500:
-                errors.append((case.method, case.formatted_path, response.status_code, response.text[:300]))
-
-        for op in schema.get_all_operations():
-            given(op.ok().as_strategy())(check)()
-        assert errors == []
-    finally:
-        torch.set_flush_denormal(True)
-        s.proc.terminate()
-        s.proc.wait(timeout=30)

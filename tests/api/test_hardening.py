@@ -109,6 +109,14 @@ def test_an_override_of_the_right_type_is_taken(client):
     assert run["config"]["env"]["reward"]["w_gate"] == 40.0
 
 
+def test_an_integer_may_be_written_3_0_as_json_schema_allows(client):
+    r = client.post("/runs", json={"experiment": "racing", "seed": 3.0, "evaluation": {"num_envs": 2.0},
+                                   "overrides": {**TINY, "env.num_envs": 8.0}})
+    assert r.status_code == 201, r.text
+    assert r.json()["seed"] == 3 and r.json()["config"]["env"]["num_envs"] == 8
+    assert client.post("/runs", json={"experiment": "racing", "seed": 3.5}).status_code == 422
+
+
 def test_trials_count_is_a_strict_integer(client):
     assert client.post("/studies/reward_weights/trials", json={"n": True}).status_code == 422
 
@@ -256,6 +264,15 @@ def test_openapi_documents_security_and_errors(make_client):
     assert "security" not in remote["paths"]["/healthz"]["get"]
 
 
+@pytest.mark.parametrize(("method", "path", "allow"), [
+    ("DELETE", "/runs", "GET, POST"), ("PUT", "/runs/1", "GET"), ("GET", "/runs/1/cancel", "POST"),
+    ("PATCH", "/studies/reward_weights/trials", "POST"),
+])
+def test_405_names_every_method_of_the_path(client, method, path, allow):
+    r = client.request(method, path)
+    assert r.status_code == 405 and r.headers["allow"] == allow
+
+
 # ---------------------------------------------------------------- token file
 def test_the_token_file_is_created_0600_atomically(tmp_path, monkeypatch):
     calls = []
@@ -324,3 +341,38 @@ def test_the_server_reaps_stale_runs_without_a_worker(tmp_path):
             time.sleep(0.1)
     reaped = store.get(run.id)
     assert reaped.status == "queued" and "heartbeats" in reaped.error
+
+
+def test_a_real_server_refuses_a_200_mb_body_without_reading_it(tmp_path):
+    import socket
+    import threading
+
+    import uvicorn
+
+    from .conftest import free_port
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(create_app(_settings(tmp_path), embedded_workers=0), host="127.0.0.1",
+                                           port=port, log_level="warning", lifespan="off"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.time() + 30
+        while not server.started and time.time() < deadline:
+            time.sleep(0.05)
+
+        def ask(headers: str, body: bytes = b"{") -> bytes:
+            with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+                sock.sendall(f"POST /runs HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+                             f"{headers}\r\n".encode() + body)
+                return sock.recv(4096)  # answered although 200 MB were announced and one byte came
+
+        big = "Content-Length: 200000000\r\n"
+        assert ask(big).startswith(b"HTTP/1.1 401")
+        assert ask(big + f"Authorization: Bearer {TOKEN}\r\n").startswith(b"HTTP/1.1 413")
+        chunked = b"".join(b"%x\r\n%s\r\n" % (10000, b"a" * 10000) for _ in range(10))
+        assert ask(f"Transfer-Encoding: chunked\r\nAuthorization: Bearer {TOKEN}\r\n", chunked).startswith(
+            b"HTTP/1.1 413")
+    finally:
+        server.should_exit = True
+        thread.join(timeout=10)

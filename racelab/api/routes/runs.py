@@ -57,7 +57,7 @@ def _check_type(key: str, value: Any, base: dict) -> None:
     if isinstance(node, bool):
         ok = isinstance(value, bool)
     elif isinstance(node, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
+        ok = isinstance(value, int) and not isinstance(value, bool) or isinstance(value, float) and value.is_integer()
     elif isinstance(node, float):
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
     else:

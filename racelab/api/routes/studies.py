@@ -16,6 +16,7 @@ from racelab.search.study import apply_preset, available_studies, base_config, l
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 NamePath = Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")
+_STORAGES: dict[str, optuna.storages.RDBStorage] = {}
 
 
 def _spec(name: str):
@@ -31,8 +32,10 @@ def _optuna(store, name: str) -> optuna.Study | None:
     """
     if not inspect(store.engine).has_table("studies"):
         return None
+    if store.url not in _STORAGES:  # one storage (one engine) per database, not one per request
+        _STORAGES[store.url] = optuna_storage(store.url)
     try:
-        return optuna.load_study(study_name=name, storage=optuna_storage(store.url))
+        return optuna.load_study(study_name=name, storage=_STORAGES[store.url])
     except KeyError:
         return None
 
