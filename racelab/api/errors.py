@@ -19,34 +19,39 @@ from racelab.api.models import NOT_FINITE, ErrorPublic
 from racelab.api.settings import Settings
 
 
-def finite(value: Any) -> Any:
-    """`value` with NaN and ±Infinity as the strings "NaN", "Infinity", "-Infinity" (JSON has no such numbers),
-    bytes decoded, and anything else that JSON cannot hold as its str().
+def finite(value: Any, *, names: bool = True) -> Any:
+    """`value` with NaN and ±Infinity (numbers JSON does not have) as the strings "NaN", "Infinity" and
+    "-Infinity", or as null when not `names`; bytes decoded, and anything else JSON cannot hold as its str().
     """
     if isinstance(value, float):
         if math.isfinite(value):
             return value
+        if not names:
+            return None
         return "NaN" if math.isnan(value) else ("Infinity" if value > 0 else "-Infinity")
     if value is None or isinstance(value, (bool, int, str)):
         return value
     if isinstance(value, dict):
-        return {str(k): finite(v) for k, v in value.items()}
+        return {str(k): finite(v, names=names) for k, v in value.items()}
     if isinstance(value, (list, tuple, set, frozenset)):
-        return [finite(v) for v in value]
+        return [finite(v, names=names) for v in value]
     if isinstance(value, bytes):
         return value.decode("utf-8", errors="replace")
     return str(value)
 
 
 class SafeJSONResponse(JSONResponse):
-    """JSONResponse that writes a non-finite number as a string instead of failing with a 500."""
+    """JSONResponse that writes a non-finite number as null (the API's float fields are nullable) instead of
+    failing with a 500.
+    """
 
     def render(self, content: Any) -> bytes:
-        """The standard JSON, or on a non-finite number the same with such numbers as strings."""
+        """The standard JSON, or on a non-finite number the same with such numbers as null."""
         try:
             return super().render(content)
         except (TypeError, ValueError):
-            return json.dumps(finite(content), ensure_ascii=False, allow_nan=False, separators=(",", ":")).encode()
+            return json.dumps(finite(content, names=False), ensure_ascii=False, allow_nan=False,
+                              separators=(",", ":")).encode()
 
 
 async def validation_error(_request: Request, exc: RequestValidationError) -> JSONResponse:

@@ -76,9 +76,16 @@ def test_non_finite_trials_count_is_a_422(client):
     assert r.status_code == 422 and _strict_json(r.text)
 
 
-def test_the_json_response_never_fails_on_non_finite_numbers():
+def test_the_json_response_never_fails_on_non_finite_numbers(client, tmp_path):
     body = _strict_json(SafeJSONResponse({"a": float("nan"), "b": [float("inf"), -float("inf"), 1.5]}).body.decode())
-    assert body == {"a": "NaN", "b": ["Infinity", "-Infinity", 1.5]}
+    assert body == {"a": None, "b": [None, None, 1.5]}
+    store = RunStore(f"sqlite:///{tmp_path / 'api.db'}")
+    run = store.create_run(name="inf", config={"x": float("nan")}, seed=0, git_commit="x")
+    store.claim_next("w")
+    store.finish(run.id, "w", status="succeeded", results={"three_lap_time_s": float("inf"), "y": float("nan")})
+    r = client.get(f"/runs/{run.id}")
+    assert r.status_code == 200
+    assert _strict_json(r.text)["three_lap_time_s"] is None
 
 
 # ---------------------------------------------------------------- strict integers, types, 404s
