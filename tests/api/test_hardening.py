@@ -301,6 +301,27 @@ def test_the_token_file_is_created_0600_atomically(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["api-token"]
 
 
+def test_serve_without_a_token_writes_a_0600_token_file(tmp_path):
+    import subprocess
+    import sys
+
+    from .conftest import free_port
+
+    env = {k: v for k, v in os.environ.items() if k != "RACELAB_API_TOKEN"}
+    env.update(RACELAB_WORKSPACE=str(tmp_path / "ws"), RACELAB_DB_URL=f"sqlite:///{tmp_path / 'api.db'}")
+    proc = subprocess.Popen([sys.executable, "-m", "racelab.cli", "serve", "--port", str(free_port()),
+                             "--workers-embedded", "0"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        token_file = tmp_path / "ws" / "api-token"
+        deadline = time.time() + 90
+        while not token_file.exists() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert stat.S_IMODE(token_file.stat().st_mode) == 0o600 and len(token_file.read_text().strip()) >= 24
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 # ---------------------------------------------------------------- reads beyond loopback, Host check
 def test_reads_beyond_loopback_need_a_token(make_client):
     anon = make_client(token=None, host="0.0.0.0", read_token="reader-5678")
