@@ -243,25 +243,61 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
     typer.echo(store.dumps(run))
 
 
+_EXECUTOR_HELP = "local (child processes of this one) or ray (Ray tasks on a Ray cluster: pip install 'racelab[ray]')."
+_ADDRESS_HELP = ("With --executor ray: the Ray cluster's head, HOST:PORT (default $RAY_ADDRESS, else a cluster started "
+                 "on this machine by `ray start`, else a new local one).")
+_CPUS_HELP = "With --executor ray: CPUs each run's Ray task declares (default 1)."
+_GPUS_HELP = ("With --executor ray: GPUs each run on a CUDA device declares (default 1; a fraction such as 0.25 puts "
+              "several runs on one card).")
+
+
+def _executor_options(executor: str, address: str | None, cpus_per_run: float | None,
+                      gpus_per_run: float | None) -> dict:
+    from racelab.runs.executor import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise typer.BadParameter(f"{executor!r}: choose one of {', '.join(EXECUTORS)}", param_hint="--executor")
+    for name, value in (("--address", address), ("--cpus-per-run", cpus_per_run), ("--gpus-per-run", gpus_per_run)):
+        if value is not None and executor != "ray":
+            raise typer.BadParameter("only the Ray executor takes it (--executor ray)", param_hint=name)
+    if executor == "local":
+        return {}
+    return {"executor": executor, "address": address, "cpus_per_run": cpus_per_run, "gpus_per_run": gpus_per_run}
+
+
 @app.command()
 def worker(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
-    slots: int = typer.Option(1, min=1, help="Runs at a time."),
+    slots: int = typer.Option(
+        None, min=1, help="Runs at a time (default 1; with --executor ray as many as the cluster's resources hold)."
+    ),
     device: str = typer.Option(None, help="Only claim runs for this device (cpu, cuda)."),
     until_idle: bool = typer.Option(False, help="Exit once no run is queued or running."),
     heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
     stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
+    executor: str = typer.Option("local", help=_EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
-    """Perform queued runs, each in its own process; heartbeats, cancellation, stale-run recovery."""
-    from racelab.runs import Worker
+    """Perform queued runs, each in its own process (or Ray task); heartbeats, cancellation, stale-run recovery."""
+    from racelab.runs.executor import ExecutorError, make_executor
 
-    w = Worker(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s)
-    typer.echo(f"worker {w.name}: {slots} slot(s), database {w.store.url}, runs in {w.workspace}")
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if slots is None and executor == "local":
+        slots = 1
+    try:
+        w = make_executor(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s, **options)
+    except ExecutorError as exc:
+        _fail(str(exc))
+    typer.echo(f"worker {w.name}: {w.describe()}, database {w.store.url}, runs in {w.workspace}")
     try:
         w.serve(until_idle=until_idle)
     except KeyboardInterrupt:
         w.stop()
         w.serve()
+    finally:
+        w.close()
 
 
 @app.command()
@@ -283,13 +319,21 @@ def search(
     slots: int = typer.Option(1, min=1, help="Trials (candidates) at a time (embedded worker slots)."),
     no_worker: bool = typer.Option(False, help="Only queue runs; separate `platform worker`s perform them."),
     output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
+    executor: str = typer.Option("local", help="The embedded worker's executor: " + _EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
     """Run (or resume) a study: an Optuna study over reward weights or curricula, or a reward-code search
     (Eureka-style, `--study reward_code`); writes the best configuration as YAML.
     """
     from racelab.config import ConfigError
+    from racelab.runs.executor import ExecutorError
     from racelab.search.study import find_study, load_study, study_kind
 
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if no_worker and options:
+        raise typer.BadParameter("--no-worker runs no executor here", param_hint="--executor")
     try:
         kind = study_kind(find_study(study))
         if kind == "reward_code":
@@ -300,7 +344,7 @@ def search(
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
                             proposer_timeout_s=proposer_timeout, device=device, slots=slots,
-                            embedded_worker=not no_worker, output=output)
+                            embedded_worker=not no_worker, output=output, executor=options)
             return
         for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
                             ("--proposer-timeout", proposer_timeout)):
@@ -310,8 +354,8 @@ def search(
 
         spec, _ = load_study(study)
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
-                   embedded_worker=not no_worker, output=output)
-    except ConfigError as exc:
+                   embedded_worker=not no_worker, output=output, executor=options)
+    except (ConfigError, ExecutorError) as exc:
         _fail(str(exc))
 
 
@@ -376,6 +420,10 @@ def serve(
     port: int = typer.Option(8000, min=1, max=65535),
     workers_embedded: int = typer.Option(1, min=0, help="Slots of the worker inside the server (0: none)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    executor: str = typer.Option("local", help="The embedded worker's executor: " + _EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
     """Serve the REST API (OpenAPI at /openapi.json, docs at /docs) with an embedded worker."""
     import os
@@ -384,7 +432,11 @@ def serve(
     import uvicorn
 
     from racelab.api import Settings, create_app
+    from racelab.runs.executor import ExecutorError
 
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if options and workers_embedded == 0:
+        raise typer.BadParameter("--workers-embedded 0 runs no executor here", param_hint="--executor")
     settings = Settings() if db is None else Settings(db_url=db)
     if not settings.token:
         if host not in _LOCAL_HOSTS:
@@ -396,9 +448,13 @@ def serve(
         token_file.write_text(settings.token + "\n")
         os.chmod(token_file, 0o600)
         typer.echo(f"no RACELAB_API_TOKEN set: this server's token is in {token_file}")
+    try:
+        api = create_app(settings, embedded_workers=workers_embedded, executor=options)
+    except ExecutorError as exc:
+        _fail(str(exc))
     typer.echo(f"racelab API on http://{host}:{port} (docs /docs), database {settings.db_url}, "
-               f"{workers_embedded} embedded worker slot(s)")
-    uvicorn.run(create_app(settings, embedded_workers=workers_embedded), host=host, port=port, log_level="warning")
+               f"{workers_embedded} embedded worker slot(s)" + (f" on {executor}" if options else ""))
+    uvicorn.run(api, host=host, port=port, log_level="warning")
 
 
 def main() -> None:

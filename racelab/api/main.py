@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 import time
 from contextlib import asynccontextmanager
+from typing import Any
 
 from fastapi import FastAPI
 
@@ -13,7 +14,8 @@ from racelab.api.deps import StoreDep
 from racelab.api.models import Health
 from racelab.api.routes import reports, runs, studies
 from racelab.api.settings import Settings
-from racelab.runs import RunStore, Worker
+from racelab.runs import RunStore
+from racelab.runs.executor import make_executor
 
 
 class Background:
@@ -21,9 +23,11 @@ class Background:
     trials whose runs have finished (trials queued through the API have no search loop of their own).
     """
 
-    def __init__(self, store: RunStore, settings: Settings, slots: int, poll_s: float = 1.0) -> None:
+    def __init__(self, store: RunStore, settings: Settings, slots: int, poll_s: float = 1.0,
+                 executor: dict[str, Any] | None = None) -> None:
         self.store = store
-        self.worker = Worker(store, slots=slots, workspace=settings.workspace) if slots > 0 else None
+        self.worker = (make_executor(store, slots=slots, workspace=settings.workspace, **(executor or {}))
+                       if slots > 0 else None)
         self.poll_s = poll_s
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, daemon=True, name="racelab-background")
@@ -39,6 +43,7 @@ class Background:
         if self.worker is not None:
             self.worker.stop()
             self.worker.serve()  # hands unfinished runs back to the queue
+            self.worker.close()
 
     def _loop(self) -> None:
         from racelab.search.runner import reconcile
@@ -59,11 +64,14 @@ class Background:
             self._stop.wait(self.poll_s)
 
 
-def create_app(settings: Settings | None = None, *, embedded_workers: int = 1) -> FastAPI:
-    """Build the app. `embedded_workers`: slots of the worker inside the server (0: none)."""
+def create_app(settings: Settings | None = None, *, embedded_workers: int = 1,
+               executor: dict[str, Any] | None = None) -> FastAPI:
+    """Build the app. `embedded_workers`: slots of the worker inside the server (0: none); `executor`: its options
+    (`racelab.runs.executor.make_executor`, e.g. {"executor": "ray", "address": …}; default the local one).
+    """
     settings = settings or Settings()
     store = RunStore(settings.db_url)
-    background = Background(store, settings, embedded_workers)
+    background = Background(store, settings, embedded_workers, executor=executor)
 
     @asynccontextmanager
     async def lifespan(_app: FastAPI):

@@ -1,11 +1,13 @@
-"""Local executor / worker: claims queued runs and performs each in its own process.
+"""Executors: claim queued runs from the store and perform each in its own process.
 
-One `Worker` has `slots` concurrent child processes. Each loop: requeue or fail runs whose worker stopped
-sending heartbeats; claim queued runs into free slots; for each child, send a heartbeat (with the last
-training iteration as progress), honour cancellation (kill the child, mark cancelled), and on exit record
-succeeded (results from `result.json`) or failed (the traceback from `error.txt`, else the exit code or
-signal and the tail of the child's output). A crash or out-of-memory kill of a child never takes the
-worker down.
+`Executor` is the loop every executor shares. Each round: requeue or fail runs whose worker stopped sending
+heartbeats; for each run in flight, record its outcome once it ended (succeeded with the results of
+`result.json`, failed with the traceback of `error.txt`, else the exit code or signal and the tail of its
+output), honour cancellation (kill it, mark cancelled), or send a heartbeat (with the last training iteration
+as progress); then claim queued runs into free slots. Subclasses only say how to start a run, whether it has
+ended, and how to kill it: `Worker` here runs `python -m racelab.runs.child RUN_DIR` as a local process;
+`racelab.runs.ray_executor.RayExecutor` runs the same child as a Ray task somewhere in a Ray cluster. A crash
+or out-of-memory kill of a run never takes the executor down.
 """
 
 from __future__ import annotations
@@ -20,18 +22,38 @@ import subprocess
 import sys
 import time
 import uuid
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from racelab.runs.store import Run, RunStore, default_workspace
 
 
 @dataclass
 class _Child:
+    """A run in flight: `handle` is what the executor started (a process, a Ray task)."""
+
     run: Run
-    run_dir: Path
-    proc: subprocess.Popen
-    log_path: Path
+    run_dir: Path | None
+    handle: Any
+    log_path: Path | None = None
+    info: dict = field(default_factory=dict)
+
+    @property
+    def proc(self) -> Any:
+        """The local worker's child process (its handle)."""
+        return self.handle
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """How a run ended. `status` "retry": its executor lost it (not the run's fault): it is queued again for
+    another attempt, or failed with `error` once it has used its attempts.
+    """
+
+    status: str  # succeeded | failed | retry
+    results: dict | None = None
+    error: str | None = None
 
 
 def run_directory(workspace: Path, run: Run, db_url: str = "") -> Path:
@@ -53,6 +75,36 @@ def run_directory(workspace: Path, run: Run, db_url: str = "") -> Path:
 def _owner(run: Run, db_url: str) -> str:
     created = run.created_at.isoformat() if run.created_at else ""
     return f"{db_url}|{run.id}|{created}"
+
+
+def prepare_run_dir(workspace: Path, run: Run, db_url: str) -> Path:
+    """Make (or reuse, with its checkpoints) the run's directory and write `run.json` for the child."""
+    run_dir = run_directory(workspace, run, db_url)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / ".owner").write_text(_owner(run, db_url))
+    for stale in ("result.json", "error.txt"):
+        (run_dir / stale).unlink(missing_ok=True)
+    spec = {"id": run.id, "config": run.config, "seed": run.seed,
+            "evaluation": run.evaluation or {"protocol": "flying", "num_envs": 1}}
+    (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
+    return run_dir
+
+
+def child_command(run_dir: Path) -> list[str]:
+    """The command line of a run's process."""
+    return [sys.executable, "-m", "racelab.runs.child", str(run_dir)]
+
+
+def read_outcome(run_dir: Path, code: int | None, log_path: Path | None) -> Outcome:
+    """The outcome of a child that exited with `code`: its results, its traceback, or how it died."""
+    result_path, error_path = run_dir / "result.json", run_dir / "error.txt"
+    if code == 0 and result_path.exists():
+        return Outcome("succeeded", results=json.loads(result_path.read_text()))
+    if error_path.exists():
+        return Outcome("failed", error=error_path.read_text())
+    how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+    tail = log_path.read_text(errors="replace")[-3000:] if log_path is not None and log_path.exists() else ""
+    return Outcome("failed", error=f"run process died ({how}); last output:\n{tail}")
 
 
 #: Set in each child's environment: the worker's pid, which the child stops without (racelab.runs.child).
@@ -104,19 +156,25 @@ def last_progress(run_dir: Path) -> dict | None:
     return {k: (float(row[k]) if row.get(k) not in (None, "") else None) for k in keep if k in row}
 
 
-class Worker:
-    """Performs queued runs of one run store.
+class Executor:
+    """Performs queued runs of one run store: the claim / heartbeat / cancel / finish loop of every executor.
+
+    Subclasses implement `_launch` (start a claimed run), `_outcome` (None while it runs, else how it
+    ended), `_terminate` (kill it) and may refine `_claim` (which runs fit) and `_progress`.
 
     Args:
         store: The run store.
-        slots: Runs at a time (each gets 1/slots of the usable cores as its thread count unless OMP_NUM_THREADS or
-            MKL_NUM_THREADS is set).
+        slots: Runs at a time.
         device: Only claim runs for this device ("cpu", "cuda", …); None claims any.
         workspace: Folder of the run directories.
         heartbeat_s: Seconds between heartbeats.
         stale_s: A running run without a heartbeat for this long is requeued (its worker died).
+        max_attempts: Attempts of a run whose worker died (or whose executor lost it) before it is failed.
         name: Worker name in the store (default host:pid:random).
     """
+
+    #: Recorded as the placement's "executor".
+    kind = "local"
 
     def __init__(
         self,
@@ -127,6 +185,7 @@ class Worker:
         workspace: Path | None = None,
         heartbeat_s: float = 2.0,
         stale_s: float = 60.0,
+        max_attempts: int = 2,
         name: str | None = None,
     ) -> None:
         if slots < 1:
@@ -138,6 +197,7 @@ class Worker:
         self.workspace.mkdir(parents=True, exist_ok=True)
         self.heartbeat_s = heartbeat_s
         self.stale_s = stale_s
+        self.max_attempts = max_attempts
         self.name = name or f"{socket.gethostname()}:{os.getpid()}:{uuid.uuid4().hex[:6]}"
         self.children: dict[int, _Child] = {}
         self._stop = False
@@ -146,83 +206,81 @@ class Worker:
         """Finish the current poll and return from `serve`; running children are stopped and requeued."""
         self._stop = True
 
-    # ------------------------------------------------------------------ one run
-    def _start(self, run: Run) -> None:
-        run_dir = run_directory(self.workspace, run, self.store.url)
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / ".owner").write_text(_owner(run, self.store.url))
-        for stale in ("result.json", "error.txt"):
-            (run_dir / stale).unlink(missing_ok=True)
-        spec = {"id": run.id, "config": run.config, "seed": run.seed,
-                "evaluation": run.evaluation or {"protocol": "flying", "num_envs": 1}}
-        (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
-        self.store.set_run_dir(run.id, str(run_dir))
-        log_path = run_dir / "worker.log"
-        log = log_path.open("ab")
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "racelab.runs.child", str(run_dir)],
-            stdout=log,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,  # its own process group: a kill reaches its helpers too
-            env={**child_environment(self.slots), WORKER_PID_ENV: str(os.getpid())},
-        )
-        log.close()
-        self.children[run.id] = _Child(run=run, run_dir=run_dir, proc=proc, log_path=log_path)
-        print(f"[worker {self.name}] run {run.id} ({run.name}) started, pid {proc.pid}, dir {run_dir}", flush=True)
+    def close(self) -> None:
+        """Release what the executor holds beyond its runs (a cluster connection); after the last `serve`."""
 
-    def _kill(self, child: _Child) -> None:
-        try:
-            os.killpg(child.proc.pid, signal.SIGTERM)
-            child.proc.wait(timeout=10)
-        except (ProcessLookupError, subprocess.TimeoutExpired):
-            try:
-                os.killpg(child.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            child.proc.wait()
+    def describe(self) -> str:
+        """One line for the log: what performs the runs."""
+        return f"{self.slots} slot(s)"
 
-    def _finish(self, child: _Child) -> None:
-        code = child.proc.returncode
-        result_path, error_path = child.run_dir / "result.json", child.run_dir / "error.txt"
-        if code == 0 and result_path.exists():
-            results = json.loads(result_path.read_text())
-            self.store.finish(child.run.id, self.name, status="succeeded", results=results)
-            print(f"[worker {self.name}] run {child.run.id} succeeded: "
-                  f"three laps {results.get('three_lap_time_s')}, gates {results.get('gates_passed_mean')}", flush=True)
-            return
-        if error_path.exists():
-            error = error_path.read_text()
-        else:
-            how = f"killed by signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-            tail = child.log_path.read_text(errors="replace")[-3000:] if child.log_path.exists() else ""
-            error = f"run process died ({how}); last output:\n{tail}"
-        self.store.finish(child.run.id, self.name, status="failed", error=error)
-        print(f"[worker {self.name}] run {child.run.id} failed: {error.strip().splitlines()[-1]}", flush=True)
+    def _log(self, message: str) -> None:
+        print(f"[worker {self.name}] {message}", flush=True)
+
+    # ------------------------------------------------------------------ what differs between executors
+    def _launch(self, run: Run) -> _Child:
+        raise NotImplementedError
+
+    def _outcome(self, child: _Child) -> Outcome | None:
+        raise NotImplementedError
+
+    def _terminate(self, child: _Child) -> None:
+        raise NotImplementedError
+
+    def _claim(self) -> Run | None:
+        """Claim the next queued run this executor can perform (None: none now)."""
+        return self.store.claim_next(self.name, device=self.device)
+
+    def _progress(self, child: _Child) -> dict | None:
+        return last_progress(child.run_dir) if child.run_dir is not None else None
 
     # ------------------------------------------------------------------ the loop
+    def _record(self, child: _Child, outcome: Outcome) -> None:
+        run_id = child.run.id
+        if outcome.status == "succeeded":
+            results = outcome.results or {}
+            self.store.finish(run_id, self.name, status="succeeded", results=results)
+            self._log(f"run {run_id} succeeded: three laps {results.get('three_lap_time_s')}, "
+                      f"gates {results.get('gates_passed_mean')}")
+            return
+        error = outcome.error or "no error recorded"
+        if outcome.status == "retry":
+            attempts = (self.store.get(run_id) or child.run).attempts
+            if attempts < self.max_attempts:
+                self.store.requeue(run_id, self.name, f"requeued after attempt {attempts}: {error}")
+                self._log(f"run {run_id} requeued (attempt {attempts} of {self.max_attempts}): {error}")
+                return
+            error = f"{error} (after {attempts} attempts)"
+        self.store.finish(run_id, self.name, status="failed", error=error)
+        self._log(f"run {run_id} failed: {error.strip().splitlines()[-1]}")
+
     def poll(self) -> None:
         """One round: reap stale runs, watch children, fill free slots."""
-        self.store.reap_stale(timeout_s=self.stale_s)
+        self.store.reap_stale(timeout_s=self.stale_s, max_attempts=self.max_attempts)
         for run_id, child in list(self.children.items()):
-            if child.proc.poll() is not None:
-                self._finish(child)
+            outcome = self._outcome(child)
+            if outcome is not None:
+                self._record(child, outcome)
                 del self.children[run_id]
                 continue
             if self.store.cancel_requested(run_id):
-                self._kill(child)
+                self._terminate(child)
                 self.store.finish(run_id, self.name, status="cancelled", error="cancelled on request")
-                print(f"[worker {self.name}] run {run_id} cancelled", flush=True)
+                self._log(f"run {run_id} cancelled")
                 del self.children[run_id]
                 continue
-            if not self.store.heartbeat(run_id, self.name, last_progress(child.run_dir)):
+            if not self.store.heartbeat(run_id, self.name, self._progress(child)):
                 # The store no longer has this run as ours (reaped as stale): stop doing the work twice.
-                self._kill(child)
+                self._terminate(child)
                 del self.children[run_id]
         while len(self.children) < self.slots and not self._stop:
-            run = self.store.claim_next(self.name, device=self.device)
+            run = self._claim()
             if run is None:
                 break
-            self._start(run)
+            try:
+                self.children[run.id] = self._launch(run)
+            except Exception as exc:  # a run that cannot even start is failed, the executor goes on
+                self.store.finish(run.id, self.name, status="failed", error=f"could not start: {exc!r}")
+                self._log(f"run {run.id} could not start: {exc!r}")
 
     def _store_idle(self) -> bool:
         """No run queued, and none running anywhere (a running one may yet be requeued from a dead worker)."""
@@ -239,6 +297,88 @@ class Worker:
                 time.sleep(poll_s)
         finally:
             for run_id, child in list(self.children.items()):
-                self._kill(child)
+                self._terminate(child)
                 self.store.requeue(run_id, self.name, "requeued: its worker stopped")
             self.children.clear()
+
+
+class Worker(Executor):
+    """The local executor: performs queued runs of one run store in child processes of this one.
+
+    Args:
+        store: The run store.
+        slots: Runs at a time (each gets 1/slots of the usable cores as its thread count unless OMP_NUM_THREADS or
+            MKL_NUM_THREADS is set).
+        device, workspace, heartbeat_s, stale_s, max_attempts, name: as `Executor`'s.
+    """
+
+    kind = "local"
+
+    def _launch(self, run: Run) -> _Child:
+        run_dir = prepare_run_dir(self.workspace, run, self.store.url)
+        self.store.set_run_dir(run.id, str(run_dir))
+        self.store.set_placement(run.id, {"executor": self.kind, "node": socket.gethostname(),
+                                          "worker_pid": os.getpid()})
+        log_path = run_dir / "worker.log"
+        log = log_path.open("ab")
+        proc = subprocess.Popen(
+            child_command(run_dir),
+            stdout=log,
+            stderr=subprocess.STDOUT,
+            start_new_session=True,  # its own process group: a kill reaches its helpers too
+            env={**child_environment(self.slots), WORKER_PID_ENV: str(os.getpid())},
+        )
+        log.close()
+        self._log(f"run {run.id} ({run.name}) started, pid {proc.pid}, dir {run_dir}")
+        return _Child(run=run, run_dir=run_dir, handle=proc, log_path=log_path)
+
+    def _outcome(self, child: _Child) -> Outcome | None:
+        code = child.proc.poll()
+        if code is None:
+            return None
+        return read_outcome(child.run_dir, code, child.log_path)
+
+    def _terminate(self, child: _Child) -> None:
+        kill_process_group(child.proc)
+
+
+def kill_process_group(proc: subprocess.Popen, grace_s: float = 10.0) -> None:
+    """SIGTERM the process group of `proc` (started with its own session), SIGKILL after `grace_s`."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=grace_s)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.wait()
+
+
+EXECUTORS = ("local", "ray")
+
+
+class ExecutorError(ValueError):
+    """An executor that cannot be made as asked (unknown name, options it does not take, Ray missing or its
+    cluster unreachable): the message says what to do.
+    """
+
+
+def make_executor(store: RunStore, *, executor: str = "local", address: str | None = None,
+                  cpus_per_run: float | None = None, gpus_per_run: float | None = None, **kwargs: Any) -> Executor:
+    """The executor named `executor` ("local" or "ray"); `kwargs` go to its constructor (slots, workspace, …).
+    `address`, `cpus_per_run` and `gpus_per_run` are the Ray executor's (the Ray cluster; resources of each run).
+    Raises ExecutorError for an unknown name or options the local executor does not take, and its subclass
+    `racelab.runs.ray_executor.RayUnavailable` where Ray is missing or the cluster cannot be reached.
+    """
+    if executor == "local":
+        given = [n for n, v in (("address", address), ("cpus_per_run", cpus_per_run),
+                                ("gpus_per_run", gpus_per_run)) if v is not None]
+        if given:
+            raise ExecutorError(f"{', '.join(given)}: only the Ray executor takes it (--executor ray)")
+        return Worker(store, **kwargs)
+    if executor == "ray":
+        from racelab.runs.ray_executor import RayExecutor
+
+        return RayExecutor(store, address=address, cpus_per_run=cpus_per_run, gpus_per_run=gpus_per_run, **kwargs)
+    raise ExecutorError(f"unknown executor {executor!r}: choose one of {', '.join(EXECUTORS)}")

@@ -100,6 +100,9 @@ class RunRow(Base):
     #: What the search that made the run recorded about it (a reward-code candidate: round, sample, parents,
     #: how it was made). Added after the first release: older databases get the column on open.
     origin: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    #: Where the run was performed: {"executor": "local" | "ray", "node": …, "node_id": …, "gpu_ids": […]} (the
+    #: last attempt's). Added after the first release: older databases get the column on open.
+    placement: Mapped[dict | None] = mapped_column(JSON, nullable=True)
 
 
 @dataclass(frozen=True)
@@ -133,6 +136,7 @@ class Run:
     results: dict | None
     progress: dict | None
     origin: dict | None
+    placement: dict | None = None
 
     @classmethod
     def of(cls, row: RunRow) -> Run:
@@ -260,13 +264,17 @@ class RunStore:
             return [Run.of(r) for r in rows], int(s.scalar(c) or 0)
 
     # ------------------------------------------------------------------ state transitions
-    def claim_next(self, worker: str, *, device: str | None = None) -> Run | None:
-        """Atomically move the oldest queued run (optionally of `device`) to running for `worker`."""
+    def claim_next(self, worker: str, *, device: str | None = None, gpu: bool | None = None) -> Run | None:
+        """Atomically move the oldest queued run (optionally of `device`; with `gpu` False only runs not on a
+        CUDA device, with True only runs on one) to running for `worker`.
+        """
         now = utcnow()
         with self.session() as s:
             q = select(RunRow.id).where(RunRow.status == "queued")
             if device:
                 q = q.where(RunRow.device == device)
+            if gpu is not None:
+                q = q.where(RunRow.device.like("cuda%") if gpu else ~RunRow.device.like("cuda%"))
             q = q.order_by(RunRow.id).limit(1)
             if self.engine.dialect.name == "postgresql":
                 run_id = s.scalar(q.with_for_update(skip_locked=True))
@@ -303,6 +311,25 @@ class RunStore:
         """Record where the run writes its files."""
         with self.session() as s:
             s.execute(update(RunRow).where(RunRow.id == run_id).values(run_dir=run_dir))
+
+    def set_placement(self, run_id: int, placement: dict) -> None:
+        """Record where (executor, node, GPUs) the run is performed."""
+        with self.session() as s:
+            s.execute(update(RunRow).where(RunRow.id == run_id).values(placement=placement))
+
+    def set_waiting(self, run_id: int, reason: str | None) -> bool:
+        """Note on a queued run why no executor takes it (`progress["waiting"]`, shown by `runs show`); None
+        clears the note. False if the run is not queued (a note is only for runs waiting to start).
+        """
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None or (reason is not None and row.status != "queued"):
+                return False
+            progress = {k: v for k, v in (row.progress or {}).items() if k != "waiting"}
+            if reason is not None:
+                progress["waiting"] = reason
+            row.progress = progress or None  # a new dict: JSON columns track assignment only
+            return True
 
     def finish(self, run_id: int, worker: str, *, status: str, error: str | None = None,
                results: dict | None = None) -> bool:

@@ -33,7 +33,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
-from racelab.runs import FINAL, Run, RunStore, Worker
+from racelab.runs import FINAL, Run, RunStore
+from racelab.runs.executor import make_executor
 from racelab.search.reflection import format_reflection, reflect_run
 from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
@@ -221,7 +222,7 @@ class CodeSearch:
                  samples: int | None = None, proposer: str | None = None, proposer_timeout_s: float | None = None,
                  device: str | None = None, slots: int = 1,
                  workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
-                 poll_s: float = 2.0) -> None:
+                 poll_s: float = 2.0, executor: dict[str, Any] | None = None) -> None:
         self.spec, self.overrides = apply_preset(spec, preset)
         self.preset = preset
         if rounds is not None:
@@ -237,7 +238,9 @@ class CodeSearch:
         self.base: RaceConfig = resolve(self.overrides, base_config(self.spec))
         self.output = output or Path("experiments") / "generated" / f"{self.spec.name}_best.yaml"
         self.poll_s = poll_s
-        self.worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}")
+        # `executor`: the embedded executor's options (racelab.runs.executor.make_executor), e.g. {"executor": "ray"}.
+        self.worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
+                                     **(executor or {}))
                        if embedded_worker else None)
         self.reported: set[int] = set()
 
@@ -378,6 +381,7 @@ class CodeSearch:
             if self.worker is not None:
                 self.worker.stop()
                 self.worker.serve()  # hands unfinished runs back to the queue
+                self.worker.close()
         return self._finish([c for (r, k), c in sorted(have.items()) if r <= s.rounds and k < s.samples])
 
     def _finish(self, candidates: list[Candidate]) -> dict[str, Any]:

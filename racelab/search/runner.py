@@ -18,7 +18,8 @@ from typing import Any
 import optuna
 
 from racelab.config import resolve
-from racelab.runs import FINAL, RunStore, Worker
+from racelab.runs import FINAL, RunStore
+from racelab.runs.executor import make_executor
 from racelab.search.study import (
     StudySpec,
     apply_preset,
@@ -165,8 +166,11 @@ def run_search(
     embedded_worker: bool = True,
     output: Path | None = None,
     poll_s: float = 2.0,
+    executor: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the study until it has `trials` finished trials; returns the best trial."""
+    """Run (or resume) the study until it has `trials` finished trials; returns the best trial. `executor`: the
+    embedded executor's options (`racelab.runs.executor.make_executor`: {"executor": "ray", "address": …}).
+    """
     spec, preset_overrides = apply_preset(spec, preset)
     if trials is not None:
         spec.trials = trials
@@ -174,7 +178,8 @@ def run_search(
         preset_overrides["train.device"] = device
     base = base_config(spec)
     study = make_study(spec, store.url, resolve(preset_overrides, base).train.iterations)
-    worker = Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}") if embedded_worker else None
+    worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{spec.name}", **(executor or {}))
+              if embedded_worker else None)
 
     # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
     pending = open_trials(study, spec, store)
@@ -205,6 +210,7 @@ def run_search(
         if worker is not None:
             worker.stop()
             worker.serve()  # hands unfinished runs back to the queue
+            worker.close()
 
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
