@@ -97,11 +97,14 @@ def connect(address: str | None = None) -> tuple[Any, bool]:
     connected: False where the process was connected already).
     """
     ray = import_ray()
-    if ray.is_initialized():
-        return ray, False
     target = address or os.environ.get("RAY_ADDRESS")
     if target:
         check_reachable(target)
+    if ray.is_initialized():
+        current = ray.get_runtime_context().gcs_address
+        if target and _host_port(target) not in (None, _host_port(current)):
+            raise RayUnavailable(f"this process is connected to the Ray cluster at {current} already, not {target}")
+        return ray, False
     try:
         ray.init(address=target, include_dashboard=False, namespace="racelab", configure_logging=False,
                  log_to_driver=False)
@@ -200,9 +203,9 @@ class RayExecutor(Executor):
             raise ExecutorError("cpus_per_run must be at least 0 and gpus_per_run above 0")
         if gpus > 1 and not gpus.is_integer():
             raise ExecutorError(f"gpus_per_run {gpus:g}: above 1 it must be a whole number of GPUs (Ray's rule)")
+        self.ray, self._connected = connect(address)
         super().__init__(store, slots=slots or 1_000_000, **kwargs)
         self.cpus_per_run, self.gpus_per_run = cpus, gpus
-        self.ray, self._connected = connect(address)
         self.address = address or os.environ.get("RAY_ADDRESS") or self.ray.get_runtime_context().gcs_address
         self._task = self.ray.remote(perform_run)
         self.board = self.ray.remote(num_cpus=0)(_Board).remote()
