@@ -1,10 +1,10 @@
 """Executors: claim queued runs from the store and perform each in its own process.
 
-`Executor` is the loop every executor shares. Each round: requeue or fail runs whose worker stopped sending
-heartbeats; for each run in flight, record its outcome once it ended (succeeded with the results of
-`result.json`, failed with the traceback of `error.txt`, else the exit code or signal and the tail of its
-output), honour cancellation (kill it, mark cancelled), or send a heartbeat (with the last training iteration
-as progress); then claim queued runs into free slots. Subclasses only say how to start a run, whether it has
+`Executor` is the loop every executor shares. Each round: for each run in flight, record its outcome once it
+ended (succeeded with the results of `result.json`, failed with the traceback of `error.txt`, else the exit
+code or signal and the tail of its output), honour cancellation (kill it, mark cancelled), or send a heartbeat
+(with the last training iteration as progress); requeue or fail runs whose worker stopped sending heartbeats;
+then claim queued runs into free slots. Subclasses only say how to start a run, whether it has
 ended, and how to kill it: `Worker` here runs `python -m racelab.runs.child RUN_DIR` as a local process;
 `racelab.runs.ray_executor.RayExecutor` runs the same child as a Ray task somewhere in a Ray cluster. A crash
 or out-of-memory kill of a run never takes the executor down.
@@ -254,8 +254,7 @@ class Executor:
         self._log(f"run {run_id} failed: {error.strip().splitlines()[-1]}")
 
     def poll(self) -> None:
-        """One round: reap stale runs, watch children, fill free slots."""
-        self.store.reap_stale(timeout_s=self.stale_s, max_attempts=self.max_attempts)
+        """One round: watch children (outcomes, cancellation, heartbeats), reap stale runs, fill free slots."""
         for run_id, child in list(self.children.items()):
             outcome = self._outcome(child)
             if outcome is not None:
@@ -272,6 +271,8 @@ class Executor:
                 # The store no longer has this run as ours (reaped as stale): stop doing the work twice.
                 self._terminate(child)
                 del self.children[run_id]
+        # After our own heartbeats: a slow round (a loaded machine, a slow database) never reaps our own runs.
+        self.store.reap_stale(timeout_s=self.stale_s, max_attempts=self.max_attempts)
         while len(self.children) < self.slots and not self._stop:
             run = self._claim()
             if run is None:

@@ -283,7 +283,10 @@ class RayExecutor(Executor):
     def poll(self) -> None:
         """One round, with the latest reports of the runs' tasks."""
         if self.children:
-            self._reports = self.ray.get(self.board.snapshot.remote(), timeout=30)
+            try:
+                self._reports = self.ray.get(self.board.snapshot.remote(), timeout=30)
+            except self.ray.exceptions.RayError as exc:  # no fresh progress this round; outcomes still come
+                self._log(f"the runs' report board did not answer: {type(exc).__name__}: {exc}")
             for child in self.children.values():
                 self._placed(child, self._reports.get(child.info["key"], {}))
         super().poll()

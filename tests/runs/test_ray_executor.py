@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.util
 import os
 import secrets
+import shutil
 import signal
 import socket
 import subprocess
@@ -98,6 +99,7 @@ def ray_address():
             except OSError:
                 pass
         log.close()
+        shutil.rmtree(temp, ignore_errors=True)
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
@@ -260,6 +262,49 @@ def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_w
     assert "0.5 GPU" in waiting.progress["waiting"] and ray_address in waiting.progress["waiting"]
     shown = CliRunner().invoke(app, ["runs", "show", str(gpu_run.id), "--db", store.url])
     assert shown.exit_code == 0 and "has 0" in _said(shown) and "--gpus-per-run" in _said(shown)
+
+
+_DRIVER = """
+import sys
+from racelab.runs import RunStore
+from racelab.runs.executor import make_executor
+make_executor(RunStore(sys.argv[1]), executor="ray", address=sys.argv[2], workspace=sys.argv[3], heartbeat_s=0.3,
+              name="doomed-driver").serve()
+"""
+
+
+def test_a_dead_driver_s_runs_are_requeued_by_the_stale_rule_and_finished_runs_stay(tmp_path, ray_address):
+    store = _store(tmp_path)
+    cfg = tiny_config(iterations=25)
+    cfg["train"]["save_interval"] = 1
+    short = store.create_run(name="short", config=tiny_config(), seed=0)
+    long = store.create_run(name="long", config=cfg, seed=0)
+    driver = subprocess.Popen([sys.executable, "-c", _DRIVER, store.url, ray_address, str(tmp_path / "ws")],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 240
+        while not (store.get(short.id).status == "succeeded" and _training(store, long.id, 2)()):
+            assert driver.poll() is None and time.monotonic() < deadline, "the driver did not get both runs going"
+            time.sleep(0.3)
+    finally:
+        driver.kill()  # the driver goes away mid-run
+        driver.wait()
+    victim = store.get(long.id)
+    deadline = time.monotonic() + 30  # Ray ends the tasks of a dead driver, and with them the run's process
+    while (_alive(victim.placement["worker_pid"]) or _processes_on(victim.run_dir)) and time.monotonic() < deadline:
+        time.sleep(0.3)
+    assert not _processes_on(victim.run_dir)
+    assert store.get(long.id).status == "running"  # until its heartbeats are stale
+    ex = make_executor(store, executor="ray", address=ray_address, workspace=tmp_path / "ws", heartbeat_s=0.3,
+                       stale_s=3)
+    try:
+        time.sleep(3.5)
+        _wait(lambda: store.get(long.id).status == "succeeded", ex, what="the requeued run to succeed")
+    finally:
+        ex.close()
+    done = store.get(long.id)
+    assert done.attempts == 2 and done.worker == ex.name and done.results["train"]["start_iteration"] > 0
+    assert store.get(short.id).status == "succeeded" and store.get(short.id).worker == "doomed-driver"
 
 
 # ------------------------------------------------------------------------------ bad input

@@ -6,6 +6,7 @@ import datetime as dt
 import multiprocessing as mp
 import os
 import signal
+import socket
 import time
 
 import pytest
@@ -94,6 +95,29 @@ def test_a_database_from_before_the_origin_column_is_upgraded(tmp_path):
     assert store.create_run(name="new", config={}, seed=0, origin={"round": 2}).origin == {"round": 2}
 
 
+def test_a_database_from_before_the_placement_column_is_upgraded(tmp_path):
+    url = f"sqlite:///{tmp_path / 'old.db'}"
+    old = RunStore(url)
+    old.create_run(name="old", config={}, seed=0)
+    with old.engine.begin() as conn:
+        conn.exec_driver_sql("ALTER TABLE racelab_runs DROP COLUMN placement")
+    old.engine.dispose()
+    store = RunStore(url)
+    (run,), _ = store.list()
+    assert run.placement is None
+    store.set_placement(run.id, {"executor": "ray", "node": "10.0.0.7", "gpu_ids": ["1"]})
+    assert store.get(run.id).placement["gpu_ids"] == ["1"]
+
+
+def test_a_waiting_note_is_kept_on_queued_runs_only(store):
+    run = store.create_run(name="a", config={}, seed=0)
+    assert store.set_waiting(run.id, "waiting: no GPU") and store.get(run.id).progress == {"waiting": "waiting: no GPU"}
+    assert store.claim_next("w", gpu=True) is None  # a CPU run is not claimed by a GPU-only claim
+    assert store.claim_next("w", gpu=False).id == run.id
+    assert not store.set_waiting(run.id, "waiting: again")  # running now
+    assert store.set_waiting(run.id, None) and store.get(run.id).progress is None
+
+
 def test_cancel_queued_and_running(store):
     a = store.create_run(name="a", config={}, seed=0)
     b = store.create_run(name="b", config={}, seed=0)
@@ -150,6 +174,7 @@ def test_worker_performs_a_run_and_records_results(tmp_path, store):
     done = store.get(run.id)
     assert done.status == "succeeded", done.error
     assert done.results["protocol"] == "flying" and done.success_rate is not None
+    assert done.placement["executor"] == "local" and done.placement["node"] == socket.gethostname()
     assert (tmp_path / "ws").glob("*/policy.pt")
 
 
