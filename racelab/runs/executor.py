@@ -277,6 +277,8 @@ class Executor:
             run = self._claim()
             if run is None:
                 break
+            if (run.progress or {}).get("waiting"):  # why it waited (racelab.runs.ray_executor): no longer so
+                self.store.set_waiting(run.id, None)
             try:
                 self.children[run.id] = self._launch(run)
             except Exception as exc:  # a run that cannot even start is failed, the executor goes on

@@ -305,8 +305,6 @@ class RayExecutor(Executor):
                   f"Ray worker pid {p['worker_pid']}, dir {report['run_dir']}")
 
     def _launch(self, run: Run) -> _Child:
-        if (run.progress or {}).get("waiting"):
-            self.store.set_waiting(run.id, None)
         key = f"{run.id}:{run.attempts}"
         cpus, gpus = self._demand(run)
         ref = self._task.options(num_cpus=cpus, num_gpus=gpus, max_retries=0, name=f"racelab-run-{run.id}").remote(

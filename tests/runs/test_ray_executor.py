@@ -337,3 +337,17 @@ def test_ray_options_need_the_ray_executor(tmp_path):
     assert out.exit_code == 2 and "choose one of local, ray" in _said(out)
     with pytest.raises(ExecutorError, match="only the Ray executor"):
         make_executor(_store(tmp_path), address="127.0.0.1:1")
+
+
+def test_a_claimed_run_loses_its_waiting_note(tmp_path):
+    from racelab.runs import Worker
+
+    store = _store(tmp_path)
+    run = store.create_run(name="noted", config=tiny_config(iterations=400), seed=0)
+    store.set_waiting(run.id, "waiting: no GPU in the cluster")
+    w = Worker(store, workspace=tmp_path / "ws")
+    w.poll()
+    assert store.get(run.id).status == "running" and "waiting" not in (store.get(run.id).progress or {})
+    store.request_cancel(run.id)
+    w.poll()
+    assert store.get(run.id).status == "cancelled"
