@@ -50,7 +50,11 @@ def _session_pids(sid: int) -> list[int]:
 
 @pytest.fixture(scope="module")
 def ray_address():
-    """A Ray head of 2 CPUs on the loopback interface, in its own session; this process connected to it."""
+    """A Ray head of 2 CPUs and 1 GPU on the loopback interface, in its own session; this process connected to
+    it. The GPU is declared, not detected: Ray schedules on it and hands it out as CUDA_VISIBLE_DEVICES=0,
+    which is what the executor's GPU accounting and placement are tested with (a run on it trains where the
+    machine has that card, and fails for want of CUDA where not).
+    """
     if importlib.util.find_spec("ray") is None:
         pytest.skip(RAY_MISSING)
     temp = tempfile.mkdtemp(prefix="rlray-", dir="/tmp")  # short: Ray's socket paths must fit 107 characters
@@ -69,7 +73,7 @@ def ray_address():
     ports = {opt: _free_port() for opt in ("--ray-client-server-port", "--dashboard-port",
                                            "--dashboard-agent-listen-port", "--metrics-export-port")}
     head = subprocess.Popen(
-        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--num-cpus", "2", "--num-gpus", "0",
+        [str(Path(sys.executable).parent / "ray"), "start", "--head", "--block", "--num-cpus", "2", "--num-gpus", "1",
          f"--port={port}", "--include-dashboard=false", f"--temp-dir={temp}", "--disable-usage-stats",
          *[f"{opt}={p}" for opt, p in ports.items()]],
         stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
@@ -251,7 +255,7 @@ def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_w
     gpu_run = store.create_run(name="on-gpu", config=gpu_cfg, seed=0, device="cuda")
     cpu_run = store.create_run(name="on-cpu", config=tiny_config(), seed=0)
     ex = make_executor(store, executor="ray", address=ray_address, workspace=tmp_path / "ws", heartbeat_s=0.3,
-                       gpus_per_run=0.5)
+                       gpus_per_run=2)
     try:
         ex.serve(until_idle=True, poll_s=0.3)  # idle: the CPU run done, the GPU run can never be placed here
     finally:
@@ -259,9 +263,33 @@ def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_w
     assert store.get(cpu_run.id).status == "succeeded"
     waiting = store.get(gpu_run.id)
     assert waiting.status == "queued" and waiting.attempts == 0
-    assert "0.5 GPU" in waiting.progress["waiting"] and ray_address in waiting.progress["waiting"]
+    assert "2 GPU" in waiting.progress["waiting"] and ray_address in waiting.progress["waiting"]
     shown = CliRunner().invoke(app, ["runs", "show", str(gpu_run.id), "--db", store.url])
-    assert shown.exit_code == 0 and "has 0" in _said(shown) and "--gpus-per-run" in _said(shown)
+    assert shown.exit_code == 0 and "has 1" in _said(shown) and "--gpus-per-run" in _said(shown)
+
+
+def test_runs_on_a_cuda_device_share_the_gpu_by_the_fraction_they_declare(tmp_path, ray_address):
+    import torch
+
+    store = _store(tmp_path)
+    cfg = tiny_config()
+    cfg["train"]["device"] = "cuda"
+    runs = [store.create_run(name=f"gpu{i}", config=cfg, seed=i, device="cuda") for i in range(3)]
+    ex = make_executor(store, executor="ray", address=ray_address, workspace=tmp_path / "ws", heartbeat_s=0.3,
+                       gpus_per_run=0.5)
+    try:
+        ex.poll()
+        assert sorted(ex.children) == [runs[0].id, runs[1].id]  # two halves of the one GPU; the third waits
+        assert store.get(runs[2].id).status == "queued" and not (store.get(runs[2].id).progress or {}).get("waiting")
+        ex.serve(until_idle=True, poll_s=0.3)
+    finally:
+        ex.close()
+    for run in map(store.get, (r.id for r in runs)):
+        assert run.placement["gpu_ids"] == ["0"] and run.placement["executor"] == "ray"
+        if torch.cuda.is_available():
+            assert run.status == "succeeded", run.error
+        else:  # the declared card is not there: the run's own error says so
+            assert run.status == "failed" and "no CUDA device" in run.error
 
 
 _DRIVER = """
