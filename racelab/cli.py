@@ -623,29 +623,65 @@ def runs_delete(
         typer.echo(f"run {run.id} ({run.name}, {run.status}) deleted{note}")
 
 
+_EXECUTOR_HELP = "local (child processes of this one) or ray (Ray tasks on a Ray cluster: pip install 'racelab[ray]')."
+_ADDRESS_HELP = ("With --executor ray: the Ray cluster's head, HOST:PORT (default $RAY_ADDRESS, else a cluster started "
+                 "on this machine by `ray start`, else a new local one).")
+_CPUS_HELP = "With --executor ray: CPUs each run's Ray task declares (default 1)."
+_GPUS_HELP = ("With --executor ray: GPUs each run on a CUDA device declares (default 1; a fraction such as 0.25 puts "
+              "several runs on one card).")
+
+
+def _executor_options(executor: str, address: str | None, cpus_per_run: float | None,
+                      gpus_per_run: float | None) -> dict:
+    from racelab.runs.executor import EXECUTORS
+
+    if executor not in EXECUTORS:
+        raise typer.BadParameter(f"{executor!r}: choose one of {', '.join(EXECUTORS)}", param_hint="--executor")
+    for name, value in (("--address", address), ("--cpus-per-run", cpus_per_run), ("--gpus-per-run", gpus_per_run)):
+        if value is not None and executor != "ray":
+            raise typer.BadParameter("only the Ray executor takes it (--executor ray)", param_hint=name)
+    if executor == "local":
+        return {}
+    return {"executor": executor, "address": address, "cpus_per_run": cpus_per_run, "gpus_per_run": gpus_per_run}
+
+
 @app.command()
 def worker(
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
-    slots: int = typer.Option(1, min=1, help="Runs at a time."),
+    slots: int = typer.Option(
+        None, min=1, help="Runs at a time (default 1; with --executor ray as many as the cluster's resources hold)."
+    ),
     device: str = typer.Option(None, help="Only claim runs for this device (cpu, cuda)."),
     until_idle: bool = typer.Option(False, help="Exit once no run is queued or running."),
     heartbeat_s: float = typer.Option(2.0, min=0.1, help="Seconds between heartbeats."),
     stale_s: float = typer.Option(60.0, min=1.0, help="Requeue runs whose worker sent no heartbeat for this long."),
+    executor: str = typer.Option("local", help=_EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
-    """Perform queued runs, each in its own process.
+    """Perform queued runs, each in its own process (or Ray task).
 
     Serves the whole queue (any command's runs but a foreground `platform train`'s): heartbeats,
     cancellation, stale-run recovery.
     """
-    from racelab.runs import Worker
+    from racelab.runs.executor import ExecutorError, make_executor
 
-    w = Worker(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s)
-    typer.echo(f"worker {w.name}: {slots} slot(s), database {w.store.url}, runs in {w.workspace}")
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if slots is None and executor == "local":
+        slots = 1
+    try:
+        w = make_executor(_store(db), slots=slots, device=device, heartbeat_s=heartbeat_s, stale_s=stale_s, **options)
+    except ExecutorError as exc:
+        _fail(str(exc))
+    typer.echo(f"worker {w.name}: {w.describe()}, database {w.store.url}, runs in {w.workspace}")
     try:
         w.serve(until_idle=until_idle)
     except KeyboardInterrupt:
         w.stop()
         w.serve()
+    finally:
+        w.close()
 
 
 @app.command()
@@ -673,6 +709,10 @@ def search(
         "separate `platform worker`s)."
     ),
     output: Path = typer.Option(None, help="Where to write the best configuration (default experiments/generated)."),
+    executor: str = typer.Option("local", help="The embedded worker's executor: " + _EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
     """Run or resume a study (Optuna, or a reward-code search).
 
@@ -681,9 +721,13 @@ def search(
     runs; Ctrl-C cancels those that have not finished, and the same command resumes.
     """
     from racelab.config import ConfigError
+    from racelab.runs.executor import ExecutorError
     from racelab.search.study import find_study, load_study, study_kind
     from racelab.sim.track import TrackError
 
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if not embedded and options:
+        raise typer.BadParameter("--no-worker runs no executor here", param_hint="--executor")
     if embedded:
         _check_device(device)
     try:
@@ -696,7 +740,7 @@ def search(
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
                             proposer_timeout_s=proposer_timeout, device=device, slots=slots,
-                            embedded_worker=embedded, output=output)
+                            embedded_worker=embedded, output=output, executor=options)
             return
         for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
                             ("--proposer-timeout", proposer_timeout)):
@@ -706,8 +750,8 @@ def search(
 
         spec, _ = load_study(study)
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
-                   embedded_worker=embedded, output=output)
-    except (ConfigError, TrackError) as exc:
+                   embedded_worker=embedded, output=output, executor=options)
+    except (ConfigError, TrackError, ExecutorError) as exc:
         _fail(str(exc))
     except KeyboardInterrupt:  # the search has cancelled its unfinished runs and said so
         raise typer.Exit(130) from None
@@ -807,6 +851,10 @@ def serve(
     port: int = typer.Option(8000, min=1, max=65535),
     workers_embedded: int = typer.Option(1, min=0, help="Slots of the worker inside the server (0: none)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
+    executor: str = typer.Option("local", help="The embedded worker's executor: " + _EXECUTOR_HELP),
+    address: str = typer.Option(None, help=_ADDRESS_HELP),
+    cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
+    gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
 ) -> None:
     """Serve the REST API with an embedded worker.
 
@@ -818,7 +866,11 @@ def serve(
 
     from racelab.api import Settings, create_app
     from racelab.api.settings import write_secret
+    from racelab.runs.executor import ExecutorError
 
+    options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
+    if options and workers_embedded == 0:
+        raise typer.BadParameter("--workers-embedded 0 runs no executor here", param_hint="--executor")
     try:
         settings = Settings(host=host) if db is None else Settings(host=host, db_url=db)
     except ValueError as exc:  # a RACELAB_API_* limit that is not a number
@@ -834,9 +886,13 @@ def serve(
         typer.echo(f"no RACELAB_API_TOKEN set: this server's token is in {token_file}")
     if settings.reads_need_token:
         typer.echo("reads need a bearer token too (RACELAB_API_READ_TOKEN or RACELAB_API_TOKEN)")
+    try:
+        api = create_app(settings, embedded_workers=workers_embedded, executor=options)
+    except ExecutorError as exc:
+        _fail(str(exc))
     typer.echo(f"racelab API on http://{host}:{port} (docs /docs), database {settings.db_url}, "
-               f"{workers_embedded} embedded worker slot(s)")
-    uvicorn.run(create_app(settings, embedded_workers=workers_embedded), host=host, port=port, log_level="warning")
+               f"{workers_embedded} embedded worker slot(s)" + (f" on {executor}" if options else ""))
+    uvicorn.run(api, host=host, port=port, log_level="warning")
 
 
 def main() -> None:

@@ -143,6 +143,9 @@ class RunRow(Base):
     owner: Mapped[str | None] = mapped_column(String(200), nullable=True, index=True)
     #: Identity across databases (`platform runs export/import`): a run imported twice is imported once.
     uid: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
+    #: Where the run was performed: {"executor": "local" | "ray", "node": …, "node_id": …, "gpu_ids": […]} (the
+    #: last attempt's). Added after the first release: older databases get the column on open.
+    placement: Mapped[dict | None] = mapped_column(JSON, nullable=True)
 
 
 @dataclass(frozen=True)
@@ -181,6 +184,7 @@ class Run:
     stage: dict | None = None
     owner: str | None = None
     uid: str | None = None
+    placement: dict | None = None
 
     @property
     def stage_name(self) -> str | None:
@@ -414,9 +418,9 @@ class RunStore:
 
     # ------------------------------------------------------------------ state transitions
     def claim_next(self, worker: str, *, device: str | None = None, owner: str | None = None,
-                   run_id: int | None = None) -> Run | None:
-        """Atomically move the oldest queued run (optionally of `device`, of `owner`, or the run `run_id`)
-        to running for `worker`.
+                   run_id: int | None = None, gpu: bool | None = None) -> Run | None:
+        """Atomically move the oldest queued run (optionally of `device`, of `owner`, or the run `run_id`;
+        with `gpu` False only runs not on a CUDA device, with True only runs on one) to running for `worker`.
         """
         now = utcnow()
         q = select(RunRow.id).where(RunRow.status == "queued")
@@ -424,6 +428,8 @@ class RunStore:
             q = q.where(RunRow.device == device)
         if owner:
             q = q.where(RunRow.owner == owner)
+        if gpu is not None:
+            q = q.where(RunRow.device.like("cuda%") if gpu else ~RunRow.device.like("cuda%"))
         if run_id is not None:
             q = q.where(RunRow.id == run_id)
         else:  # a foreground training's runs are its own (`platform train --resume` goes on with them)
@@ -464,6 +470,25 @@ class RunStore:
         """Record where the run writes its files."""
         with self.session() as s:
             s.execute(update(RunRow).where(RunRow.id == run_id).values(run_dir=run_dir))
+
+    def set_placement(self, run_id: int, placement: dict) -> None:
+        """Record where (executor, node, GPUs) the run is performed."""
+        with self.session() as s:
+            s.execute(update(RunRow).where(RunRow.id == run_id).values(placement=placement))
+
+    def set_waiting(self, run_id: int, reason: str | None) -> bool:
+        """Note on a queued run why no executor takes it (`progress["waiting"]`, shown by `runs show`); None
+        clears the note. False if the run is not queued (a note is only for runs waiting to start).
+        """
+        with self.session() as s:
+            row = s.get(RunRow, run_id)
+            if row is None or (reason is not None and row.status != "queued"):
+                return False
+            progress = {k: v for k, v in (row.progress or {}).items() if k != "waiting"}
+            if reason is not None:
+                progress["waiting"] = reason
+            row.progress = progress or None  # a new dict: JSON columns track assignment only
+            return True
 
     def finish(self, run_id: int, worker: str, *, status: str, error: str | None = None,
                results: dict | None = None) -> bool:

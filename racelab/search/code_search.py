@@ -38,7 +38,8 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
-from racelab.runs import FINAL, Run, RunStore, Worker
+from racelab.runs import FINAL, Run, RunStore
+from racelab.runs.executor import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.reflection import format_reflection, reflect_run
@@ -233,7 +234,7 @@ class CodeSearch:
                  samples: int | None = None, proposer: str | None = None, proposer_timeout_s: float | None = None,
                  device: str | None = None, slots: int = 1,
                  workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
-                 poll_s: float = 2.0) -> None:
+                 poll_s: float = 2.0, executor: dict[str, Any] | None = None) -> None:
         self.spec, self.overrides = apply_preset(spec, preset)
         self.preset = preset
         if rounds is not None:
@@ -254,8 +255,10 @@ class CodeSearch:
         self.poll_s = poll_s
         self.slots = slots
         self.owner = f"study:{self.spec.name}"[:200]
-        self.worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
-                              owner=self.owner) if embedded_worker else None)
+        # `executor`: the embedded executor's options (racelab.runs.executor.make_executor), e.g. {"executor": "ray"}.
+        self.worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
+                                     owner=self.owner, **(executor or {}))
+                       if embedded_worker else None)
         self.progress: RunProgress | None = None
         self.reported: set[int] = set()
 
@@ -422,6 +425,7 @@ class CodeSearch:
         if self.worker is not None:
             self.worker.stop()
             self.worker.serve()
+            self.worker.close()
 
     def _finish(self, candidates: list[Candidate]) -> dict[str, Any]:
         print("\n" + "\n".join(format_candidate(c) for c in candidates), flush=True)

@@ -22,7 +22,8 @@ from typing import Any
 import optuna
 
 from racelab.config import resolve
-from racelab.runs import FINAL, RunStore, Worker
+from racelab.runs import FINAL, RunStore
+from racelab.runs.executor import Executor, make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.study import (
@@ -174,11 +175,12 @@ def reconcile(store: RunStore, spec: StudySpec) -> None:
         settle_trial(study, number, p, store)
 
 
-def _stop(worker: Worker | None) -> None:
+def _stop(worker: Executor | None) -> None:
     """Stop the embedded worker: its running runs are killed and handed back to the queue."""
     if worker is not None:
         worker.stop()
         worker.serve()
+        worker.close()
 
 
 def _show_progress(progress: RunProgress, store: RunStore, pending: dict[int, _Pending], finished: int,
@@ -207,11 +209,14 @@ def run_search(
     embedded_worker: bool = True,
     output: Path | None = None,
     poll_s: float = 2.0,
+    executor: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run (or resume) the study until it has `trials` finished trials; returns the best trial.
 
     Interrupted (KeyboardInterrupt), the runs it queued that have not finished are cancelled (and queued
     again by the next run_search of the study) and the KeyboardInterrupt goes on to the caller.
+    `executor`: the embedded executor's options (`racelab.runs.executor.make_executor`: {"executor": "ray",
+    "address": …}).
     """
     spec, preset_overrides = apply_preset(spec, preset)
     if trials is not None:
@@ -225,7 +230,8 @@ def run_search(
         check_device(resolved.train.device, "train.device")
     study = make_study(spec, store.url, resolved.train.iterations)
     owner = study_owner(spec.name)
-    worker = (Worker(store, slots=slots, workspace=workspace, name=f"search:{spec.name}", owner=owner)
+    worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{spec.name}", owner=owner,
+                            **(executor or {}))
               if embedded_worker else None)
 
     # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
