@@ -408,7 +408,7 @@ def export_policy(
                                   "CPU (robust: 1000 envs, about a minute)."),
     robust_envs: int = typer.Option(None, min=1, help="Environments of the robust protocol (default 1000)."),
 ) -> None:
-    """Write a policy folder of a run (TorchScript, ONNX, evaluations).
+    """Write a policy folder (TorchScript, ONNX, evaluations).
 
     The folder holds policy.pt, policy.onnx (checked against it), config.yaml, lineage.json, eval.json, the
     metrics summary and the training curve.
