@@ -249,7 +249,7 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     from racelab.config import ConfigError
     from racelab.runs.foreground import read_recipe_file, write_recipe_file
     from racelab.runs.store import FOREGROUND
-    from racelab.train.recipe import is_recipe, plan_recipe
+    from racelab.train.recipe import is_recipe, plan_recipe, store_stages
     from racelab.train.trainer import latest_checkpoint
 
     if fork_of is not None and not fork_of.is_dir():
@@ -278,8 +278,7 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     owner = f"{FOREGROUND}{folder.resolve()}"[:200]
     if is_recipe(cfg):
         runs = store.create_recipe(name=cfg.name, seed=cfg.train.seed, experiment=experiment, device=device,
-                                   stages=[{"name": p.name, "config": p.config.model_dump(mode="json"),
-                                            "stage": p.record()} for p in plans], owner=owner)
+                                   stages=store_stages(plans), owner=owner)
     else:
         origin = None
         if fork_of is not None:

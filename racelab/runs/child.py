@@ -19,7 +19,7 @@ import traceback
 from pathlib import Path
 
 from racelab.config import RaceConfig
-from racelab.runs.executor import WORKER_PID_ENV
+from racelab.runs.executor import WORKER_PID_ENV, write_result
 from racelab.train.evaluate import evaluate
 from racelab.train.recipe import start_stage
 from racelab.train.trainer import latest_checkpoint, train
@@ -109,9 +109,7 @@ def main(argv: list[str]) -> int:
         (run_dir / "error.txt").write_text(traceback.format_exc())
         traceback.print_exc()
         return 1
-    tmp = run_dir / "result.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(run_dir / "result.json")
+    write_result(run_dir, results)
     return 0
 
 

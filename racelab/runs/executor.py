@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from racelab.runs.store import FOREGROUND, Run, RunStore, default_workspace
+from racelab.runs.store import Run, RunStore, default_workspace
 
 
 @dataclass
@@ -102,10 +102,25 @@ def prepare_run_dir(workspace: Path, run: Run, db_url: str, spec: dict) -> Path:
     run_dir = run_directory(workspace, run, db_url)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / ".owner").write_text(_owner(run, db_url))
+    write_run_spec(run_dir, spec)
+    return run_dir
+
+
+def write_run_spec(run_dir: Path, spec: dict) -> None:
+    """Write `run.json` into `run_dir` (made if missing) and drop an earlier attempt's result.json and
+    error.txt, so that only this attempt's outcome is read back.
+    """
+    run_dir.mkdir(parents=True, exist_ok=True)
     for stale in ("result.json", "error.txt"):
         (run_dir / stale).unlink(missing_ok=True)
     (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
-    return run_dir
+
+
+def write_result(run_dir: Path, results: dict) -> None:
+    """Write a finished run's `result.json` whole (a temporary file renamed), as `read_outcome` reads it."""
+    tmp = run_dir / "result.json.tmp"
+    tmp.write_text(json.dumps(results, indent=2))
+    tmp.replace(run_dir / "result.json")
 
 
 def child_command(run_dir: Path) -> list[str]:
@@ -314,7 +329,7 @@ class Executor:
         if self.store.list(status="running", owner=self.owner, limit=1)[1]:
             return False
         queued, _ = self.store.list(status="queued", owner=self.owner, limit=1000)
-        return not any(not (r.owner or "").startswith(FOREGROUND) for r in queued)
+        return all(r.in_foreground for r in queued)
 
     def serve(self, *, until_idle: bool = False, poll_s: float | None = None) -> None:
         """Poll until `stop()` (or, with `until_idle`, until the store has no queued or running run)."""

@@ -18,7 +18,7 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from racelab.runs.executor import last_progress, run_spec
+from racelab.runs.executor import last_progress, run_spec, write_result, write_run_spec
 from racelab.runs.store import Run, RunStore
 
 RECIPE_FILE = "recipe.json"
@@ -94,11 +94,9 @@ def perform_here(store: RunStore, run: Run, run_dir: Path, *, heartbeat_s: float
         raise RuntimeError(f"run {run.id} is {current.status if current else 'gone'}, not queued")
     run_dir.mkdir(parents=True, exist_ok=True)
     store.set_run_dir(run.id, str(run_dir.resolve()))
-    for stale in ("result.json", "error.txt"):
-        (run_dir / stale).unlink(missing_ok=True)
     beat = _Heartbeat(store, run.id, worker, run_dir, heartbeat_s)
     try:
-        (run_dir / "run.json").write_text(json.dumps(run_spec(store, claimed), indent=2))
+        write_run_spec(run_dir, run_spec(store, claimed))
         beat.start()
         results = perform(run_dir)
     except KeyboardInterrupt:
@@ -115,8 +113,6 @@ def perform_here(store: RunStore, run: Run, run_dir: Path, *, heartbeat_s: float
         store.finish(run.id, worker, status="failed", error=error)
         raise
     beat.stopped.set()
-    tmp = run_dir / "result.json.tmp"
-    tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(run_dir / "result.json")
+    write_result(run_dir, results)
     store.finish(run.id, worker, status="succeeded", results=results)
     return store.get(run.id)

@@ -43,7 +43,7 @@ from racelab.runs.executor import (
     read_outcome,
     run_spec,
 )
-from racelab.runs.store import FOREGROUND, Run, RunStore
+from racelab.runs.store import Run, RunStore
 
 INSTALL_HINT = "pip install 'racelab[ray]'"
 _EPS = 1e-6
@@ -282,7 +282,7 @@ class RayExecutor(Executor):
             return False
         total = self.ray.cluster_resources()
         queued, _ = self.store.list(status="queued", owner=self.owner, limit=1000)
-        return all((r.owner or "").startswith(FOREGROUND)
+        return all(r.in_foreground
                    or self.device in (None, r.device) and self._waiting_reason(total, r.device.startswith("cuda"))
                    for r in queued)
 

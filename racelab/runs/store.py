@@ -73,6 +73,23 @@ def utcnow() -> dt.datetime:
     return dt.datetime.now(dt.timezone.utc)
 
 
+def _current_commit() -> str:
+    from racelab.provenance import git_commit
+
+    return git_commit()
+
+
+def _aware(value: dt.datetime | None) -> dt.datetime | None:
+    """A timestamp with its zone (SQLite drops it; they are all UTC)."""
+    return value.replace(tzinfo=dt.timezone.utc) if value is not None and value.tzinfo is None else value
+
+
+def _later_stages(s: Session, row: RunRow, statuses: tuple[str, ...]) -> list[RunRow]:
+    """The stages of `row`'s recipe after it whose status is one of `statuses`."""
+    return list(s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
+                                               RunRow.status.in_(statuses))).all())
+
+
 def _process_alive(worker: str | None) -> bool | None:
     """Whether the worker "host:pid:…" is a live process, where it ran on this host; None when unknown."""
     host, _, rest = (worker or "").partition(":")
@@ -191,14 +208,18 @@ class Run:
         """The recipe stage this run performs, if it is one."""
         return (self.stage or {}).get("name")
 
+    @property
+    def in_foreground(self) -> bool:
+        """Whether a `platform train` performs it in its own process (no worker claims it)."""
+        return (self.owner or "").startswith(FOREGROUND)
+
     @classmethod
     def of(cls, row: RunRow) -> Run:
         """Snapshot a row."""
         values = {k: getattr(row, k) for k in cls.__dataclass_fields__}
         values["cancel_requested"] = bool(values["cancel_requested"])
         for k in ("created_at", "started_at", "finished_at", "heartbeat_at"):
-            if values[k] is not None and values[k].tzinfo is None:  # SQLite drops the zone
-                values[k] = values[k].replace(tzinfo=dt.timezone.utc)
+            values[k] = _aware(values[k])
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -283,10 +304,7 @@ class RunStore:
         with this error (a candidate rejected before it could run), never queued. `owner`: who queued it
         (a command's embedded worker performs only its own runs).
         """
-        if not git_commit:
-            from racelab.provenance import git_commit as current_commit
-
-            git_commit = current_commit()
+        git_commit = git_commit or _current_commit()
         with self.session() as s:
             now = utcnow()
             row = RunRow(name=name, config=config, seed=seed, experiment=experiment, study=study, trial=trial,
@@ -320,10 +338,7 @@ class RunStore:
         """
         if not stages:
             raise ValueError("a recipe needs at least one stage")
-        if not git_commit:
-            from racelab.provenance import git_commit as current_commit
-
-            git_commit = current_commit()
+        git_commit = git_commit or _current_commit()
         runs = []
         with self.session() as s:
             now = utcnow()
@@ -386,9 +401,7 @@ class RunStore:
             return
         reason = (f"cancelled: stage {row.stage_name!r} (run {row.id}) {row.status}" if row.stage
                   else f"cancelled: run {row.id} {row.status}")
-        later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
-                                               RunRow.status.in_(PENDING))).all()
-        for other in later:
+        for other in _later_stages(s, row, PENDING):
             other.status, other.finished_at, other.error = "cancelled", utcnow(), reason
 
     def get(self, run_id: int) -> Run | None:
@@ -535,9 +548,7 @@ class RunStore:
             if row is None:
                 raise ValueError(f"no run {run_id}")
             if row.status == "running":
-                beat = row.heartbeat_at
-                if beat is not None and beat.tzinfo is None:
-                    beat = beat.replace(tzinfo=dt.timezone.utc)
+                beat = _aware(row.heartbeat_at)
                 age = (utcnow() - beat).total_seconds() if beat else float("inf")
                 if age < fresh_s and _process_alive(row.worker) is not False:
                     raise RuntimeError(f"run {run_id} is being performed by {row.worker} (heartbeat {age:.0f} s ago)")
@@ -545,9 +556,7 @@ class RunStore:
                 row.status, row.worker, row.started_at, row.finished_at = "queued", None, None, None
                 row.cancel_requested = 0
             if row.root_id is not None:
-                later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
-                                                       RunRow.status == "cancelled")).all()
-                for other in later:
+                for other in _later_stages(s, row, ("cancelled",)):
                     other.status, other.finished_at, other.error = "waiting", None, None
             s.flush()
             return Run.of(row)
@@ -565,9 +574,7 @@ class RunStore:
             elif row.status == "running":
                 row.cancel_requested = 1
             if row.root_id is not None:
-                later = s.scalars(select(RunRow).where(RunRow.root_id == row.root_id, RunRow.id > row.id,
-                                                       RunRow.status.in_((*PENDING, "running")))).all()
-                for other in later:
+                for other in _later_stages(s, row, (*PENDING, "running")):
                     if other.status == "running":
                         other.cancel_requested = 1
                     else:
@@ -647,9 +654,7 @@ class RunStore:
         with self.session() as s:
             rows = s.scalars(select(RunRow).where(RunRow.status == "running")).all()
             for row in rows:
-                beat = row.heartbeat_at
-                if beat is not None and beat.tzinfo is None:
-                    beat = beat.replace(tzinfo=dt.timezone.utc)
+                beat = _aware(row.heartbeat_at)
                 if beat is None or beat < cutoff:
                     if row.attempts >= max_attempts:
                         row.status, row.finished_at = "failed", utcnow()

@@ -10,6 +10,7 @@ the recipe. The hand-over is `racelab.train.trainer.fork_run` with the stage's t
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,11 @@ class StagePlan:
                 "transition": dict(self.transition)}
 
 
+def store_stages(plans: list[StagePlan]) -> list[dict[str, Any]]:
+    """The `stages` argument of `RunStore.create_recipe` for `plans`."""
+    return [{"name": p.name, "config": p.config.model_dump(mode="json"), "stage": p.record()} for p in plans]
+
+
 def is_recipe(cfg: RaceConfig) -> bool:
     """Whether `cfg` has stages (else it is one plain run)."""
     return bool(cfg.train.stages)
@@ -76,7 +82,7 @@ def plan_recipe(cfg: RaceConfig, *, origin: str = "the configuration") -> list[S
     end = 0
     for index, stage in enumerate(cfg.train.stages):
         where = f"{origin}: train.stages.{index} ({stage.name!r})"
-        raw = _copy(base)
+        raw = copy.deepcopy(base)
         for key, value in stage.overrides.items():
             if any(key == k or key.startswith(k + ".") for k in RECIPE_KEYS):
                 raise ConfigError(f"{where}: overrides {key!r}: a recipe sets it (use the stage's iterations)")
@@ -117,12 +123,6 @@ def _check_transition(where: str, index: int, iterations: int, t: dict[str, Any]
                           f"iterations ({iterations})")
     if t["critic_warmup"] and cfg.ppo.update == "rsl_rl":
         raise ConfigError(f"{where}: critic_warmup needs ppo.update sync_free or cuda_graph (not rsl_rl)")
-
-
-def _copy(raw: dict) -> dict:
-    import copy
-
-    return copy.deepcopy(raw)
 
 
 FORK_RECORD = "fork.json"

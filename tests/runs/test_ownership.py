@@ -4,8 +4,6 @@ runs; an interrupted search cancels its runs and the same search queues them aga
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import types
 
 import pytest
@@ -14,7 +12,6 @@ from typer.testing import CliRunner
 
 from racelab.cli import app
 from racelab.runs import RunStore, Worker
-from racelab.runs import executor as executor_module
 from racelab.runs.store import INTERRUPTED
 
 
@@ -28,22 +25,6 @@ def store(request, tmp_path):
     with create_engine(url).begin() as conn:
         conn.execute(text("DROP TABLE IF EXISTS racelab_runs"))
     return RunStore(url)
-
-
-@pytest.fixture()
-def sleeping_children(monkeypatch):
-    """Run processes that sleep instead of training: the worker's bookkeeping without torch."""
-    started: list[list[str]] = []
-    real_popen = subprocess.Popen
-
-    def popen(args, **kwargs):
-        if "racelab.runs.child" not in args:
-            return real_popen(args, **kwargs)
-        started.append(args)
-        return real_popen([sys.executable, "-c", "import time; time.sleep(60)"], **kwargs)
-
-    monkeypatch.setattr(executor_module.subprocess, "Popen", popen)
-    return started
 
 
 def _run(store, name, owner=None, **kw):

@@ -6,14 +6,11 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as dt
-import subprocess
-import sys
 import types
 
 import pytest
 
 from racelab.runs import RunStore
-from racelab.runs import executor as executor_module
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration, progress_cells, run_eta_s
 from racelab.runs.store import INTERRUPTED, Run
 
@@ -82,21 +79,6 @@ def test_the_ablation_header_says_run_k_of_n():
 
     runs = [run(1, "succeeded", took_s=60.0), run(2, "running", {"iteration": 49, "wall_s": 30.0}), run(3, "queued")]
     assert ablation_header(runs) == "run 2 of 3, ETA 1m30s"
-
-
-@pytest.fixture()
-def sleeping_children(monkeypatch):
-    started: list[list[str]] = []
-    real_popen = subprocess.Popen
-
-    def popen(args, **kwargs):
-        if "racelab.runs.child" not in args:
-            return real_popen(args, **kwargs)
-        started.append(args)
-        return real_popen([sys.executable, "-c", "import time; time.sleep(60)"], **kwargs)
-
-    monkeypatch.setattr(executor_module.subprocess, "Popen", popen)
-    return started
 
 
 def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(tmp_path, monkeypatch, capsys,

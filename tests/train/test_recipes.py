@@ -19,7 +19,7 @@ import yaml
 
 from racelab.config import ConfigError, load_config
 from racelab.runs import RunStore, Worker
-from racelab.train.recipe import plan_recipe, start_stage
+from racelab.train.recipe import plan_recipe, start_stage, store_stages
 from racelab.train.trainer import latest_checkpoint, train
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -274,8 +274,7 @@ def test_a_worker_performs_a_queued_recipe_stage_after_stage(tmp_path):
     path = recipe_file(tmp_path, [{"name": "a", "iterations": 1}, {"name": "b", "iterations": 1,
                                                                    "overrides": {"ppo.desired_kl": 0.02}}])
     plans = plan_recipe(load_config(path))
-    runs = store.create_recipe(name="w", seed=0, stages=[{"name": p.name, "config": p.config.model_dump(mode="json"),
-                                                          "stage": p.record()} for p in plans])
+    runs = store.create_recipe(name="w", seed=0, stages=store_stages(plans))
     assert [r.status for r in runs] == ["queued", "waiting"]
     Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2).serve(until_idle=True, poll_s=0.2)
     a, b = (store.get(r.id) for r in runs)

@@ -15,10 +15,10 @@ from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
 from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota, env_steps
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
-from racelab.config import ConfigError, RaceConfig, load_config, resolve
+from racelab.config import ConfigError, load_config, resolve
 from racelab.runs import STATUSES, Run
 from racelab.sim.track import available_tracks
-from racelab.train.recipe import plan_recipe
+from racelab.train.recipe import StagePlan, plan_recipe, store_stages
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -68,10 +68,10 @@ def _check_type(key: str, value: Any, base: dict) -> None:
         raise unprocessable(["overrides", key], f"{key} expects {_kind(node)}, not {_kind(value)}")
 
 
-def validated_config(body: RunCreate, settings) -> dict:
+def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan]]:
     """The experiment (or recipe) with the overrides applied; only known fields of the right type within their
     ranges, plus the API's own limits (track names only, bounded cost multipliers and budget:
-    racelab.api.limits), for every stage of a recipe.
+    racelab.api.limits), for every stage of a recipe; returns the configuration and its stages.
     """
     if body.recipe is not None:
         folder, name, field = settings.experiments_dir / "recipes", body.recipe, "recipe"
@@ -111,12 +111,14 @@ def validated_config(body: RunCreate, settings) -> dict:
         plans = plan_recipe(cfg, origin=f"{field} {name}")
     except ConfigError as exc:
         raise unprocessable([field], str(exc)) from None
-    for plan in plans[1:]:  # the first stage is `cfg` itself, checked above
+    for plan in plans:
+        if plan.config is cfg:  # a plain run is its own one stage, checked above
+            continue
         try:
             check_config(plan.config, settings)
         except LimitError as exc:
             raise unprocessable([field], f"stage {plan.name!r}: {exc.message}") from None
-    return cfg.model_dump(mode="json")
+    return cfg.model_dump(mode="json"), plans
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic,
@@ -127,10 +129,9 @@ def create_run(body: RunCreate, store: StoreDep, settings: SettingsDep, _: Token
     not a known field of the right type within its range and the API's limits; 429: the queue quota is
     reached.
     """
-    config = validated_config(body, settings)
+    config, plans = validated_config(body, settings)
     device = config["train"]["device"].split(":")[0]
     if body.recipe is not None:
-        plans = plan_recipe(RaceConfig.model_validate(config), origin=f"recipe {body.recipe}")
         steps = sum(p.config.env.num_envs * (p.end_iteration - p.start_iteration) * p.config.ppo.num_steps_per_env
                     for p in plans)
         with QUEUE_LOCK:
@@ -139,8 +140,7 @@ def create_run(body: RunCreate, store: StoreDep, settings: SettingsDep, _: Token
                 name=body.name or f"{body.recipe}-s{body.seed}", seed=body.seed,
                 experiment=f"experiments/recipes/{body.recipe}.yaml", device=device,
                 evaluation=body.evaluation.model_dump(),
-                stages=[{"name": p.name, "config": p.config.model_dump(mode="json"), "stage": p.record()}
-                        for p in plans],
+                stages=store_stages(plans),
             )
         return to_public(runs[0], store.children_of(runs[0].id))
     with QUEUE_LOCK:
