@@ -35,10 +35,9 @@ if [ -f "$SRC/warp.sha256" ]; then
     cmp -s "$SRC/warp.sha256" "$STAGE/warp.sha256" || rm -f "$STAGE"/warp.part?? "$STAGE"/.have-*
     cp -f "$SRC/warp.sha256" "$STAGE/warp.sha256"
 fi
-"$PY" -c "import lzma" 2>/dev/null || fail "this python has no lzma module (the warp wheel is LZMA-packed)"
 [ -f "$STAGE/warp.sha256" ] || fail "no warp.sha256 (carry .gpu-wheels/warp.sha256 with every call)"
 
-# The pieces are the ones warp.sha256 lists (two since the wheel is repacked with LZMA).
+# The pieces are the ones warp.sha256 lists (download_wheels.sh splits the wheel in three).
 mapfile -t PARTS < <(grep -o 'warp\.part[0-9][0-9]$' "$STAGE/warp.sha256" | sed 's/^warp\.//')
 [ ${#PARTS[@]} -gt 0 ] || fail "warp.sha256 lists no warp.partNN pieces"
 need=()
