@@ -97,6 +97,9 @@ env:
     ki_yaw:
       low: 0.85
       high: 1.15
+    mass:  # a payload (not in table IV): motors unchanged, so thrust-to-weight falls; off
+      low: 1.0
+      high: 1.0
 ppo:
   learning_rate: 0.0003
   schedule: adaptive

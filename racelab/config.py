@@ -164,6 +164,12 @@ class RandomizationConfig(_Model):
     kd_roll_pitch: RangeFactor = _rf(0.7, 1.3)
     kp_yaw: RangeFactor = _rf(0.85, 1.15)
     ki_yaw: RangeFactor = _rf(0.85, 1.15)
+    mass: RangeFactor = Field(
+        default_factory=lambda: RangeFactor(low=1.0, high=1.0),
+        description="Total mass factor (a payload), not part of table IV: the motors and the collective "
+        "command stay the nominal vehicle's, so the thrust limit stays 0.575 N and thrust-to-weight falls as "
+        "1/factor. 1.0 (off) by default; the payload protocol draws U(0.95, 1.05).",
+    )
 
 
 class EnvConfig(_Model):

@@ -39,8 +39,7 @@ wp.set_module_options({"enable_backward": False, "fast_math": True, "cpu_compile
 class Vehicle:
     """Constants shared by all environments (SI units)."""
 
-    mass: float  # kg
-    inv_mass: float  # 1/kg
+    mass: float  # kg, nominal: the scale of the collective command (per-environment 1/m: `inv_mass`)
     gravity: float  # m/s², along −z
     inertia: wp.vec3  # kg·m², diagonal
     inv_inertia: wp.vec3  # 1/(kg·m²)
@@ -184,6 +183,7 @@ def step_policy(
     frames: Frames,
     actions: wp.array(dtype=wp.vec4),
     thrust_to_weight: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),  # 1/kg, per environment (payload)
     drag_coef: wp.array(dtype=wp.vec3),
     kp: wp.array(dtype=wp.vec3),
     ki: wp.array(dtype=wp.vec3),
@@ -217,6 +217,7 @@ def step_policy(
     integ = rate_integral[tid]
     w_prev = prev_rate[tid]
     k_drag = drag_coef[tid]
+    inv_m = inv_mass[tid]
     gains_p = kp[tid]
     gains_i = ki[tid]
     gains_d = kd[tid]
@@ -262,7 +263,7 @@ def step_policy(
         v_body = wp.transpose(rot) * v
         rotor_sum = rotor[0] + rotor[1] + rotor[2] + rotor[3]
         f_body = wp.vec3(0.0, 0.0, thrust) - rotor_sum * wp.cw_mul(k_drag, v_body)
-        acc = rot * f_body * veh.inv_mass + gravity
+        acc = rot * f_body * inv_m + gravity
 
         # Semi-implicit Euler: velocities first, then positions and attitude with the new velocities.
         # Euler's equation with the gyroscopic term: J·ω̇ = τ − ω × (J·ω).
@@ -359,6 +360,7 @@ def step_policy_lanes(
     num_envs: int,
     actions: wp.array(dtype=wp.vec4),
     thrust_to_weight: wp.array(dtype=float),
+    inv_mass: wp.array(dtype=float),  # 1/kg, per environment (payload)
     drag_coef: wp.array(dtype=wp.vec3),
     kp: wp.array(dtype=wp.vec3),
     ki: wp.array(dtype=wp.vec3),
@@ -407,6 +409,7 @@ def step_policy_lanes(
     rdy = Lanes()
     rdz = Lanes()
     thrust_cmd = Lanes()
+    inv_m = Lanes()
     kdx = Lanes()  # drag coefficients
     kdy = Lanes()
     kdz = Lanes()
@@ -458,6 +461,7 @@ def step_policy_lanes(
         rdy[i] = wp.clamp(a[2], -1.0, 1.0) * veh.max_rate[1]
         rdz[i] = wp.clamp(a[3], -1.0, 1.0) * veh.max_rate[2]
         thrust_cmd[i] = (wp.clamp(a[0], -1.0, 1.0) + 1.0) * 0.5 * veh.mass * veh.gravity * thrust_to_weight[e]
+        inv_m[i] = inv_mass[e]
         c = drag_coef[e]
         kdx[i] = c[0]
         kdy[i] = c[1]
@@ -554,9 +558,9 @@ def step_policy_lanes(
         fbx = -wp.cw_mul(msum, wp.cw_mul(kdx, vbx))
         fby = -wp.cw_mul(msum, wp.cw_mul(kdy, vby))
         fbz = thrust - wp.cw_mul(msum, wp.cw_mul(kdz, vbz))
-        ax = (wp.cw_mul(r00, fbx) + wp.cw_mul(r01, fby) + wp.cw_mul(r02, fbz)) * veh.inv_mass
-        ay = (wp.cw_mul(r10, fbx) + wp.cw_mul(r11, fby) + wp.cw_mul(r12, fbz)) * veh.inv_mass
-        az = (wp.cw_mul(r20, fbx) + wp.cw_mul(r21, fby) + wp.cw_mul(r22, fbz)) * veh.inv_mass - Lanes(veh.gravity)
+        ax = wp.cw_mul(wp.cw_mul(r00, fbx) + wp.cw_mul(r01, fby) + wp.cw_mul(r02, fbz), inv_m)
+        ay = wp.cw_mul(wp.cw_mul(r10, fbx) + wp.cw_mul(r11, fby) + wp.cw_mul(r12, fbz), inv_m)
+        az = wp.cw_mul(wp.cw_mul(r20, fbx) + wp.cw_mul(r21, fby) + wp.cw_mul(r22, fbz), inv_m) - Lanes(veh.gravity)
 
         # J·ω̇ = τ − ω × (J·ω).
         hx = jx * wx

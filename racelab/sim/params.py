@@ -1,7 +1,7 @@
 """Vehicle parameters of the Crazyflie 2.x and their per-environment arrays.
 
 `VehicleParams` is the typed configuration (defaults: REFERENCE §1–2). `EnvParams` holds the parameters
-that may differ between environments (thrust-to-weight, drag, PID gains) as torch tensors of shape
+that may differ between environments (thrust-to-weight, mass, drag, PID gains) as torch tensors of shape
 (num_envs, ...) on the simulator's device; the Warp kernel reads them through zero-copy views, so writing
 into them (e.g. domain randomisation at reset) takes effect at the next step.
 """
@@ -92,6 +92,11 @@ class EnvParams:
 
     Attributes:
         thrust_to_weight: Collective-thrust scale. Shape: (num_envs,).
+        inv_mass: 1/m of the rigid body [1/kg], m = the nominal mass × a payload factor. Only the
+            translational dynamics see it: the collective command stays (a₀ + 1)/2 · m_nominal·g·T/W
+            and the motors, rotor constants and inertia stay the nominal vehicle's, so a heavier drone
+            has the same thrust limit and a smaller thrust-to-weight. Stored inverted so that the nominal
+            value is the same float32 number the kernel multiplies by. Shape: (num_envs,).
         drag_coef: Body-frame drag K. Shape: (num_envs, 3).
         kp: Rate PID proportional gains (roll, pitch, yaw). Shape: (num_envs, 3).
         ki: Rate PID integral gains. Shape: (num_envs, 3).
@@ -99,6 +104,7 @@ class EnvParams:
     """
 
     thrust_to_weight: torch.Tensor
+    inv_mass: torch.Tensor
     drag_coef: torch.Tensor
     kp: torch.Tensor
     ki: torch.Tensor
@@ -114,16 +120,23 @@ class EnvParams:
 
         return cls(
             thrust_to_weight=rows(vehicle.thrust_to_weight),
+            inv_mass=rows(1.0 / vehicle.mass),
             drag_coef=rows(vehicle.drag_coef),
             kp=rows(vehicle.kp),
             ki=rows(vehicle.ki),
             kd=rows(vehicle.kd),
         )
 
+    @property
+    def mass(self) -> torch.Tensor:
+        """Total mass per environment [kg]. Shape: (num_envs,)."""
+        return 1.0 / self.inv_mass
+
     def fields(self) -> dict[str, torch.Tensor]:
         """The tensors by name."""
         return {
             "thrust_to_weight": self.thrust_to_weight,
+            "inv_mass": self.inv_mass,
             "drag_coef": self.drag_coef,
             "kp": self.kp,
             "ki": self.ki,

@@ -25,6 +25,10 @@ Choices the reference leaves open (an independent implementation needs these to 
   the new rate (zero derivative kick) and the integral is zero.
 - The mixer uses the nominal A for every environment; the per-environment thrust-to-weight scales the
   collective command only (domain randomisation of T/W, REFERENCE §7).
+- A per-environment mass (`EnvParams.inv_mass`, a payload) enters the translational dynamics only,
+  a = R·F/m + g: the collective command keeps the nominal m·g scale and the motors, the rotor constants
+  and the inertia stay the nominal vehicle's, so a heavier drone has the same thrust limit and a lower
+  thrust-to-weight.
 - Collisions are a response, not a rigid-body contact solver: the body box (oriented) is tested
   against each bar box and the ground along their axes (separating-axis test on the three axes of the
   static box). The first overlapping bar is pushed out along its axis of least penetration, toward the
@@ -101,7 +105,6 @@ def vehicle_struct(vehicle: VehicleParams) -> kernels.Vehicle:
     a = vehicle.mixer()
     s = kernels.Vehicle()
     s.mass = vehicle.mass
-    s.inv_mass = 1.0 / vehicle.mass
     s.gravity = vehicle.gravity
     s.inertia = wp.vec3(*vehicle.inertia)
     s.inv_inertia = wp.vec3(*(1.0 / j for j in vehicle.inertia))
@@ -254,6 +257,7 @@ class QuadSim:
             self._frames,
             self._actions_view,
             view(p.thrust_to_weight),
+            view(p.inv_mass),
             view(p.drag_coef, wp.vec3),
             view(p.kp, wp.vec3),
             view(p.ki, wp.vec3),

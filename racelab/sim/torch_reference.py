@@ -126,7 +126,7 @@ class TorchQuadSim:
             v_body = torch.einsum("nij,ni->nj", rot, lv)
             f_body = -rotor.sum(-1, keepdim=True) * self.params.drag_coef * v_body
             f_body[:, 2] += thrust
-            acc = torch.einsum("nij,nj->ni", rot, f_body) / v.mass + self._gravity
+            acc = torch.einsum("nij,nj->ni", rot, f_body) * self.params.inv_mass[:, None] + self._gravity
             w_dot = (torque - torch.cross(w, self._inertia * w, dim=-1)) / self._inertia
             p_start = p
             lv = lv + acc * dt

@@ -89,7 +89,8 @@ def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: fl
 
 
 def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.Generator) -> None:
-    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place.
+    """Domain randomisation of seed table IV (and the mass factor of a payload), per environment, written
+    into `sim.params` in place.
 
     The factors are drawn by `generator` on the CPU and then copied to the simulator's device: torch's CUDA
     generator draws other numbers than its CPU generator from the same seed, and the same seed must give
@@ -114,6 +115,11 @@ def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.G
         p.kd[:, axis] = v.kd[axis] * kd_rp
     p.kp[:, 2] = v.kp[2] * factor(cfg.kp_yaw)
     p.ki[:, 2] = v.ki[2] * factor(cfg.ki_yaw)
+    # Drawn last, so that the table-IV factors of a seed are the same with or without a payload range. In
+    # float64: a factor of exactly 1 gives the nominal 1/m, bit for bit.
+    mass = v.mass * (cfg.mass.low + (cfg.mass.high - cfg.mass.low) * torch.rand(n, generator=generator,
+                                                                                dtype=torch.float64))
+    p.inv_mass.copy_((1.0 / mass).to(dev))
 
 
 class RacingTaskBase:

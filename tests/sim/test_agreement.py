@@ -32,11 +32,20 @@ def random_flights(num_envs: int, seed: int) -> tuple[dict[str, torch.Tensor], l
     return state, actions
 
 
+def with_payloads(sims, num_envs: int, seed: int) -> None:
+    """The same random mass (× U(0.9, 1.1)) per environment in every simulator of `sims`."""
+    g = torch.Generator().manual_seed(seed)
+    inv_mass = 1.0 / (sims[0].vehicle.mass * (0.9 + 0.2 * torch.rand(num_envs, generator=g)))
+    for sim in sims:
+        sim.params.inv_mass.copy_(inv_mass)
+
+
 def test_kernel_matches_the_eager_torch_twin():
     n = 256
     state, actions = random_flights(n, seed=5)
     sim = QuadSim(num_envs=n)
     ref = TorchQuadSim(num_envs=n, device="cpu", track=sim.track)
+    with_payloads([sim, ref], n, seed=6)
     sim.set_state(**state)
     ref.set_state(**state)
     for a in actions:
@@ -78,6 +87,7 @@ def test_cpu_lane_kernel_matches_the_one_env_per_thread_kernel(num_envs):
     state, actions = random_flights(num_envs, seed=21)
     lanes = QuadSim(num_envs=num_envs)
     plain = QuadSim(num_envs=num_envs, cpu_lanes=False)
+    with_payloads([lanes, plain], num_envs, seed=22)
     lanes.set_state(**state)
     plain.set_state(**state)
     for a in actions:

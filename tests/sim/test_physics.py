@@ -228,3 +228,34 @@ def test_per_env_parameters_take_effect():
     sim.step(action(sim))
     assert abs(float(sim.lin_vel[0, 2])) < 1e-4
     assert float(sim.lin_vel[1, 2]) > 1e-3
+
+
+def test_a_payload_keeps_the_motors_and_lowers_thrust_to_weight():
+    """Mass × s with the motors unchanged: the nominal hover command now gives a = g/s − g; the hover
+    command becomes 2s/T_W − 1; full throttle saturates the motors at the same 2500 rad/s (0.575 N) and
+    accelerates the heavier drone less.
+    """
+    scale = torch.tensor([1.0, 1.05, 0.95])
+    sim = hovering(3)
+    sim.params.inv_mass.copy_(1.0 / (V.mass * scale))
+    assert torch.allclose(sim.params.mass, V.mass * scale)
+    sim.step(action(sim))
+    expected = V.gravity * (1.0 / scale - 1.0) * V.policy_dt  # Δv_z over one step, thrust ≈ m_nominal·g
+    # Drag on the 1 cm/s this builds up takes about 0.25 % of it.
+    assert sim.lin_vel[:, 2].tolist() == pytest.approx(expected.tolist(), rel=4e-3, abs=1e-6)
+    assert sim.motor_speeds[1].tolist() == pytest.approx(sim.motor_speeds[0].tolist())  # same command, same rotors
+
+    heavy = hovering(1)
+    heavy.set_state(motor_speeds=torch.full((4,), heavy.hover_motor_speed() * math.sqrt(1.05)))
+    heavy.params.inv_mass.fill_(1.0 / (V.mass * 1.05))
+    held = action(heavy, thrust=2 * 1.05 / V.thrust_to_weight - 1)
+    for _ in range(250):  # 5 s
+        heavy.step(held)
+    assert torch.allclose(heavy.pos[0], torch.tensor(OPEN_AIR), atol=1e-3)
+
+    full = hovering(2)
+    full.params.inv_mass[1] = 1.0 / (V.mass * 1.05)
+    for _ in range(10):
+        full.step(action(full, thrust=1.0))
+    assert torch.allclose(full.motor_speeds, torch.full((2, 4), V.motor_speed_max))
+    assert float(full.lin_vel[1, 2]) < float(full.lin_vel[0, 2]) - 0.05

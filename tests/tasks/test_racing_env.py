@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from racelab.config import EnvConfig
+from racelab.config import EnvConfig, RangeFactor
 from racelab.sim.rotations import quat_from_euler_zyx, quat_to_matrix
 from racelab.tasks import RacingEnv, StepTransition
 from racelab.tasks.racing_env import reward_progress, tight_pairs
@@ -213,6 +213,20 @@ def test_domain_randomisation_ranges():
     kd = env.sim.params.kd[:, 0] / 2.5
     assert kd.min() >= 0.7 - 1e-5 and kd.max() <= 1.3 + 1e-5
     assert torch.equal(env.sim.params.kd[:, 0], env.sim.params.kd[:, 1])  # roll and pitch share a draw
+
+
+def test_a_payload_range_draws_the_mass_after_the_table_iv_factors():
+    plain = RacingEnv(EnvConfig(num_envs=500), seed=3)
+    cfg = EnvConfig(num_envs=500)
+    cfg.randomization.mass = RangeFactor(low=0.95, high=1.05)
+    payload = RacingEnv(cfg, seed=3)
+    nominal = torch.tensor(1.0 / plain.sim.vehicle.mass, dtype=torch.float32)
+    assert torch.equal(plain.sim.params.inv_mass, nominal.expand(500))  # off by default, bit for bit nominal
+    for name, values in plain.sim.params.fields().items():
+        if name != "inv_mass":
+            assert torch.equal(values, payload.sim.params.fields()[name]), name
+    factor = payload.sim.params.mass / payload.sim.vehicle.mass
+    assert factor.min() >= 0.95 - 1e-6 and factor.max() <= 1.05 + 1e-6 and factor.std() > 0.02
 
 
 def test_random_actions_keep_everything_finite():
