@@ -346,9 +346,9 @@ def eval_policy(
     path: Path = typer.Argument(..., help="Run directory, policy folder, policy .pt file, a policy .onnx (of "
                                 "`platform export`, run by onnxruntime) or a run's training checkpoint "
                                 "(model_<k>.pt: its actor, built as the run's config.yaml says)."),
-    protocol: str = typer.Option("flying", help="flying | race | robust (docs/MODEL.md)."),
-    envs: int = typer.Option(None, min=1, help="Environments (default 1; robust 1000)."),
-    seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust)."),
+    protocol: str = typer.Option("flying", help="flying | race | robust | payload (docs/MODEL.md)."),
+    envs: int = typer.Option(None, min=1, help="Environments (default 1; robust and payload 1000)."),
+    seed: int = typer.Option(42, help="Seed of the race starts (and of the dynamics under robust and payload)."),
     device: str = typer.Option("cpu", help="cpu or cuda[:N]."),
     out: Path = typer.Option(
         None, help="Output folder (default runs/eval/<policy>-<protocol>; never the policy's folder)."
@@ -404,8 +404,9 @@ def export_policy(
     db: str = typer.Option(None, help="Run store URL (default: a training folder's own, else $RACELAB_DB_URL or "
                            "runs/racelab.db)."),
     protocols: str = typer.Option("flying,race,robust", help="Protocols eval.json flies the policy by, on the "
-                                  "CPU (robust: 1000 envs, about a minute)."),
-    robust_envs: int = typer.Option(None, min=1, help="Environments of the robust protocol (default 1000)."),
+                                  "CPU (robust, payload: 1000 envs, about a minute each)."),
+    robust_envs: int = typer.Option(None, min=1, help="Environments of the robust and payload protocols "
+                                    "(default 1000)."),
 ) -> None:
     """Write a policy folder (TorchScript, ONNX, evaluations).
 

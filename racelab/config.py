@@ -14,6 +14,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+#: The lap-time protocols of `platform eval` (racelab.train.evaluate, docs/MODEL.md).
+EvalProtocol = Literal["flying", "race", "robust", "payload"]
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
@@ -299,7 +302,7 @@ class TrainConfig(_Model):
         "Results go to metrics.csv (Eval/*); the best by the search objective is kept as policy_best.pt "
         "with best.json."
     )
-    eval_protocol: Literal["flying", "race", "robust"] = Field("robust", description="Protocol of those evaluations.")
+    eval_protocol: EvalProtocol = Field("robust", description="Protocol of those evaluations.")
     eval_envs: int = Field(64, ge=1, le=4096, description="Environments per evaluation during training.")
     random_episode_clock: bool = Field(
         True, description="Start a fresh run's episode clocks at random values (rsl-rl's init_at_random_ep_len, "

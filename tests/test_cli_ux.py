@@ -4,6 +4,7 @@ columns, and `platform eval` writing beside, never into, the policy it was given
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -150,3 +151,13 @@ def test_no_warp_cuda_driver_warning_on_a_cpu_run():
     assert out.returncode == 0, out.stderr
     assert "Could not find or load the NVIDIA CUDA driver" not in out.stderr + out.stdout
     assert "still writes to stderr" in out.stderr
+
+
+def test_eval_by_the_payload_protocol_reports_margins_per_gate(tmp_path):
+    out = invoke("eval", str(REPO / "experiments" / "policies" / "powerloop"), "--protocol", "payload", "--envs", "2",
+                 "--json", "--out", str(tmp_path / "payload"))
+    assert out.exit_code == 0, out.output
+    result = json.loads(out.stdout.splitlines()[0])
+    assert result["protocol"] == "payload" and result["randomized_dynamics"] and result["num_envs"] == 2
+    assert len(result["approach_margin_m"]) == 7
+    assert json.loads((tmp_path / "payload" / "eval-payload.json").read_text()) == result

@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
 
+from racelab.config import EvalProtocol
+
 Scalar = float | int | bool | str
 #: Request models: unknown fields, NaN and ±Infinity (and 1e400, which JSON parsing makes infinite) are 422s.
 REQUEST = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -29,7 +31,7 @@ class EvaluationIn(BaseModel):
 
     model_config = REQUEST
 
-    protocol: Literal["flying", "race", "robust"] = "flying"
+    protocol: EvalProtocol = "flying"
     num_envs: JsonInt = Field(1, ge=1, le=1000)
 
 

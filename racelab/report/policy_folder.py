@@ -10,8 +10,8 @@ The folder holds:
                             go on from the folder)
     lineage.json            the stages in order: ids, uids, parents, iterations, transitions, device, commit,
                             wall time, env steps, status, times, each stage's own three-lap time
-    eval.json               the exported policy flown on the CPU, keyed by protocol (flying, race; robust on
-                            request), paths relative to the folder
+    eval.json               the exported policy flown on the CPU, keyed by protocol (flying, race; robust
+                            and payload on request), paths relative to the folder
     eval-<protocol>.npz     the flown trajectories of the one-environment protocols
     metrics-summary.csv.gz  the whole recipe's training curve (`racelab.report.metrics_summary`)
     training-curve.png      that curve plotted, the recipe's stage boundaries marked
@@ -216,7 +216,7 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
     from racelab.provenance import git_commit
     from racelab.report.metrics_summary import SUMMARY_FILE, chain_rows, write_summary
     from racelab.report.training_curve import CURVE_FILE, plot_curves
-    from racelab.train.evaluate import PROTOCOLS, evaluate
+    from racelab.train.evaluate import PROTOCOLS, RANDOMIZED_PROTOCOLS, evaluate
     from racelab.train.onnx_policy import check_parity, export_onnx
 
     for protocol in protocols:
@@ -256,8 +256,8 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
                         + (f", {len(records)} stages" if len(records) > 1 else ""))
         evaluations: dict[str, dict] = {}
         for protocol in protocols:
-            npz = tmp / f"eval-{protocol}.npz" if protocol != "robust" else None
-            n = robust_envs if protocol == "robust" else None
+            npz = tmp / f"eval-{protocol}.npz" if protocol not in RANDOMIZED_PROTOCOLS else None
+            n = robust_envs if protocol in RANDOMIZED_PROTOCOLS else None
             log(f"evaluating policy.pt on the CPU: {protocol}" + (f" ({n} envs)" if n else ""))
             result = evaluate(tmp / "policy.pt", protocol=protocol, num_envs=n, device="cpu",
                               trajectory_path=npz).to_dict()

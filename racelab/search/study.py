@@ -23,7 +23,7 @@ from typing import Any, Literal, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from racelab.config import ConfigError, RaceConfig, dump_config, load_config, resolve
+from racelab.config import ConfigError, EvalProtocol, RaceConfig, dump_config, load_config, resolve
 
 _REPO = Path(__file__).resolve().parents[2]
 
@@ -58,7 +58,7 @@ class Evaluation(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    protocol: Literal["flying", "race", "robust"] = "flying"
+    protocol: EvalProtocol = "flying"
     num_envs: int = Field(16, ge=1, description="Race starts (random, seed 42) flown per run.")
 
 

@@ -8,6 +8,13 @@
   success = three flying laps without death inside the 30 s episode; mean, median and best times.
   The ranges are table IV's whatever the run trained with (`protocol_env_config`), so that a policy
   trained on narrower ranges is not graded on them.
+- ``payload``: ``robust`` with each environment's mass also scaled by U(0.95, 1.05) and the motors
+  unchanged (same thrust limit, thrust-to-weight down by the factor). The mass factor is drawn after the
+  table-IV factors, so a seed gives the same race starts and table-IV vehicles as under ``robust``.
+
+Every protocol also reports, per gate, the smallest approach-side margin of its passes over the pass
+rule's 0.1 m threshold (`racelab.train.approach_margin`): a pass that the policy clears by millimetres
+shows up there before a heavier drone misses it.
 
 Times are policy steps × 0.02 s (the step on which the crossing test of eq. 4 fired). Lap times, gate
 passes and deaths come from the task kernels only: the evaluation environment has no reward program (a
@@ -23,17 +30,23 @@ import statistics
 import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import get_args
 
 import numpy as np
 import torch
 
-from racelab.config import EnvConfig, RaceConfig, RandomizationConfig, load_config
+from racelab.config import EnvConfig, EvalProtocol, RaceConfig, RandomizationConfig, RangeFactor, load_config
 from racelab.tasks import RacingEnv
+from racelab.tasks.racing_env import GATE_X
+from racelab.train.approach_margin import ApproachMargins
 
-Protocol = Literal["flying", "race", "robust"]
-PROTOCOLS: tuple[str, ...] = ("flying", "race", "robust")
-DEFAULT_ENVS = {"flying": 1, "race": 1, "robust": 1000}
+Protocol = EvalProtocol
+PROTOCOLS: tuple[str, ...] = get_args(EvalProtocol)
+DEFAULT_ENVS = {"flying": 1, "race": 1, "robust": 1000, "payload": 1000}
+#: Protocols that draw each environment's dynamics (the others fly the nominal vehicle).
+RANDOMIZED_PROTOCOLS: tuple[str, ...] = ("robust", "payload")
+#: The payload protocol's mass factor range: U(0.95, 1.05) × the nominal 0.0282 kg, motors unchanged.
+PAYLOAD_MASS = RangeFactor(low=0.95, high=1.05)
 DEFAULT_SEED = 42
 
 
@@ -59,7 +72,7 @@ class LapTimer:
     def update(self, passed: torch.Tensor, died: torch.Tensor, done: torch.Tensor) -> None:
         """Record one step. Shapes: (num_envs,) bool each."""
         self.step_index += 1
-        rec = passed & self.active & (self.count <= self.laps_passes)
+        rec = self.counted(passed)
         idx = self.count.clamp(max=self.laps_passes)
         rows = rec.nonzero(as_tuple=False).squeeze(-1)
         self.pass_steps[rows, idx[rows]] = self.step_index
@@ -95,6 +108,10 @@ class LapTimer:
         gaps = (steps[:, 1:] - steps[:, :-1]) * self.dt  # pass k -> k+1; the target after pass k is gate k+1
         return torch.where(self.laps_completed()[:, None], gaps.view(-1, 3, self.num_gates).mean(dim=1), torch.nan)
 
+    def counted(self, passed: torch.Tensor) -> torch.Tensor:
+        """The passes of `passed` that the next `update` records (first episode, up to pass 3N+1)."""
+        return passed & self.active & (self.count <= self.laps_passes)
+
     def race_times(self) -> torch.Tensor:
         """Race from the start per env [s]: the step of pass 3N; NaN where not completed."""
         done = self.pass_steps[:, self.laps_passes - 1] >= 0
@@ -124,6 +141,9 @@ class EvalResult:
     # gate j -> j+1 (mod N), mean of the three flying laps and of the successful envs: where a lap's time goes
     split_times_s: list[float | None] = field(default_factory=list)
     per_env_three_lap_s: list[float | None] = field(default_factory=list)
+    # per gate in flight order: the smallest approach-side margin [m] of its passes (first episodes, up to
+    # pass 3N+1 of each env) over the pass rule's 0.1 m threshold; None where the gate was never passed
+    approach_margin_m: list[float | None] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """Plain dict for JSON."""
@@ -219,15 +239,17 @@ def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
 
 def protocol_env_config(env: EnvConfig, protocol: Protocol, num_envs: int) -> EnvConfig:
     """The run's task configuration as `protocol` flies it: `num_envs` environments, dynamics nominal
-    (flying, race) or drawn from table IV's ranges (robust: REFERENCE §7, not the run's own
-    env.randomization, which a fine-tune may have narrowed), no wrong-way termination, and no reward
-    program (`reward.code`): an evaluation never runs the run's reward code, and its built-in reward is
-    computed but unused.
+    (flying, race), drawn from table IV's ranges (robust: REFERENCE §7, not the run's own
+    env.randomization, which a fine-tune may have narrowed) or from those and the mass range of
+    `PAYLOAD_MASS` (payload), no wrong-way termination, and no reward program (`reward.code`): an
+    evaluation never runs the run's reward code, and its built-in reward is computed but unused.
     """
     env_cfg = env.model_copy(deep=True)
     env_cfg.num_envs = num_envs
     env_cfg.reward.code = None
-    env_cfg.randomization = RandomizationConfig(enabled=protocol == "robust")
+    env_cfg.randomization = RandomizationConfig(enabled=protocol in RANDOMIZED_PROTOCOLS)
+    if protocol == "payload":
+        env_cfg.randomization.mass = PAYLOAD_MASS.model_copy()
     env_cfg.termination.wrong_way = False  # a training aid, not part of the race rules
     return env_cfg
 
@@ -254,6 +276,7 @@ def evaluate(
     env = RacingEnv(env_cfg, device=device, seed=seed, race_starts_only=True)
     policy = _Policy(policy_path, env.device, cfg)
     timer = LapTimer(n, env.num_gates, env.dt, env.device)
+    margins = ApproachMargins(n, env.num_gates, GATE_X, env.device)
     k = min(record_envs, n)
     traj = [env.sim.pos[:k].cpu().clone()]
     vel = [env.sim.lin_vel[:k].cpu().clone()]
@@ -263,7 +286,9 @@ def evaluate(
         actions = policy(obs)
         running = timer.active[:k, None]  # before this step: its action belongs to the first episode
         acts.append(torch.where(running, actions[:k].clamp(-1.0, 1.0), torch.nan).cpu())
+        margins.observe(env.target, env.prev_gate_x)  # what this step's pass test starts from
         obs, _, dones, extras = env.step(actions)
+        margins.record(timer.counted(extras["gate_passed"]))
         timer.update(extras["gate_passed"], dones & ~extras["time_outs"], dones)
         alive = timer.active[:k, None]
         traj.append(torch.where(alive, env.sim.pos[:k], torch.nan).cpu())
@@ -296,6 +321,7 @@ def evaluate(
         lap_times_s=lap_means,
         split_times_s=split_means,
         per_env_three_lap_s=[None if v != v else float(v) for v in flying.tolist()][:100],
+        approach_margin_m=margins.per_gate(),
     )
     if trajectory_path is not None:
         save_npz_reproducibly(
@@ -358,6 +384,10 @@ def format_table(r: EvalResult) -> str:
     if r.split_times_s and None not in r.split_times_s:
         n = len(r.split_times_s)
         rows += [(f"  splits 0→1 … {n - 1}→0", " / ".join(f"{v:.2f}" for v in r.split_times_s) + " s")]
+    if r.approach_margin_m:
+        n = len(r.approach_margin_m)
+        rows += [(f"approach margin, gates 0 … {n - 1}", " / ".join("—" if v is None else f"{1000 * v:.1f}"
+                                                                  for v in r.approach_margin_m) + " mm (min)")]
     rows += [
         ("race from the start", s(r.race_time_s)),
         ("success rate", f"{100 * r.success_rate:.1f} %"),

@@ -113,3 +113,46 @@ def test_each_protocol_flies_its_own_dynamics_not_the_runs():
         assert not nominal.randomization.enabled and not nominal.termination.wrong_way
     assert not robust.termination.wrong_way
     assert run.randomization.drag_xy.low == 0.9 and run.termination.wrong_way  # the run's own left alone
+    payload = protocol_env_config(run, "payload", 1000)
+    assert payload.randomization.model_dump() == {**table_iv, "mass": {"low": 0.95, "high": 1.05}}
+    assert robust.randomization.mass.low == robust.randomization.mass.high == 1.0
+    assert not payload.termination.wrong_way
+
+
+def test_the_payload_protocol_flies_heavier_and_lighter_drones_with_robusts_other_factors():
+    """The vehicles payload builds: masses over U(0.95, 1.05) × 0.0282 kg, every table-IV factor equal to
+    robust's of the same seed (tests/sim: the motors and the collective command stay nominal)."""
+    from racelab.config import RaceConfig
+    from racelab.tasks import RacingEnv
+    from racelab.train.evaluate import protocol_env_config
+
+    run = RaceConfig().env
+    envs = {p: RacingEnv(protocol_env_config(run, p, 400), seed=42, race_starts_only=True)
+            for p in ("robust", "payload")}
+    robust, payload = (envs[p].sim.params for p in ("robust", "payload"))
+    nominal = envs["payload"].sim.vehicle
+    factor = payload.mass / nominal.mass
+    assert factor.min() >= 0.95 - 1e-6 and factor.max() <= 1.05 + 1e-6
+    assert factor.min() < 0.96 and factor.max() > 1.04 and (factor > 1).float().mean() == pytest.approx(0.5, abs=0.1)
+    assert torch.allclose(robust.mass, torch.tensor(nominal.mass))
+    for name, values in robust.fields().items():
+        if name != "inv_mass":
+            assert torch.equal(values, payload.fields()[name]), name
+    assert torch.equal(envs["robust"].sim.pos, envs["payload"].sim.pos)  # the same race starts
+
+
+def test_payload_is_a_protocol_wherever_a_protocol_is_named():
+    """platform eval, the search's evaluation, the API's and training-time evaluation take the same names."""
+    from pydantic import ValidationError
+
+    from racelab.api.models import EvaluationIn
+    from racelab.config import TrainConfig
+    from racelab.search.study import Evaluation
+    from racelab.train.evaluate import DEFAULT_ENVS, PROTOCOLS
+
+    assert PROTOCOLS == ("flying", "race", "robust", "payload") and set(DEFAULT_ENVS) == set(PROTOCOLS)
+    for model, key in ((EvaluationIn, "protocol"), (Evaluation, "protocol"), (TrainConfig, "eval_protocol")):
+        for protocol in PROTOCOLS:
+            assert getattr(model(**{key: protocol}), key) == protocol
+        with pytest.raises(ValidationError, match="payload"):  # the error lists the allowed names
+            model(**{key: "sprint"})
