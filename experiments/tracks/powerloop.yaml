@@ -2,6 +2,9 @@
 # Gates 2 and 3 sit side by side and are both passed toward −y; gate 6 is gate 3's frame passed the other way.
 name: powerloop
 description: Seven gates with a powerloop (gates 2–3) and a chicane (5 → 6 → 0).
+# Three flying laps of a point mass with the same 0.575 N thrust limit and drag, the gate openings as
+# constraints, in a minimum-time optimisation: the only hard lower bound known for this track.
+point_mass_bound_s: 12.2
 gates:
   - {x: 2.0,    y: 3.5,  z: 0.75, yaw: -1.5708}
   - {x: -1.5,   y: 3.5,  z: 2.00, yaw: 0.7854}

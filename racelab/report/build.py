@@ -1,7 +1,8 @@
 """Builders of the HTML reports (jinja2, self-contained: plots inline, no network).
 
 Every number in a report comes from runs in the run store; each table row names its runs with their
-seed, device and commit.
+seed, device and commit. Every three-lap time stands beside its ratio to the point-mass bound of the track
+its runs flew (`racelab.report.bounds`).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import jinja2
 from racelab import __version__
 from racelab.provenance import git_commit
 from racelab.report import plots
+from racelab.report.bounds import bounds_note, ratio, runs_bound
 from racelab.runs import Run, RunStore
 
 _ENV = jinja2.Environment(
@@ -145,12 +147,15 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     except KeyError:
         raise FileNotFoundError(f"study {name!r} has no trials in {store.url}; run `platform search` first") from None
     runs, _ = store.list(study=name, limit=100000)
-    trials, values = [], []
+    trials, values, tracks = [], [], {}
     for t in study.get_trials(deepcopy=False):
         mine = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.seed)
         gates = [r.gates_passed for r in mine if r.gates_passed is not None]
         times = [r.three_lap_time_s for r in mine if r.three_lap_time_s is not None]
         succ = [r.success_rate for r in mine if r.success_rate is not None]
+        track, bound = runs_bound(mine)
+        if track is not None:
+            tracks[track] = bound
         trials.append(
             {
                 "number": t.number,
@@ -158,6 +163,7 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
                 "value_s": _fmt(t.value),
                 "gates": _fmt(statistics.mean(gates) if gates else None),
                 "time": _fmt(min(times) if times else None),
+                "ratio": ratio(min(times) if times else None, bound),
                 "success": _fmt(100 * statistics.mean(succ) if succ else None, ".0f") + (" %" if succ else ""),
                 "runs": _run_refs(mine, out.parent),
                 "params": {
@@ -194,6 +200,7 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
         importance_note=note,
         param_names=list(spec.space),
         evaluation=spec.evaluation.model_dump(),
+        bounds_note=bounds_note(tracks),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(html)
@@ -225,7 +232,7 @@ def build_ablation_report(
     store: RunStore, runs_by_variant: dict[str, list[Run]], *, budget: str, out: Path, evaluation: dict[str, Any]
 ) -> Path:
     """`reports/ablations.html` from finished runs of each variant."""
-    rows, curves_gates = [], {}
+    rows, curves_gates, tracks = [], {}, {}
     best_run, best_key = None, None
     for spec in ABLATIONS:
         runs = [r for r in runs_by_variant.get(spec["name"], []) if r.status == "succeeded"]
@@ -242,6 +249,9 @@ def build_ablation_report(
                 best_run, best_key = r, key
         curves_gates[spec["name"]] = [plots.read_metrics(r.run_dir) for r in runs]
         eval_gates = [r.gates_passed for r in runs if r.gates_passed is not None]
+        track, bound = runs_bound(runs)
+        if track is not None:
+            tracks[track] = bound
         rows.append(
             {
                 "name": spec["name"],
@@ -249,6 +259,8 @@ def build_ablation_report(
                 "claim": spec["claim"],
                 "time_mean": _fmt(statistics.mean(times) if times else None),
                 "time_best": _fmt(min(times) if times else None),
+                "ratio_mean": ratio(statistics.mean(times) if times else None, bound),
+                "ratio_best": ratio(min(times) if times else None, bound),
                 "time_raw": min(times) if times else None,
                 "success": (_fmt(100 * statistics.mean(succ), ".0f") + " %") if succ else "—",
                 "success_raw": statistics.mean(succ) if succ else None,
@@ -278,6 +290,7 @@ def build_ablation_report(
         reward_png=plots.training_curves(curves_gates, "mean_reward", "mean episode reward"),
         flight_png=flight_png,
         flight_caption=caption,
+        bounds_note=bounds_note(tracks),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(html)
@@ -298,11 +311,15 @@ def build_code_study_report(store: RunStore, name: str, out: Path) -> Path:
     best_first = ranked(ordered)
     best_id = best_first[0].run.id if best_first else None
 
+    tracks = {}
+
     def row(c) -> dict[str, Any]:
         res = c.run.results or {}
         refl = (res.get("reflection") or {}).get("terms", {})
         succ = res.get("success_rate")
         error = (c.run.error or "").strip()
+        track, bound = runs_bound([c.run])
+        tracks[track] = bound
         return {
             "sample": c.sample,
             "round": c.round,
@@ -310,6 +327,7 @@ def build_code_study_report(store: RunStore, name: str, out: Path) -> Path:
             "status": run_state(c.run),
             "objective": _fmt(c.objective),
             "time": _fmt(res.get("three_lap_time_s")),
+            "ratio": ratio(res.get("three_lap_time_s"), bound),
             "success": "—" if succ is None else f"{100 * succ:.0f} %",
             "gates": _fmt(res.get("gates_passed_mean")),
             "program": c.spec.summary() if c.spec else "(proposer code)",
@@ -340,6 +358,7 @@ def build_code_study_report(store: RunStore, name: str, out: Path) -> Path:
         best=best,
         best_id=best_id,
         history_png=plots.rounds_history(points),
+        bounds_note=bounds_note(tracks),
     )
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(html)

@@ -3,7 +3,8 @@ its evaluations, the card, the commit and the wall time of all its stages, as do
 
 Lap times come from the runs' results: the evaluation a stage run made after training (`flying` unless the
 run asked for another) and the evaluations `platform export` made of the exported policy
-(`results["evaluations"]`, keyed by protocol).
+(`results["evaluations"]`, keyed by protocol). Each three-lap time stands beside its ratio to the point-mass
+bound of the recipe's track (`racelab.report.bounds`).
 """
 
 from __future__ import annotations
@@ -11,10 +12,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+from racelab.report.bounds import bounds_note, ratio, run_track, track_bound_s
 from racelab.runs import Run, RunStore
-
-#: The point-mass bound of three laps of the powerloop track with the same thrust limit (REFERENCE).
-POWERLOOP_BOUND_S = 12.2
 
 
 @dataclass(frozen=True)
@@ -37,6 +36,16 @@ class RecipeRow:
     def last(self) -> Run:
         """The recipe's last stage."""
         return self.runs[-1]
+
+    @property
+    def track(self) -> str:
+        """The track its last stage flew."""
+        return run_track(self.last)
+
+    @property
+    def bound_s(self) -> float | None:
+        """The point-mass bound of three flying laps of that track [s]; None where none is known."""
+        return track_bound_s(self.track)
 
 
 def _evaluation(run: Run, protocol: str) -> dict[str, Any] | None:
@@ -88,15 +97,24 @@ def _s(value: float | None) -> str:
     return "—" if value is None else f"{value:.2f} s"
 
 
-def markdown_table(rows: list[RecipeRow], *, bound_s: float = POWERLOOP_BOUND_S) -> str:
-    """The rows as a Markdown table (lap times beside their ratio to the point-mass bound)."""
-    lines = ["| recipe | runs (stages) | iterations | three flying laps (÷ bound) | race | robust success, mean | "
-             "card | commit | wall time |",
+def _with_ratio(time_s: float | None, bound_s: float | None) -> str:
+    """The time and its ratio to the bound, as "14.90 s (1.22)"; the time alone without a bound."""
+    return _s(time_s) + ("" if time_s is None or bound_s is None else f" ({ratio(time_s, bound_s)})")
+
+
+def markdown_table(rows: list[RecipeRow]) -> str:
+    """The rows as a Markdown table, each three-lap time beside its ratio to the point-mass bound of the
+    recipe's track, and a line under it naming the bounds.
+    """
+    lines = ["| recipe | runs (stages) | iterations | three flying laps (÷ bound) | race | "
+             "robust success, mean (÷ bound) | card | commit | wall time |",
              "| --- | --- | ---: | ---: | ---: | ---: | --- | --- | ---: |"]
     for r in rows:
         stages = ", ".join(f"{run.id} {run.stage_name}" for run in r.runs)
-        ratio = "" if r.flying_s is None else f" ({r.flying_s / bound_s:.2f})"
-        robust = "—" if r.robust_success is None else f"{100 * r.robust_success:.1f} %, {_s(r.robust_mean_s)}"
-        lines.append(f"| `{_experiment(r.experiment)}` | {stages} | {r.iterations} | {_s(r.flying_s)}{ratio} | "
-                     f"{_s(r.race_s)} | {robust} | {r.device_name} | {r.commit} | {r.wall_s / 60:.1f} min |")
-    return "\n".join(lines) + "\n"
+        robust = ("—" if r.robust_success is None
+                  else f"{100 * r.robust_success:.1f} %, {_with_ratio(r.robust_mean_s, r.bound_s)}")
+        lines.append(f"| `{_experiment(r.experiment)}` | {stages} | {r.iterations} | "
+                     f"{_with_ratio(r.flying_s, r.bound_s)} | {_s(r.race_s)} | {robust} | {r.device_name} | "
+                     f"{r.commit} | {r.wall_s / 60:.1f} min |")
+    note = bounds_note({r.track: r.bound_s for r in rows})
+    return "\n".join(lines) + "\n" + (f"\n{note}\n" if note else "")

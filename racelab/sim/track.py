@@ -55,6 +55,11 @@ class TrackSpec(BaseModel):
     description: str = Field("", description="Free text.")
     gate: GateGeometry = Field(default_factory=GateGeometry, description="Gate geometry.")
     gates: list[GateSpec] = Field(min_length=2, description="Gates in the order they are flown.")
+    point_mass_bound_s: float | None = Field(
+        None, gt=0, description="Lower bound of three flying laps [s] for a point mass with the vehicle's "
+        "thrust limit (a minimum-time optimisation through the gate openings); reports show lap times beside "
+        "their ratio to it. None: not known for this track.",
+    )
 
 
 class TrackError(ValueError):
@@ -75,6 +80,7 @@ class Track:
         geometry: Opening, frame width and depth.
         frame_ids: Indices of the gates whose solid frame is distinct; a gate flown twice (e.g. powerloop
             gate 6 = gate 3 the other way) is one physical frame. Shape: (num_frames,).
+        point_mass_bound_s: The point-mass lower bound of three flying laps [s]; None where not known.
     """
 
     name: str
@@ -85,6 +91,7 @@ class Track:
     corners: np.ndarray
     geometry: GateGeometry
     frame_ids: np.ndarray
+    point_mass_bound_s: float | None = None
 
     @property
     def num_gates(self) -> int:
@@ -113,6 +120,7 @@ class Track:
             corners=corners,
             geometry=spec.gate.model_copy(),
             frame_ids=_distinct_frames(pos, yaw),
+            point_mass_bound_s=spec.point_mass_bound_s,
         )
 
     def to_gate_frame(self, gate: int, points: np.ndarray) -> np.ndarray:

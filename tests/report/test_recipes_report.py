@@ -27,6 +27,6 @@ def test_the_table_names_the_stages_and_what_the_last_one_flies(tmp_path):
     table = markdown_table([row])
     assert f"{runs[0].id} explore, {runs[1].id} settle" in table
     assert "`experiments/recipes/best.yaml`" in table and "14.90 s (1.22)" in table
-    assert "99.5 %, 15.10 s" in table and "15.30 s" in table and "NVIDIA H100 80GB HBM3" in table
+    assert "99.5 %, 15.10 s (1.24)" in table and "15.30 s |" in table and "NVIDIA H100 80GB HBM3" in table
     assert "11.0 min" in table and "abc1234" in table
     assert [r.runs[0].id for r in recipe_rows(store, root_ids=[unfinished[0].id])] == [unfinished[0].id]

@@ -48,10 +48,17 @@ def test_powerloop_values_from_the_reference():
     assert load_track("complex").frame_ids.tolist() == [0, 1, 2, 3, 4, 5]
 
 
+def test_the_point_mass_bound_is_a_property_of_the_track():
+    assert load_track("powerloop").point_mass_bound_s == 12.2
+    assert load_track("complex").point_mass_bound_s is None and load_track("lemniscate").point_mass_bound_s is None
+
+
 def test_user_track_from_a_file(tmp_path, monkeypatch):
     f = tmp_path / "oval.yaml"
     f.write_text("gates:\n  - {x: 0, y: 0, z: 1, yaw: 0}\n  - {x: 5, y: 0, z: 1, yaw: 3.14159}\n")
-    assert load_track(f).name == "oval"
+    assert load_track(f).name == "oval" and load_track(f).point_mass_bound_s is None
+    f.write_text(f.read_text() + "point_mass_bound_s: 3.5\n")
+    assert load_track(f).point_mass_bound_s == 3.5
     monkeypatch.setenv("RACELAB_TRACKS", str(tmp_path))
     assert "oval" in available_tracks()
     assert load_track("oval").num_gates == 2
@@ -68,6 +75,8 @@ def test_user_track_from_a_file(tmp_path, monkeypatch):
         ("- 1\n- 2\n", "expected a mapping"),
         ("gate: {opening: -1}\ngates:\n  - {x: 0, y: 0, z: 1, yaw: 0}\n  - {x: 1, y: 0, z: 1, yaw: 0}\n",
          r"gate\.opening"),
+        ("point_mass_bound_s: 0\ngates:\n  - {x: 0, y: 0, z: 1, yaw: 0}\n  - {x: 1, y: 0, z: 1, yaw: 0}\n",
+         r"point_mass_bound_s: Input should be greater than 0"),
     ],
 )
 def test_bad_track_files_name_the_file_and_the_key(tmp_path, text, message):
