@@ -26,7 +26,7 @@ FLYING_POLICY = ROOT / "experiments" / "policies" / "powerloop-obsnorm"  # flies
 @pytest.fixture(scope="module")
 def folder(trained_recipe, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("export") / "policy"
-    result = cli("export", str(trained_recipe.folder), "--to", str(out), "--protocols", "flying,race,robust",
+    result = cli("export", str(trained_recipe.folder), "--to", str(out), "--protocols", "flying,race,robust,payload",
                  "--robust-envs", "32")
     assert result.exit_code == 0, result.output
     return out
@@ -44,8 +44,10 @@ def test_export_of_the_last_stage_writes_every_file_and_stays_small(folder, trai
     assert all(p.stat().st_size < 100 * 1024 for p in folder.glob("*.npz"))
     assert (folder / "training-curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     evaluation = json.loads((folder / "eval.json").read_text())
-    assert list(evaluation) == ["flying", "race", "robust"]
-    assert evaluation["robust"]["num_envs"] == 32 and evaluation["robust"]["randomized_dynamics"]
+    assert list(evaluation) == ["flying", "race", "robust", "payload"]
+    for randomized in ("robust", "payload"):  # --robust-envs is both randomised protocols' size
+        assert evaluation[randomized]["num_envs"] == 32 and evaluation[randomized]["randomized_dynamics"]
+        assert evaluation[randomized]["trajectories"] is None
     assert evaluation["flying"]["policy"] == "policy.pt" and evaluation["flying"]["trajectories"] == "eval-flying.npz"
     assert evaluation["robust"]["trajectories"] is None
     text = (folder / "eval.json").read_text()
