@@ -14,6 +14,9 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+#: The lap-time protocols of `platform eval` (racelab.train.evaluate, docs/MODEL.md).
+EvalProtocol = Literal["flying", "race", "robust", "payload"]
+
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
@@ -164,6 +167,12 @@ class RandomizationConfig(_Model):
     kd_roll_pitch: RangeFactor = _rf(0.7, 1.3)
     kp_yaw: RangeFactor = _rf(0.85, 1.15)
     ki_yaw: RangeFactor = _rf(0.85, 1.15)
+    mass: RangeFactor = Field(
+        default_factory=lambda: RangeFactor(low=1.0, high=1.0),
+        description="Total mass factor (a payload), not part of table IV: the motors and the collective "
+        "command stay the nominal vehicle's, so the thrust limit stays 0.575 N and thrust-to-weight falls as "
+        "1/factor. 1.0 (off) by default; the payload protocol draws U(0.95, 1.05).",
+    )
 
 
 class EnvConfig(_Model):
@@ -293,7 +302,7 @@ class TrainConfig(_Model):
         "Results go to metrics.csv (Eval/*); the best by the search objective is kept as policy_best.pt "
         "with best.json."
     )
-    eval_protocol: Literal["flying", "race", "robust"] = Field("robust", description="Protocol of those evaluations.")
+    eval_protocol: EvalProtocol = Field("robust", description="Protocol of those evaluations.")
     eval_envs: int = Field(64, ge=1, le=4096, description="Environments per evaluation during training.")
     random_episode_clock: bool = Field(
         True, description="Start a fresh run's episode clocks at random values (rsl-rl's init_at_random_ep_len, "
