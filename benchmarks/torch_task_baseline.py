@@ -20,13 +20,7 @@ from racelab.tasks.racing_env import (
     RacingTaskBase,
     StepTransition,
     VecEnv,
-    reward_crash,
-    reward_entry,
-    reward_gate,
-    reward_progress,
-    reward_smooth,
-    reward_speed,
-    reward_time,
+    weighted_terms,
 )
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
 
@@ -72,16 +66,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         self.entry_given = torch.zeros(n, dtype=torch.bool, device=dev)
         self.reset_kind = torch.zeros(n, dtype=torch.long, device=dev)  # 0 take-off, 1 gate, 2 mid-loop
         r = cfg.reward
-        self.terms = {
-            "progress": (r.w_prog, lambda t: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress)),
-            "gate": (r.w_gate, reward_gate),
-            "time": (r.w_time, reward_time),
-            "speed": (r.w_speed, lambda t: reward_speed(t, scale=r.speed_scale)),
-            "smooth": (r.w_smooth, reward_smooth),
-            "crash": (r.w_crash, reward_crash),
-            "entry": (r.w_entry, reward_entry),
-        }
-        self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
+        self.terms = weighted_terms(r)
         self.reward_program = load_reward_program(r.code) if r.code else None
         self.episode_sums = {k: torch.zeros(n, device=dev) for k in self.terms}
         self.reset_idx(torch.arange(n, device=dev))
@@ -270,7 +255,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
             value = torch.where(died, 0.0, value)
             self.episode_sums[name] += value
             reward += value
-        death = torch.where(died, r.c_death, 0.0)
+        death = torch.where(died, r.scales.death, 0.0)
         self.episode_sums["death"] += death
         reward = torch.where(died, death, reward)
 

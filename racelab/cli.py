@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import sys
+import warnings
 from pathlib import Path
 
 import typer
@@ -24,6 +26,20 @@ class _Typer(typer.Typer):
             return decorate(f)
 
         return register
+
+    def __call__(self, *args, **kwargs):
+        """Run the command; a deprecated config key's warning is one `warning: ...` line on stderr."""
+        with warnings.catch_warnings():
+            shown = warnings.showwarning
+
+            def show(message, category, filename, lineno, file=None, line=None):
+                if category.__name__ == "DeprecatedKeyWarning":  # racelab.config's, without importing it here
+                    print(f"warning: {message}", file=sys.stderr, flush=True)
+                else:
+                    shown(message, category, filename, lineno, file, line)
+
+            warnings.showwarning = show
+            return super().__call__(*args, **kwargs)
 
 
 def _reflow(doc: str) -> str:
@@ -142,7 +158,7 @@ def _parse_sets(items: list[str] | None) -> dict:
     for item in items or []:
         key, eq, value = item.partition("=")
         if not eq or not key:
-            _fail(f"--set {item!r}: expected KEY=VALUE, e.g. env.reward.w_time=-0.2")
+            _fail(f"--set {item!r}: expected KEY=VALUE, e.g. env.reward.scales.time=-0.2")
         try:
             overrides[key.strip()] = yaml.safe_load(value)
         except yaml.YAMLError as exc:
@@ -158,7 +174,7 @@ def _load_with_sets(path: Path, options: dict, sets: dict):
     if not sets:
         return cfg
     try:
-        return resolve(sets, cfg)
+        return resolve(sets, cfg, source="--set")
     except ConfigError as exc:
         raise ConfigError(f"--set: {exc}") from None
 

@@ -8,53 +8,165 @@ An unknown key or a bad value is an error naming the file, the key and what is a
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    create_model,
+    field_validator,
+    model_validator,
+)
+
+from racelab.tasks.reward_terms import LEGACY_KEYS, REWARD_TERMS, TERMS, RewardTerm
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
-class RewardConfig(_Model):
-    """Reward terms and weights (seed table I and section II). A weight of 0 switches a term off."""
+class ConfigError(ValueError):
+    """A configuration file or override is invalid."""
 
-    w_gate: float = Field(55.0, description="Gate-pass bonus weight w_gate (sparse, eq. 4).")
-    w_prog: float = Field(15.0, description="Progress reward weight w_prog (dense, eqs. 2–3).")
-    w_time: float = Field(-0.08, description="Per-step time penalty weight w_time (r_time = 1).")
-    c_death: float = Field(-80.0, description="Death cost c_death: replaces the reward on a failure step.")
+
+class DeprecatedKeyWarning(FutureWarning):
+    """A configuration key that is still read but has a new name; the message names the new key.
+
+    A FutureWarning, not a DeprecationWarning: Python shows it by default, and the people who write config
+    files, `--set` options and API requests are users of the platform (the warnings module's guidance).
+    """
+
+
+def deprecation_message(old: str, new: str, where: str) -> str:
+    """The one line a deprecated key gets: where it was written, its new name, and that it was mapped."""
+    return f"{where}: {old} is deprecated; read as {new} (write that instead)"
+
+
+def _warn_deprecated(messages: list[str]) -> None:
+    for message in messages:
+        warnings.warn(message, DeprecatedKeyWarning, stacklevel=3)
+
+
+def canonical_key(dotted: str) -> str:
+    """A dotted config key with an older reward weight key replaced by the scale it names
+    (env.reward.w_prog → env.reward.scales.progress, racelab.tasks.reward_terms.LEGACY_KEYS); other keys as
+    they are.
+    """
+    parts = dotted.split(".")
+    if len(parts) == 3 and parts[:2] == ["env", "reward"] and parts[2] in LEGACY_KEYS:
+        return TERMS[LEGACY_KEYS[parts[2]]].config_key
+    return dotted
+
+
+def rename_legacy_overrides(overrides: dict[str, Any], *, where: str) -> tuple[dict[str, Any], list[str]]:
+    """Dotted overrides with deprecated keys renamed (`canonical_key`), and one deprecation message per
+    renamed key (`where`: what the caller calls them, e.g. "--set"). Two keys that set the same field are a
+    ConfigError naming both.
+    """
+    out: dict[str, Any] = {}
+    given_as: dict[str, str] = {}
+    messages = []
+    for key, value in overrides.items():
+        new = canonical_key(key)
+        if new in given_as:
+            raise ConfigError(f"{where}: {given_as[new]} and {key} both set {new}; keep {new}")
+        given_as[new] = key
+        if new != key:
+            messages.append(deprecation_message(key, new, where))
+        out[new] = value
+    return out, messages
+
+
+def rename_legacy_reward_keys(reward: dict[str, Any], *, where: str) -> tuple[dict[str, Any], list[str]]:
+    """An `env.reward` mapping with its older weight keys (w_prog, c_death, ...) moved into `scales`, and one
+    deprecation message per key. A weight given under both names with two values is a ValueError.
+    """
+    legacy = [k for k in reward if k in LEGACY_KEYS]
+    if not legacy:
+        return reward, []
+    out = dict(reward)
+    scales = out.get("scales")
+    scales = dict(scales) if isinstance(scales, dict) else {}
+    messages = []
+    for key in legacy:
+        term = TERMS[LEGACY_KEYS[key]]
+        value = out.pop(key)
+        if term.name in scales and scales[term.name] != value:
+            raise ValueError(f"env.reward.{key} ({value!r}) and {term.config_key} ({scales[term.name]!r}) are both "
+                             f"given; keep {term.config_key}")
+        scales[term.name] = value
+        messages.append(deprecation_message(f"env.reward.{key}", term.config_key, where))
+    out["scales"] = scales
+    return out, messages
+
+
+def _scale_field(term: RewardTerm) -> tuple[type, Any]:
+    bounds = {"nonpositive": {"le": 0}, "nonnegative": {"ge": 0}}.get(term.sign, {})
+    description = f"{term.description} Per-episode sum of scale × term logged as {term.log_key}."
+    return float, Field(term.default_scale, description=description, **bounds)
+
+
+#: The scale of every reward term of `racelab.tasks.reward_terms.REWARD_TERMS`, one field each.
+RewardScales = create_model(
+    "RewardScales",
+    __base__=_Model,
+    __module__=__name__,
+    __doc__="The scale (weight) of each reward term, keyed by the term's name (racelab.tasks.reward_terms).",
+    **{term.name: _scale_field(term) for term in REWARD_TERMS},
+)
+
+
+class RewardConfig(_Model):
+    """Reward terms, their scales and parameters (seed eq. 1, table I and section II).
+
+    The step reward is the sum of scale × term over the terms of `scales` (racelab.tasks.reward_terms),
+    replaced by `scales.death` on a failure step. The older weight keys (w_gate, w_prog, w_time, c_death,
+    w_speed, w_smooth, w_crash, w_entry) are read as the scales they name, with a DeprecatedKeyWarning.
+    """
+
+    scales: RewardScales = Field(  # type: ignore[valid-type]
+        default_factory=RewardScales,
+        description="Scale of each reward term by name (progress, gate, time, speed, smooth, crash, entry, death). "
+        "A scale of 0 switches an added term off (neither computed nor logged); the death cost is logged at any "
+        "scale.",
+    )
     sigma_d: float = Field(3.0, gt=0, description="Distance scale σ_d [m] of the global progress G (eq. 2).")
     progress: Literal["global", "projection"] = Field(
         "global",
-        description="'global': G = n_passed + 1 − tanh(d/σ_d) (eq. 2); 'projection': advancement along the "
-        "segment between the previous and the target gate centre (the paper's first attempt, Song et al.).",
+        description="Progress measure G of the progress term. 'global': G = n_passed + 1 − tanh(d/σ_d) (eq. 2); "
+        "'projection': advancement along the segment between the previous and the target gate centre (the "
+        "paper's first attempt, Song et al.).",
     )
     clip_tight_pair_progress: bool = Field(
         True, description="Clip negative progress increments to 0 while the target is the second gate of a "
         "tight same-direction pair (powerloop gates 2→3)."
     )
-    w_speed: float = Field(0.0, description="Speed bonus tanh(|v|/speed_scale) weight (ablated; paper: off).")
-    speed_scale: float = Field(3.0, gt=0, description="Speed scale of the speed bonus [m/s].")
-    w_smooth: float = Field(
-        0.0, le=0, description="Action smoothness penalty weight on ‖a_t − a_{t−1}‖² (≤ 0; paper: off)."
+    speed_scale: float = Field(3.0, gt=0, description="Speed scale of the speed term, tanh(|v|/speed_scale) [m/s].")
+    entry_threshold: float = Field(
+        0.15, description="Gate-frame x [m] beyond which the entry term counts the drone as back on the approach "
+        "side."
     )
-    w_crash: float = Field(
-        0.0, le=0, description="Crash penalty weight on a contact after termination.crash_warmup_steps (≤ 0; "
-        "paper: off)."
-    )
-    w_entry: float = Field(
-        0.0, ge=0, description="One-time entry half-plane bonus before a tight same-direction pair (paper: off)."
-    )
-    entry_threshold: float = Field(0.15, description="Gate-frame x [m] that counts as back on the approach side.")
     code: str | None = Field(
         None, max_length=20_000,
         description="A reward program: Python source defining `reward_terms(s)` that returns named, already "
-        "weighted per-environment terms (racelab.tasks.reward_program). It replaces the built-in terms above; "
-        "c_death still overrides the reward on a failure step. Checked statically before it is loaded.",
+        "weighted per-environment terms (racelab.tasks.reward_program). It replaces the built-in terms and "
+        "their scales; scales.death still replaces the reward on a failure step. Checked statically before it "
+        "is loaded.",
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _legacy_weight_keys(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            data, messages = rename_legacy_reward_keys(data, where="config")
+            _warn_deprecated(messages)
+        return data
 
 
 class TerminationConfig(_Model):
@@ -138,8 +250,8 @@ class ResetConfig(_Model):
 class RangeFactor(_Model):
     """A multiplicative range U(low, high) applied to a nominal value."""
 
-    low: float = Field(gt=0)
-    high: float = Field(gt=0)
+    low: float = Field(gt=0, description="Lowest factor (> 0).")
+    high: float = Field(gt=0, description="Highest factor (≥ low; equal to low: no randomisation).")
 
     @model_validator(mode="after")
     def _ordered(self) -> RangeFactor:
@@ -148,22 +260,22 @@ class RangeFactor(_Model):
         return self
 
 
-def _rf(lo: float, hi: float) -> Any:
-    return Field(default_factory=lambda: RangeFactor(low=lo, high=hi))
+def _rf(lo: float, hi: float, description: str) -> Any:
+    return Field(default_factory=lambda: RangeFactor(low=lo, high=hi), description=description)
 
 
 class RandomizationConfig(_Model):
     """Per-environment domain randomisation (seed table IV); factors multiply the nominal values."""
 
     enabled: bool = Field(True, description="Randomise at construction (training); evaluations set it per protocol.")
-    thrust_to_weight: RangeFactor = _rf(0.95, 1.05)
-    drag_xy: RangeFactor = _rf(0.5, 2.0)
-    drag_z: RangeFactor = _rf(0.5, 2.0)
-    kp_roll_pitch: RangeFactor = _rf(0.85, 1.15)
-    ki_roll_pitch: RangeFactor = _rf(0.85, 1.15)
-    kd_roll_pitch: RangeFactor = _rf(0.7, 1.3)
-    kp_yaw: RangeFactor = _rf(0.85, 1.15)
-    ki_yaw: RangeFactor = _rf(0.85, 1.15)
+    thrust_to_weight: RangeFactor = _rf(0.95, 1.05, "Factor on the thrust-to-weight ratio.")
+    drag_xy: RangeFactor = _rf(0.5, 2.0, "Factor on the body-frame x and y drag coefficients (one draw for both).")
+    drag_z: RangeFactor = _rf(0.5, 2.0, "Factor on the vertical (body z) drag coefficient.")
+    kp_roll_pitch: RangeFactor = _rf(0.85, 1.15, "Factor on the rate PID's P gain of roll and pitch.")
+    ki_roll_pitch: RangeFactor = _rf(0.85, 1.15, "Factor on the rate PID's I gain of roll and pitch.")
+    kd_roll_pitch: RangeFactor = _rf(0.7, 1.3, "Factor on the rate PID's D gain of roll and pitch.")
+    kp_yaw: RangeFactor = _rf(0.85, 1.15, "Factor on the rate PID's P gain of yaw.")
+    ki_yaw: RangeFactor = _rf(0.85, 1.15, "Factor on the rate PID's I gain of yaw.")
 
 
 class EnvConfig(_Model):
@@ -172,32 +284,50 @@ class EnvConfig(_Model):
     track: str = Field("powerloop", description="Track name (experiments/tracks) or YAML path.")
     num_envs: int = Field(4096, ge=1, description="Parallel environments.")
     privileged_critic: bool = Field(True, description="Critic also sees body rates and world position (42-D).")
-    reward: RewardConfig = Field(default_factory=RewardConfig)
-    termination: TerminationConfig = Field(default_factory=TerminationConfig)
-    curriculum: CurriculumConfig = Field(default_factory=CurriculumConfig)
-    resets: ResetConfig = Field(default_factory=ResetConfig)
-    randomization: RandomizationConfig = Field(default_factory=RandomizationConfig)
+    reward: RewardConfig = Field(default_factory=RewardConfig, description="Reward terms and their scales.")
+    termination: TerminationConfig = Field(default_factory=TerminationConfig, description="Deaths and time-outs.")
+    curriculum: CurriculumConfig = Field(
+        default_factory=CurriculumConfig, description="Reset curriculum over the training progress ρ."
+    )
+    resets: ResetConfig = Field(default_factory=ResetConfig, description="Placement of gate resets and race starts.")
+    randomization: RandomizationConfig = Field(
+        default_factory=RandomizationConfig, description="Per-environment domain randomisation."
+    )
 
 
 class PPOConfig(_Model):
     """PPO and network hyper-parameters (seed table V), in rsl-rl-lib 5.x terms."""
 
-    learning_rate: float = Field(3e-4, gt=0)
-    schedule: Literal["adaptive", "fixed"] = "adaptive"
-    desired_kl: float = Field(0.01, gt=0)
-    clip_param: float = Field(0.2, gt=0)
-    gamma: float = Field(0.99, gt=0, le=1)
-    lam: float = Field(0.95, gt=0, le=1)
-    entropy_coef: float = Field(0.0, ge=0)
-    max_grad_norm: float = Field(1.0, gt=0)
-    value_loss_coef: float = Field(1.0, gt=0)
-    num_learning_epochs: int = Field(5, ge=1)
-    num_mini_batches: int = Field(4, ge=1)
-    num_steps_per_env: int = Field(24, ge=1, description="Rollout length per iteration.")
-    actor_hidden_dims: list[int] = Field(default_factory=lambda: [128, 128])
-    critic_hidden_dims: list[int] = Field(default_factory=lambda: [512, 256, 128, 128])
-    activation: str = "elu"
-    init_noise_std: float = Field(1.0, gt=0)
+    learning_rate: float = Field(3e-4, gt=0, description="Adam learning rate the training starts with.")
+    schedule: Literal["adaptive", "fixed"] = Field(
+        "adaptive", description="Learning-rate schedule. 'adaptive' (rsl-rl's rule, at every mini-batch): the rate "
+        "÷ 1.5 when the KL divergence between the rollout's policy and the current one exceeds 2·desired_kl, "
+        "× 1.5 below desired_kl / 2, kept in [1e-5, 1e-2]; 'fixed' keeps it."
+    )
+    desired_kl: float = Field(0.01, gt=0, description="Target KL divergence per update of the adaptive schedule.")
+    clip_param: float = Field(0.2, gt=0, description="PPO clipping range ε of the probability ratio (and of the "
+                              "clipped value loss).")
+    gamma: float = Field(0.99, gt=0, le=1, description="Discount factor γ per policy step.")
+    lam: float = Field(0.95, gt=0, le=1, description="GAE parameter λ of the advantage estimate.")
+    entropy_coef: float = Field(0.0, ge=0, description="Weight of the policy's entropy bonus in the loss.")
+    max_grad_norm: float = Field(1.0, gt=0, description="Gradients are clipped to this global L2 norm.")
+    value_loss_coef: float = Field(1.0, gt=0, description="Weight of the critic's value loss in the loss.")
+    num_learning_epochs: int = Field(5, ge=1, description="Passes over each iteration's rollout in the update.")
+    num_mini_batches: int = Field(
+        4, ge=1, description="Mini-batches per pass (each holds num_envs · num_steps_per_env / this samples)."
+    )
+    num_steps_per_env: int = Field(24, ge=1, description="Rollout length per iteration, in policy steps per "
+                                   "environment.")
+    actor_hidden_dims: list[int] = Field(
+        default_factory=lambda: [128, 128], description="Hidden layer widths of the actor's MLP."
+    )
+    critic_hidden_dims: list[int] = Field(
+        default_factory=lambda: [512, 256, 128, 128], description="Hidden layer widths of the critic's MLP."
+    )
+    activation: str = Field("elu", description="Activation of the hidden layers, by rsl-rl's name (elu, selu, "
+                            "relu, lrelu, tanh, gelu, ...).")
+    init_noise_std: float = Field(1.0, gt=0, description="Initial standard deviation of each action's Gaussian "
+                                  "exploration noise.")
     obs_normalization: bool = Field(
         False, description="rsl-rl's running mean/std normaliser on the actor's and the critic's observations. "
         "Off, as in the public runner configurations of the course's template (empirical_normalization = False); "
@@ -205,9 +335,9 @@ class PPOConfig(_Model):
     )
     critic_precision: Literal["float32", "bfloat16"] = Field(
         "float32", description="Number format of the critic's hidden layers in the PPO update (its output layer, "
-        "the actor and the rollout stay float32). bfloat16 makes a CPU iteration ~2x faster where the CPU has "
-        "AMX or AVX512-BF16 (docs/PERFORMANCE.md), but ~20x slower where it has neither (torch emulates it; "
-        "platform train warns); needs ppo.update sync_free or cuda_graph."
+        "the actor and the rollout stay float32). bfloat16 speeds up a CPU iteration where the CPU has AMX or "
+        "AVX512-BF16 and slows it down many times where it has neither (torch emulates it; platform train "
+        "warns); docs/PERFORMANCE.md has the measurements. Needs ppo.update sync_free or cuda_graph."
     )
     update: Literal["cuda_graph", "sync_free", "rsl_rl"] = Field(
         "cuda_graph", description="PPO update loop: cuda_graph = racelab.train.ppo.GraphedPPO (sync_free with "
@@ -260,6 +390,14 @@ class StageConfig(_Model):
         "parent", description="Go on with the previous stage's critic and optimiser, or start a new critic "
         "(the actor's weights, its observation normaliser and std are kept; needs critic_warmup ≥ 1)."
     )
+
+    @field_validator("overrides", mode="before")
+    @classmethod
+    def _legacy_override_keys(cls, v: Any, info: ValidationInfo) -> Any:
+        if isinstance(v, dict):
+            v, messages = rename_legacy_overrides(v, where=f"train.stages ({info.data.get('name')}) overrides")
+            _warn_deprecated(messages)
+        return v
 
     @field_validator("iterations")
     @classmethod
@@ -320,13 +458,10 @@ class RaceConfig(_Model):
         return self
 
     name: str = Field("racing", description="Experiment name.")
-    env: EnvConfig = Field(default_factory=EnvConfig)
-    ppo: PPOConfig = Field(default_factory=PPOConfig)
-    train: TrainConfig = Field(default_factory=TrainConfig)
-
-
-class ConfigError(ValueError):
-    """A configuration file or override is invalid."""
+    env: EnvConfig = Field(default_factory=EnvConfig, description="The racing task.")
+    ppo: PPOConfig = Field(default_factory=PPOConfig, description="PPO and network hyper-parameters.")
+    train: TrainConfig = Field(default_factory=TrainConfig, description="The run: length, seed, device, "
+                               "checkpoints, evaluations, recipe stages.")
 
 
 def format_errors(exc: ValidationError, *, suggest: bool = True) -> str:
@@ -339,6 +474,8 @@ def format_errors(exc: ValidationError, *, suggest: bool = True) -> str:
         msg = err["msg"].removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"
+            if loc.rpartition(".")[0] == "env.reward.scales":
+                msg = f"unknown reward term (terms: {', '.join(TERMS)})"
             close = suggest_key(loc) if suggest else None
             if close:
                 msg += f" (did you mean {close}?)"
@@ -368,8 +505,9 @@ def suggest_key(dotted: str) -> str | None:
     numeric = [p for p in dotted.split(".") if p.isdigit()]
     if numeric:  # keys inside lists (curriculum stages, recipe stages) are not suggested
         return None
-    found = difflib.get_close_matches(dotted, config_keys(), n=1, cutoff=0.75)
-    return found[0] if found else None
+    legacy = [f"env.reward.{k}" for k in LEGACY_KEYS]  # a misspelt older key gets its new name
+    found = difflib.get_close_matches(dotted, config_keys() + legacy, n=1, cutoff=0.75)
+    return canonical_key(found[0]) if found else None
 
 
 def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> RaceConfig:
@@ -382,7 +520,9 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ra
     """
     path = Path(path)
     raw = _read_yaml(path)
-    for key, value in (overrides or {}).items():
+    overrides, messages = rename_legacy_overrides(overrides or {}, where="override")
+    _warn_deprecated(messages)
+    for key, value in overrides.items():
         apply_override(raw, key, value)
     try:
         return RaceConfig.model_validate(raw)
@@ -400,6 +540,13 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
+    reward = (raw.get("env") or {}).get("reward") if isinstance(raw.get("env"), dict) else None
+    if isinstance(reward, dict):  # each file on its own, before a base's keys are merged in
+        try:
+            raw["env"]["reward"], messages = rename_legacy_reward_keys(reward, where=str(path))
+        except ValueError as exc:
+            raise ConfigError(f"{path}: {exc}") from None
+        _warn_deprecated(messages)
     base = raw.pop("base", None)
     if base is None:
         return raw
@@ -425,6 +572,10 @@ def apply_override(raw: dict, dotted: str, value: Any) -> None:
     """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way); a numeric part indexes a
     list ("env.curriculum.stages.0.until"), which must then exist in `raw`.
     """
+    new = canonical_key(dotted)
+    if new != dotted:
+        _warn_deprecated([deprecation_message(dotted, new, "override")])
+        dotted = new
     node: Any = raw
     keys = dotted.split(".")
     for i, k in enumerate(keys):
@@ -445,8 +596,12 @@ def apply_override(raw: dict, dotted: str, value: Any) -> None:
             raise ConfigError(f"override {dotted!r}: {keys[i - 1]!r} is not a mapping or a list")
 
 
-def resolve(overrides: dict[str, Any], base: RaceConfig | None = None) -> RaceConfig:
-    """`base` (default: the defaults) with dotted overrides applied, validated."""
+def resolve(overrides: dict[str, Any], base: RaceConfig | None = None, *, source: str = "override") -> RaceConfig:
+    """`base` (default: the defaults) with dotted overrides applied, validated. A deprecated key
+    (`canonical_key`) is read as its new one with a DeprecatedKeyWarning naming `source` (e.g. "--set").
+    """
+    overrides, messages = rename_legacy_overrides(overrides, where=source)
+    _warn_deprecated(messages)
     raw = (base or RaceConfig()).model_dump(mode="json")
     for key, value in overrides.items():
         apply_override(raw, key, value)

@@ -75,7 +75,7 @@ def test_a_malformed_track_file_is_one_line_naming_the_file(tmp_path):
 
 def test_a_search_on_a_bad_track_queues_nothing(tmp_path):
     (tmp_path / "badtrack.yaml").write_text(yaml.safe_dump({
-        "name": "badtrack", "base": str(RACING), "space": {"env.reward.w_gate": {"low": 1.0, "high": 2.0}},
+        "name": "badtrack", "base": str(RACING), "space": {"env.reward.scales.gate": {"low": 1.0, "high": 2.0}},
         "presets": {"quick": {"overrides": {"env.track": "nope"}}}}))
     db = tmp_path / "db.sqlite"
     line = one_error_line(invoke("search", "--study", "badtrack", "--preset", "quick", "--db", f"sqlite:///{db}",
@@ -84,9 +84,9 @@ def test_a_search_on_a_bad_track_queues_nothing(tmp_path):
 
 
 def test_an_unknown_set_key_is_blamed_on_the_option(tmp_path):
-    line = one_error_line(invoke("train", "--config", str(RACING), "--set", "env.reward.w_gat=1", "--run-dir",
+    line = one_error_line(invoke("train", "--config", str(RACING), "--set", "env.reward.scales.gat=1", "--run-dir",
                                  str(tmp_path / "run"), "--db", f"sqlite:///{tmp_path / 'db.sqlite'}"))
-    assert line.startswith("error: --set") and "env.reward.w_gate" in line
+    assert line.startswith("error: --set") and "env.reward.scales.gate" in line
 
 
 def _commands(group: click.Group, prefix: str = ""):

@@ -4,18 +4,19 @@ env:
   num_envs: 4096
   privileged_critic: true
   reward:
-    w_gate: 55.0
-    w_prog: 15.0
-    w_time: -0.08
-    c_death: -80.0
+    scales:
+      progress: 15.0
+      gate: 55.0
+      time: -0.08
+      speed: 0.0
+      smooth: 0.0
+      crash: 0.0
+      entry: 0.0
+      death: -80.0
     sigma_d: 3.0
     progress: global
     clip_tight_pair_progress: true
-    w_speed: 0.0
     speed_scale: 3.0
-    w_smooth: 0.0
-    w_crash: 0.0
-    w_entry: 0.0
     entry_threshold: 0.15
     code: null
   termination:

@@ -35,8 +35,8 @@ presets:
       env.curriculum.stages:
         - {until: 1.0, unlocked: 1, p0: 1.0}
       env.curriculum.midloop.enabled: false
-  # A short GPU budget (as reward_weights' gpu_short, where the baseline already flies laps: 21 s, 67 %
-  # robust success): 250 iterations × 4096 envs per candidate; run with --slots 6 on one GPU.
+  # A short GPU budget (as reward_weights' gpu_short): 250 iterations × 4096 envs per candidate; run with
+  # --slots 6 on one GPU.
   gpu_short:
     rounds: 2
     samples: 6

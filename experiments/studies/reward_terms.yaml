@@ -1,14 +1,14 @@
 # Which of the paper's optional reward terms help (section II: speed bonus, action smoothness, crash
 # penalty, entry half-plane, projection-based progress), and their weights. An optional parameter is
-# first switched on or off (off = weight 0 = the seed's final configuration).
+# first switched on or off (off = scale 0 = the seed's final configuration).
 name: reward_terms
-description: The seed's ablated reward terms, each on/off and weighted.
+description: The seed's ablated reward terms, each on/off and scaled.
 base: experiments/racing.yaml
 space:
-  env.reward.w_speed: {low: 0.05, high: 2.0, log: true, optional: true, off_value: 0.0}
-  env.reward.w_smooth: {low: -1.0, high: -0.001, optional: true, off_value: 0.0}
-  env.reward.w_crash: {low: -5.0, high: -0.05, optional: true, off_value: 0.0}
-  env.reward.w_entry: {low: 1.0, high: 50.0, log: true, optional: true, off_value: 0.0}
+  env.reward.scales.speed: {low: 0.05, high: 2.0, log: true, optional: true, off_value: 0.0}
+  env.reward.scales.smooth: {low: -1.0, high: -0.001, optional: true, off_value: 0.0}
+  env.reward.scales.crash: {low: -5.0, high: -0.05, optional: true, off_value: 0.0}
+  env.reward.scales.entry: {low: 1.0, high: 50.0, log: true, optional: true, off_value: 0.0}
   env.reward.progress: {choices: [global, projection]}
 sampler: tpe
 pruner: median

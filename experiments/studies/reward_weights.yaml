@@ -1,12 +1,12 @@
-# Search over the seed's active reward weights (table I) and the progress distance scale σ_d (eq. 2).
+# Search over the scales of the seed's active reward terms (table I) and the progress distance scale σ_d (eq. 2).
 name: reward_weights
-description: Reward weights w_gate, w_prog, w_time, c_death and σ_d of the seed's reward (eqs. 1–4).
+description: Scales of the seed's reward terms gate, progress, time and death, and σ_d (eqs. 1–4).
 base: experiments/racing.yaml
 space:
-  env.reward.w_gate: {low: 10.0, high: 120.0, log: true}
-  env.reward.w_prog: {low: 2.0, high: 40.0, log: true}
-  env.reward.w_time: {low: -0.3, high: -0.005}
-  env.reward.c_death: {low: -200.0, high: -10.0}
+  env.reward.scales.gate: {low: 10.0, high: 120.0, log: true}
+  env.reward.scales.progress: {low: 2.0, high: 40.0, log: true}
+  env.reward.scales.time: {low: -0.3, high: -0.005}
+  env.reward.scales.death: {low: -200.0, high: -10.0}
   env.reward.sigma_d: {low: 1.0, high: 8.0, log: true}
 sampler: tpe
 pruner: median

@@ -47,7 +47,8 @@ class RunCreate(BaseModel):
     )
     overrides: dict[str, Scalar] = Field(
         default_factory=dict, max_length=64,
-        description='Dotted config keys to values, e.g. {"env.reward.w_gate": 40, "train.iterations": 200}.',
+        description='Dotted config keys to values, e.g. {"env.reward.scales.gate": 40, "train.iterations": 200}. '
+        "A deprecated key (env.reward.w_gate, ...) is read as its new one, named in a Warning header.",
     )
     seed: JsonInt = Field(0, ge=0, le=2**31 - 1)
     name: str | None = Field(None, pattern=r"^[A-Za-z0-9_.-]{1,80}$")

@@ -17,13 +17,23 @@ from __future__ import annotations
 import os
 import statistics
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from racelab.config import ConfigError, RaceConfig, dump_config, load_config, resolve
+from racelab.config import (
+    ConfigError,
+    DeprecatedKeyWarning,
+    RaceConfig,
+    canonical_key,
+    dump_config,
+    load_config,
+    rename_legacy_overrides,
+    resolve,
+)
 
 _REPO = Path(__file__).resolve().parents[2]
 
@@ -128,8 +138,8 @@ def find_study(name_or_path: str) -> Path:
 
 
 def study_kind(path: Path) -> str:
-    """The `kind` of a study file: "optuna" (the default) or "reward_code"; unreadable files count as optuna
-    (loading them reports the error).
+    """The `kind` of a study file: "optuna" (the default), "reward_code" or "ablations"; unreadable files count
+    as optuna (loading them reports the error).
     """
     try:
         raw = yaml.safe_load(path.read_text())
@@ -138,10 +148,38 @@ def study_kind(path: Path) -> str:
     return str(raw.get("kind", "optuna")) if isinstance(raw, dict) else "optuna"
 
 
+def _rename_legacy_keys(raw: Any, path: Path) -> Any:
+    """A study file's dotted config keys (its space, its presets' and variants' overrides) with deprecated keys
+    read as their new names (racelab.config.canonical_key), one DeprecatedKeyWarning naming the file each.
+    """
+    if not isinstance(raw, dict):
+        return raw
+    raw = dict(raw)
+
+    def renamed(keys: Any, where: str) -> Any:
+        if not isinstance(keys, dict):
+            return keys
+        out, messages = rename_legacy_overrides(keys, where=f"{path}: {where}")
+        for message in messages:
+            warnings.warn(message, DeprecatedKeyWarning, stacklevel=4)
+        return out
+
+    if "space" in raw:
+        raw["space"] = renamed(raw["space"], "space")
+    for group in ("presets", "variants"):
+        entries = raw.get(group)
+        items = entries.items() if isinstance(entries, dict) else enumerate(entries) if isinstance(entries, list) \
+            else ()
+        for key, entry in items:
+            if isinstance(entry, dict) and "overrides" in entry:
+                entries[key] = {**entry, "overrides": renamed(entry["overrides"], f"{group}.{key} overrides")}
+    return raw
+
+
 def validate_study_file(path: Path, model: type[BaseModel]) -> BaseModel:
     """Parse and validate a study file with `model`; errors name the file and the key."""
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = _rename_legacy_keys(yaml.safe_load(path.read_text()), path)
         return model.model_validate(raw)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
@@ -154,7 +192,8 @@ def load_study(name_or_path: str) -> tuple[StudySpec, Path]:
     """An Optuna study by name or path; errors name the file and the key."""
     path = find_study(name_or_path)
     if (kind := study_kind(path)) != "optuna":
-        raise ConfigError(f"{path}: a {kind} study, not an Optuna study (see racelab.search.code_search)")
+        raise ConfigError(f"{path}: a {kind} study, not an Optuna study (reward_code: racelab.search.code_search; "
+                          "ablations: platform report ablations)")
     return validate_study_file(path, StudySpec), path
 
 
@@ -215,7 +254,11 @@ def suggest(trial, spec: StudySpec) -> dict[str, Any]:
 
 
 def params_from_optuna(spec: StudySpec, optuna_params: dict[str, Any]) -> dict[str, Any]:
-    """Optuna's stored params (with the ":on" switches) → dotted config keys → values."""
+    """Optuna's stored params (with the ":on" switches) → dotted config keys → values. Params stored under a
+    deprecated key (a trial of an older study file) are read as their new key.
+    """
+    optuna_params = {canonical_key(k.removesuffix(":on")) + (":on" if k.endswith(":on") else ""): v
+                     for k, v in optuna_params.items()}
     out = {}
     for key, p in spec.space.items():
         if p.optional and not optuna_params.get(f"{key}:on", True):

@@ -5,22 +5,26 @@ row-major (9), the four corners of the current and of the next target gate in th
 c^b = R_bwᵀ (c^w − p) (eq. 6; 2 × 12), corners in the order of `racelab.sim.track`. The optional
 privileged group adds body angular velocity and world position (critic: 42-D).
 
-Reward (eq. 1): r = w_prog·r_prog + w_gate·r_gate + w_time·1 (+ the optional ablated terms), replaced by
-c_death on a failure step. Each term is a named function below; per-episode sums are logged as
+Reward (eq. 1): r = Σ scales.<name> · r_<name> over the terms of `racelab.tasks.reward_terms` (seed:
+progress, gate and time; the paper's ablated terms at scale 0), replaced by scales.death on a failure step.
+Each term is a named function below (`TERM_FUNCTIONS`); per-episode sums are logged as
 `Episode_Reward/<name>`.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import torch
 import warp as wp
 from tensordict import TensorDict
 
-from racelab.config import EnvConfig, RandomizationConfig
+from racelab.config import EnvConfig, RandomizationConfig, RewardConfig
 from racelab.sim import QuadSim
 from racelab.tasks import task_kernels
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
+from racelab.tasks.reward_terms import SUMMED_TERMS, log_key
 from racelab.tasks.transition import StepTransition
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
@@ -48,7 +52,7 @@ def reward_gate(t: StepTransition) -> torch.Tensor:
 
 
 def reward_time(t: StepTransition) -> torch.Tensor:
-    """r_time = 1 every step (weighted by w_time < 0)."""
+    """r_time = 1 every step (scale < 0: a time penalty)."""
     return torch.ones_like(t.speed)
 
 
@@ -58,12 +62,12 @@ def reward_speed(t: StepTransition, *, scale: float) -> torch.Tensor:
 
 
 def reward_smooth(t: StepTransition) -> torch.Tensor:
-    """Ablated action smoothness term ‖a(t) − a(t−1)‖² (weighted by w_smooth ≤ 0)."""
+    """Ablated action smoothness term ‖a(t) − a(t−1)‖² (scale ≤ 0)."""
     return t.action_delta_sq
 
 
 def reward_crash(t: StepTransition) -> torch.Tensor:
-    """Ablated crash term: 1 on a contact after the warm-up (weighted by w_crash ≤ 0)."""
+    """Ablated crash term: 1 on a contact after the warm-up (scale ≤ 0)."""
     return t.crash.float()
 
 
@@ -72,6 +76,32 @@ def reward_entry(t: StepTransition) -> torch.Tensor:
     (x_g > threshold) of the second gate of a tight same-direction pair.
     """
     return t.entry.float()
+
+
+#: The torch function of each summed term of the registry (racelab.tasks.reward_terms), by name: the
+#: unweighted per-environment term of a step, shape (num_envs,), from the step and the reward config.
+TERM_FUNCTIONS: dict[str, Callable[[StepTransition, RewardConfig], torch.Tensor]] = {
+    "progress": lambda t, r: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress),
+    "gate": lambda t, r: reward_gate(t),
+    "time": lambda t, r: reward_time(t),
+    "speed": lambda t, r: reward_speed(t, scale=r.speed_scale),
+    "smooth": lambda t, r: reward_smooth(t),
+    "crash": lambda t, r: reward_crash(t),
+    "entry": lambda t, r: reward_entry(t),
+}
+
+
+def weighted_terms(r: RewardConfig) -> dict[str, tuple[float, Callable[[StepTransition], torch.Tensor]]]:
+    """The built-in terms a config switches on: name → (scale, fn(step)), the registry's summed terms with a
+    non-zero scale in its order (the order the step reward sums them in).
+    """
+    out = {}
+    for term in SUMMED_TERMS:
+        scale = getattr(r.scales, term.name)
+        if scale != 0.0:
+            fn = TERM_FUNCTIONS[term.name]
+            out[term.name] = (scale, lambda t, fn=fn: fn(t, r))
+    return out
 
 
 def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: float = 3.0) -> list[int]:
@@ -278,21 +308,12 @@ class RacingEnv(RacingTaskBase, VecEnv):
         wp.synchronize_device(self.sim.wp_device)  # the upload ran on Warp's stream; the kernels use torch's
 
         r = cfg.reward
-        self.terms = {
-            "progress": (r.w_prog, lambda t: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress)),
-            "gate": (r.w_gate, reward_gate),
-            "time": (r.w_time, reward_time),
-            "speed": (r.w_speed, lambda t: reward_speed(t, scale=r.speed_scale)),
-            "smooth": (r.w_smooth, reward_smooth),
-            "crash": (r.w_crash, reward_crash),
-            "entry": (r.w_entry, reward_entry),
-        }
-        self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
+        self.terms = weighted_terms(r)
         self.reward_program = load_reward_program(r.code) if r.code else None
         self._bind_kernels()
         self._done.fill_(True)  # every environment starts with a reset
         self._launch_reset()
-        names = list(self.terms) or ["none"]  # "none": every built-in weight is 0 (see _reward_terms)
+        names = list(self.terms) or ["none"]  # "none": every built-in scale is 0 (see _reward_terms)
         if self.reward_program is not None:  # numeric check on the start states; it also names the terms
             self._local.copy_(self._gate_frame(self.sim.pos, self.target))
             self._speed.copy_(self.sim.lin_vel.norm(dim=1))
@@ -301,7 +322,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         self._sums = buf(len(names) + 1)
         self._term_names = names
         self.episode_sums = {k: self._sums[:, j] for j, k in enumerate([*names, "death"])}
-        stat_names = [f"Episode_Reward/{k}" for k in self.episode_sums]
+        stat_names = [log_key(k) for k in self.episode_sums]
         stat_names += ["Episode/gates_passed", "Episode/death_rate"]
         stat_names += [f"Death/{c}" for c in self.CAUSES if c != "wrong_way" or cfg.termination.wrong_way]
         stat_names += ["Episode/length_s"]
@@ -454,7 +475,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         terms = self._reward_terms(self._transition())
         values = torch.stack([terms[k] for k in self._term_names], dim=1)  # the columns of _sums
         values = values.masked_fill(died[:, None], 0.0)
-        death = died.float() * self.cfg.reward.c_death
+        death = died.float() * self.cfg.reward.scales.death
         reward = torch.where(died, death, values.sum(dim=1))
         self._sums += torch.cat([values, death[:, None]], dim=1)
 

@@ -56,7 +56,7 @@ def _strict_json(text: str):
 # ---------------------------------------------------------------- non-finite numbers
 @pytest.mark.parametrize("number", ["NaN", "Infinity", "-Infinity", "1e400"])
 @pytest.mark.parametrize("where", [
-    '{"experiment": "racing", "overrides": {"env.reward.w_gate": %s}}',
+    '{"experiment": "racing", "overrides": {"env.reward.scales.gate": %s}}',
     '{"experiment": "racing", "seed": %s}',
     '{"experiment": "racing", "evaluation": {"num_envs": %s}}',
     '{"experiment": %s}',
@@ -66,8 +66,8 @@ def test_non_finite_numbers_are_a_readable_422(client, number, where):
     assert r.status_code == 422, r.text
     body = _strict_json(r.text)
     assert body["detail"] and all(isinstance(e["msg"], str) for e in body["detail"])
-    if "w_gate" in where:
-        assert "finite" in r.text and "env.reward.w_gate" in r.text
+    if "scales.gate" in where:
+        assert "finite" in r.text and "env.reward.scales.gate" in r.text
 
 
 def test_non_finite_trials_count_is_a_422(client):
@@ -97,7 +97,8 @@ def test_the_json_response_never_fails_on_non_finite_numbers(client, tmp_path):
     ({"experiment": "racing", "overrides": {"env.num_envs": True}}, "env.num_envs"),
     ({"experiment": "racing", "overrides": {"env.num_envs": "8"}}, "env.num_envs"),
     ({"experiment": "racing", "overrides": {"env.curriculum.midloop.enabled": 1}}, "env.curriculum.midloop.enabled"),
-    ({"experiment": "racing", "overrides": {"env.reward.w_gate": False}}, "env.reward.w_gate"),
+    ({"experiment": "racing", "overrides": {"env.reward.scales.gate": False}}, "env.reward.scales.gate"),
+    ({"experiment": "racing", "overrides": {"env.reward.w_gate": False}}, "env.reward.scales.gate"),
     ({"experiment": "racing", "overrides": {"env.track": 3}}, "env.track"),
 ])
 def test_booleans_and_strings_are_not_integers(client, body, field):
@@ -109,11 +110,34 @@ def test_booleans_and_strings_are_not_integers(client, body, field):
 def test_an_override_of_the_right_type_is_taken(client):
     r = client.post("/runs", json={"experiment": "racing", "seed": 3,
                                    "overrides": {**TINY, "env.curriculum.midloop.enabled": False,
-                                                 "env.reward.w_gate": 40}})
+                                                 "env.reward.scales.gate": 40}})
     assert r.status_code == 201, r.text
     run = r.json()
     assert run["seed"] == 3 and run["config"]["env"]["curriculum"]["midloop"]["enabled"] is False
-    assert run["config"]["env"]["reward"]["w_gate"] == 40.0
+    assert run["config"]["env"]["reward"]["scales"]["gate"] == 40.0
+    assert "Warning" not in r.headers
+
+
+def test_a_deprecated_override_key_is_read_as_its_new_key_with_a_warning_header(client):
+    r = client.post("/runs", json={"experiment": "racing",
+                                   "overrides": {**TINY, "env.reward.w_gate": 40, "env.reward.c_death": -50}})
+    assert r.status_code == 201, r.text
+    reward = r.json()["config"]["env"]["reward"]
+    assert reward["scales"]["gate"] == 40.0 and reward["scales"]["death"] == -50.0
+    assert "w_gate" not in reward and "c_death" not in reward
+    assert r.headers.get_list("warning") == [
+        '299 racelab "overrides: env.reward.w_gate is deprecated; read as env.reward.scales.gate (write that '
+        'instead)"',
+        '299 racelab "overrides: env.reward.c_death is deprecated; read as env.reward.scales.death (write that '
+        'instead)"',
+    ]
+
+
+def test_one_field_under_its_old_and_its_new_key_is_a_422_naming_both(client):
+    r = client.post("/runs", json={"experiment": "racing",
+                                   "overrides": {"env.reward.w_gate": 40, "env.reward.scales.gate": 41}})
+    assert r.status_code == 422, r.text
+    assert "env.reward.w_gate and env.reward.scales.gate both set env.reward.scales.gate" in r.text
 
 
 def test_an_integer_may_be_written_3_0_as_json_schema_allows(client):
@@ -200,7 +224,7 @@ def test_queue_quota_on_env_steps(make_client):
 # ---------------------------------------------------------------- size limit, authentication first
 def test_a_large_body_is_a_413(make_client):
     c = make_client(max_body_bytes=1000)
-    body = json.dumps({"experiment": "racing", "name": "x", "overrides": {"env.reward.w_gate": 1.0}}) + " " * 2000
+    body = json.dumps({"experiment": "racing", "name": "x", "overrides": {"env.reward.scales.gate": 1.0}}) + " " * 2000
     r = c.post("/runs", content=body, headers={"content-type": "application/json"})
     assert r.status_code == 413 and "RACELAB_API_MAX_BODY_BYTES" in r.json()["detail"]
 

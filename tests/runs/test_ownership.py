@@ -129,7 +129,7 @@ def _tiny_study(folder):
     path = folder / "tinyint.yaml"
     path.write_text(yaml.safe_dump({
         "name": "tinyint", "base": "experiments/racing.yaml", "sampler": "random", "trials": 1,
-        "space": {"env.reward.w_gate": {"low": 10.0, "high": 100.0}},
+        "space": {"env.reward.scales.gate": {"low": 10.0, "high": 100.0}},
         "evaluation": {"protocol": "flying", "num_envs": 2}, "presets": {"quick": {"overrides": TINY}},
     }))
     return path

@@ -169,7 +169,7 @@ def test_a_tiny_study_runs_to_the_end_across_two_ray_workers(tmp_path, ray_addre
     study_file.write_text(yaml.safe_dump({
         "name": "tiny-ray",
         "base": "experiments/racing.yaml",
-        "space": {"env.reward.w_gate": {"low": 10.0, "high": 100.0}},
+        "space": {"env.reward.scales.gate": {"low": 10.0, "high": 100.0}},
         "sampler": "random",
         "trials": 4,
         "evaluation": {"protocol": "flying", "num_envs": 1},

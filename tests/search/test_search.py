@@ -39,8 +39,8 @@ def test_objective_ranks_any_completed_laps_above_partial_progress():
 
 def test_bad_study_file_names_the_key(tmp_path):
     f = tmp_path / "s.yaml"
-    f.write_text(yaml.safe_dump({"name": "s", "space": {"env.reward.w_gate": {"low": 5, "high": 1}}}))
-    with pytest.raises(ConfigError, match="s.yaml: space.env.reward.w_gate"):
+    f.write_text(yaml.safe_dump({"name": "s", "space": {"env.reward.scales.gate": {"low": 5, "high": 1}}}))
+    with pytest.raises(ConfigError, match="s.yaml: space.env.reward.scales.gate"):
         load_study(str(f))
     with pytest.raises(ConfigError, match="unknown study 'nope'"):
         load_study("nope")
@@ -51,7 +51,7 @@ def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     study_file.write_text(yaml.safe_dump({
         "name": "tiny",
         "base": "experiments/racing.yaml",
-        "space": {"env.reward.w_gate": {"low": 10.0, "high": 100.0}, "env.reward.w_speed": {
+        "space": {"env.reward.scales.gate": {"low": 10.0, "high": 100.0}, "env.reward.scales.speed": {
             "low": 0.1, "high": 1.0, "optional": True}},
         "sampler": "random",
         "trials": 2,
@@ -75,5 +75,5 @@ def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     assert store.list(study="tiny")[1] == 3
     # The best configuration is a loadable experiment with the searched value and the base's budget.
     best = load_config(best_yaml)
-    assert best.env.reward.w_gate == pytest.approx(study.best_trial.params["env.reward.w_gate"])
+    assert best.env.reward.scales.gate == pytest.approx(study.best_trial.params["env.reward.scales.gate"])
     assert best.train.iterations == 1500 and best.env.num_envs == 4096

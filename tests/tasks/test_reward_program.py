@@ -90,9 +90,9 @@ def test_term_order_may_change_between_steps_names_may_not():
     assert torch.all(env.episode_sums["x"][alive] == 1.0) and torch.all(env.episode_sums["y"][alive] == 2.0)
 
 
-def test_all_builtin_weights_zero_gives_zero_reward():
+def test_all_builtin_scales_zero_gives_zero_reward():
     cfg = EnvConfig(num_envs=4)
-    cfg.reward.w_gate = cfg.reward.w_prog = cfg.reward.w_time = 0.0
+    cfg.reward.scales.gate = cfg.reward.scales.progress = cfg.reward.scales.time = 0.0
     env = RacingEnv(cfg, total_iterations=100)
     _, reward, dones, _ = env.step(torch.zeros(4, 4))
     assert torch.all(reward[~dones] == 0.0)

@@ -76,7 +76,7 @@ def test_a_config_without_stages_is_one_plain_stage():
 
 @pytest.mark.parametrize(("stage", "expected"), [
     ({"name": "b", "iterations": 2, "overrides": {"env.reward.w_gat": 3}},
-     ["train.stages.1 ('b')", "env.reward.w_gat: unknown key", "did you mean env.reward.w_gate"]),
+     ["train.stages.1 ('b')", "env.reward.w_gat: unknown key", "did you mean env.reward.scales.gate"]),
     ({"name": "b", "iterations": 0}, ["train.stages.1.iterations", "positive"]),
     ({"name": "b", "iterations": 2, "overrides": {"ppo.actor_hidden_dims": [64, 64]}},
      ["train.stages.1 ('b')", "ppo.actor_hidden_dims", "network shape"]),

@@ -115,11 +115,15 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
                          capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     assert "it     2/2" in out.stdout and "done: 2 iterations" in out.stdout
+    # The deprecated key of the time scale is read as its new key, with one warning line naming it.
+    assert ("warning: --set: env.reward.w_time is deprecated; read as env.reward.scales.time (write that "
+            "instead)\n") in out.stderr
     written = load_config(run / "config.yaml")
-    assert written.env.reward.w_time == -0.25 and written.ppo.update == "rsl_rl"
+    assert written.env.reward.scales.time == -0.25 and written.ppo.update == "rsl_rl"
+    assert "w_time" not in (run / "config.yaml").read_text()
     out = subprocess.run([*cmd, "train", "--config", str(cfg), "--set", "env.reward.w_tme=1"],
                          capture_output=True, text=True, timeout=600)
-    assert out.returncode != 0 and "env.reward.w_tme: unknown key" in out.stderr
+    assert out.returncode != 0 and "env.reward.w_tme: unknown key (did you mean env.reward.scales.time?)" in out.stderr
     # Settling by fork: a new run from the last checkpoint with a changed key; errors name what is missing.
     out = subprocess.run([*cmd, "train", "--fork", str(run), "--iterations", "3"], capture_output=True, text=True)
     assert out.returncode != 0 and "--fork needs a new --run-dir" in out.stderr
@@ -131,7 +135,7 @@ def test_cli_train_and_eval_end_to_end(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "forked" in out.stdout and "it     3/3" in out.stdout and "done: 3 iterations" in out.stdout
     settled = load_config(tmp_path / "settle" / "config.yaml")
-    assert settled.ppo.desired_kl == 0.005 and settled.env.reward.w_time == -0.25
+    assert settled.ppo.desired_kl == 0.005 and settled.env.reward.scales.time == -0.25
     out = subprocess.run([*cmd, "eval", str(run), "--json"], capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)

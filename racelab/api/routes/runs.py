@@ -8,14 +8,14 @@ import re
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query, status
+from fastapi import APIRouter, HTTPException, Query, Response, status
 from fastapi import Path as PathParam
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
 from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota, env_steps
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
-from racelab.config import ConfigError, load_config, resolve
+from racelab.config import ConfigError, load_config, rename_legacy_overrides, resolve
 from racelab.runs import STATUSES, Run
 from racelab.sim.track import available_tracks
 from racelab.train.recipe import StagePlan, plan_recipe, store_stages
@@ -68,10 +68,11 @@ def _check_type(key: str, value: Any, base: dict) -> None:
         raise unprocessable(["overrides", key], f"{key} expects {_kind(node)}, not {_kind(value)}")
 
 
-def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan]]:
+def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], list[str]]:
     """The experiment (or recipe) with the overrides applied; only known fields of the right type within their
     ranges, plus the API's own limits (track names only, bounded cost multipliers and budget:
-    racelab.api.limits), for every stage of a recipe; returns the configuration and its stages.
+    racelab.api.limits), for every stage of a recipe; returns the configuration, its stages and one message
+    per deprecated override key (read as its new key, racelab.config.canonical_key).
     """
     if body.recipe is not None:
         folder, name, field = settings.experiments_dir / "recipes", body.recipe, "recipe"
@@ -82,21 +83,25 @@ def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan]]:
         known = sorted(p.stem for p in folder.glob("*.yaml"))
         raise HTTPException(status_code=status.HTTP_404_NOT_FOUND,
                             detail=f"unknown {field} {name!r}; known: {', '.join(known)}")
-    for key, value in body.overrides.items():
+    try:
+        overrides, deprecations = rename_legacy_overrides(dict(body.overrides), where="overrides")
+    except ConfigError as exc:
+        raise unprocessable(["overrides"], str(exc)) from None
+    for key, value in overrides.items():
         if key == "env.reward.code":  # the API never runs code it received
             raise unprocessable(["overrides", key], "reward programs cannot be submitted through the API")
         if not re.fullmatch(r"[a-z_]+(\.[a-z0-9_]+){0,5}", key):
-            raise unprocessable(["overrides", key], "keys are dotted config field names, e.g. env.reward.w_gate")
+            raise unprocessable(["overrides", key], "keys are dotted config field names, e.g. env.reward.scales.gate")
         if isinstance(value, float) and not math.isfinite(value):
             raise unprocessable(["overrides", key], "must be a finite number")
     try:
         base = load_config(path)
         raw = base.model_dump(mode="json")
-        for key, value in body.overrides.items():
+        for key, value in overrides.items():
             _check_type(key, value, raw)
-        cfg = resolve(dict(body.overrides), base)
+        cfg = resolve(overrides, base)
     except ConfigError as exc:
-        key = next((k for k in body.overrides if k in str(exc)), None)
+        key = next((k for k in overrides if k in str(exc)), None)
         raise unprocessable(["overrides", *([key] if key else [])], str(exc)) from None
     if cfg.env.track not in available_tracks():
         raise unprocessable(["overrides", "env.track"], f"unknown track; available: {', '.join(available_tracks())}")
@@ -118,18 +123,21 @@ def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan]]:
             check_config(plan.config, settings)
         except LimitError as exc:
             raise unprocessable([field], f"stage {plan.name!r}: {exc.message}") from None
-    return cfg.model_dump(mode="json"), plans
+    return cfg.model_dump(mode="json"), plans, deprecations
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic,
              responses={**WRITE_ERRORS, **responses(404, 429)})
-def create_run(body: RunCreate, store: StoreDep, settings: SettingsDep, _: TokenDep) -> RunPublic:
+def create_run(body: RunCreate, response: Response, store: StoreDep, settings: SettingsDep,
+               _: TokenDep) -> RunPublic:
     """Queue a run; it starts when a worker claims it. A recipe queues one run per stage and answers with the
     first (its `children` lead to the others). 404: unknown experiment or recipe; 422: an override that is
     not a known field of the right type within its range and the API's limits; 429: the queue quota is
-    reached.
+    reached. An override under a deprecated key is read as its new key; a Warning header names both.
     """
-    config, plans = validated_config(body, settings)
+    config, plans, deprecations = validated_config(body, settings)
+    for message in deprecations:  # HTTP's Warning field (RFC 7234 §5.5), 299: a persistent warning
+        response.headers.append("Warning", f'299 racelab "{message}"')
     device = config["train"]["device"].split(":")[0]
     if body.recipe is not None:
         steps = sum(p.config.env.num_envs * (p.end_iteration - p.start_iteration) * p.config.ppo.num_steps_per_env
