@@ -11,10 +11,10 @@ import time
 from pathlib import Path
 
 from racelab.config import resolve
-from racelab.report.build import ABLATIONS
 from racelab.runs import FINAL, Run, RunStore, Worker
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
+from racelab.search.ablation_study import ablation_variants
 from racelab.search.study import apply_preset, base_config, check_device, load_study
 from racelab.sim.track import check_track
 
@@ -45,11 +45,11 @@ def ablation_runs(
     base = base_config(spec)
     existing, _ = store.list(study="ablations", limit=100000)
     wanted: dict[str, list[int]] = {}
-    for variant in ABLATIONS:
-        cfg = resolve({**variant["overrides"], **preset_overrides}, base)
+    for variant in ablation_variants():
+        cfg = resolve({**variant.overrides, **preset_overrides}, base)
         check_track(cfg)
         check_device(cfg.train.device, "train.device")
-        slug = variant["name"].replace(" ", "_")
+        slug = variant.name.replace(" ", "_")
         ids = []
         for seed in range(seeds):
             name = f"ablation-{slug}-{preset or 'default'}-s{seed}"
@@ -76,7 +76,7 @@ def ablation_runs(
                 owner=OWNER,
             )
             ids.append(run.id)
-        wanted[variant["name"]] = ids
+        wanted[variant.name] = ids
     all_ids = [i for ids in wanted.values() for i in ids]
     worker = Worker(store, slots=slots, workspace=workspace, name="report:ablations", owner=OWNER)
     labels = {i: f"{variant} s{k}" for variant, ids in wanted.items() for k, i in enumerate(ids)}

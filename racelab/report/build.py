@@ -19,48 +19,13 @@ from racelab import __version__
 from racelab.provenance import git_commit
 from racelab.report import plots
 from racelab.runs import Run, RunStore
+from racelab.search.ablation_study import ablation_variants
 
 _ENV = jinja2.Environment(
     loader=jinja2.FileSystemLoader(Path(__file__).parent / "templates"),
     autoescape=jinja2.select_autoescape(["html", "j2"]),
     undefined=jinja2.StrictUndefined,
 )
-
-#: The ablations of the seed paper (section II) and what it says of each (sections II and V).
-ABLATIONS: list[dict[str, Any]] = [
-    {"name": "baseline", "change": "the paper's final reward (table I)", "overrides": {}, "claim": None},
-    {
-        "name": "speed bonus",
-        "change": "w_speed = 1.0 (tanh(|v|/3))",
-        "overrides": {"env.reward.w_speed": 1.0},
-        "claim": "the speed bonus encouraged unproductive fast flight",
-    },
-    {
-        "name": "smoothness",
-        "change": "w_smooth = −0.1 (‖a_t − a_{t−1}‖²)",
-        "overrides": {"env.reward.w_smooth": -0.1},
-        "claim": "the smoothness penalty reduced the aggressive motions needed for the powerloop",
-    },
-    {
-        "name": "crash penalty",
-        "change": "w_crash = −1.0 per contact after 100 steps",
-        "overrides": {"env.reward.w_crash": -1.0},
-        "claim": "the crash penalty made the policy too conservative near gate edges",
-    },
-    {
-        "name": "entry half-plane",
-        "change": "w_entry = 20 (one-time, x_g > 0.15 m before gate 3)",
-        "overrides": {"env.reward.w_entry": 20.0},
-        "claim": "mid-loop resets were more effective than the entry bonus",
-    },
-    {
-        "name": "projection progress",
-        "change": "progress along the gate-to-gate segment (Song et al.)",
-        "overrides": {"env.reward.progress": "projection"},
-        "claim": "projection-based progress did not produce successful powerloop traversals",
-    },
-]
-
 
 def _fmt(v: float | None, spec: str = ".2f") -> str:
     return "—" if v is None else format(v, spec)
@@ -224,11 +189,11 @@ def _compare(variant: dict[str, Any], base: dict[str, Any]) -> str | None:
 def build_ablation_report(
     store: RunStore, runs_by_variant: dict[str, list[Run]], *, budget: str, out: Path, evaluation: dict[str, Any]
 ) -> Path:
-    """`reports/ablations.html` from finished runs of each variant."""
+    """`reports/ablations.html` from finished runs of each variant (experiments/studies/ablations.yaml)."""
     rows, curves_gates = [], {}
     best_run, best_key = None, None
-    for spec in ABLATIONS:
-        runs = [r for r in runs_by_variant.get(spec["name"], []) if r.status == "succeeded"]
+    for spec in ablation_variants():
+        runs = [r for r in runs_by_variant.get(spec.name, []) if r.status == "succeeded"]
         times = [r.three_lap_time_s for r in runs if r.three_lap_time_s is not None]
         succ = [r.success_rate for r in runs if r.success_rate is not None]
         gates = []
@@ -240,13 +205,13 @@ def build_ablation_report(
             key = ((r.success_rate or 0.0), (r.gates_passed or 0.0), -(r.three_lap_time_s or 1e9))
             if best_key is None or key > best_key:
                 best_run, best_key = r, key
-        curves_gates[spec["name"]] = [plots.read_metrics(r.run_dir) for r in runs]
+        curves_gates[spec.name] = [plots.read_metrics(r.run_dir) for r in runs]
         eval_gates = [r.gates_passed for r in runs if r.gates_passed is not None]
         rows.append(
             {
-                "name": spec["name"],
-                "change": spec["change"],
-                "claim": spec["claim"],
+                "name": spec.name,
+                "change": spec.change,
+                "claim": spec.claim,
                 "time_mean": _fmt(statistics.mean(times) if times else None),
                 "time_best": _fmt(min(times) if times else None),
                 "time_raw": min(times) if times else None,

@@ -11,8 +11,9 @@ import pytest
 import yaml
 
 from racelab.report.ablations import ablation_runs
-from racelab.report.build import ABLATIONS, build_ablation_report, build_study_report
+from racelab.report.build import build_ablation_report, build_study_report
 from racelab.runs import RunStore
+from racelab.search.ablation_study import ablation_variants
 
 TINY = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2,
         "train.save_interval": 1}
@@ -44,7 +45,7 @@ def test_ablation_report_from_recorded_runs(tmp_path):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     runs, evaluation = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", poll_s=0.2,
                                      overrides=TINY)
-    assert set(runs) == {a["name"] for a in ABLATIONS}
+    assert set(runs) == {a.name for a in ablation_variants()}
     assert all(r.status == "succeeded" for rs in runs.values() for r in rs)
     # A second call reuses the finished runs instead of training again.
     again, _ = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", poll_s=0.2, overrides=TINY)
@@ -52,8 +53,8 @@ def test_ablation_report_from_recorded_runs(tmp_path):
     out = build_ablation_report(store, runs, budget="preset quick (tiny test budget)", out=tmp_path / "r" / "a.html",
                                 evaluation=evaluation)
     html = out.read_text()
-    for a in ABLATIONS:
-        assert a["name"] in html
+    for a in ablation_variants():
+        assert a.name in html
     for rs in runs.values():
         assert f"run {rs[0].id}" in html
     assert "http://" not in html and "https://" not in html  # self-contained
@@ -67,7 +68,8 @@ def test_study_report(tmp_path):
     from racelab.search.study import load_study
 
     f = tmp_path / "tiny_study.yaml"
-    f.write_text(yaml.safe_dump({"name": "tiny_study", "space": {"env.reward.w_gate": {"low": 10.0, "high": 90.0}},
+    f.write_text(yaml.safe_dump({"name": "tiny_study",
+                                 "space": {"env.reward.scales.gate": {"low": 10.0, "high": 90.0}},
                                  "sampler": "random", "trials": 2, "evaluation": {"num_envs": 2},
                                  "presets": {"quick": {"overrides": TINY}}}))
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
@@ -81,7 +83,7 @@ def test_study_report(tmp_path):
     finally:
         del os.environ["RACELAB_STUDIES"]
     html = out.read_text()
-    assert "Optimisation history" in html and "Best trial" in html and "w_gate" in html
+    assert "Optimisation history" in html and "Best trial" in html and "scales.gate" in html
     dom = open_in_browser(out, tmp_path)
     assert "Study tiny_study" in dom
 

@@ -96,7 +96,7 @@ def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(t
     with pytest.raises(KeyboardInterrupt):
         ablations.ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=tiny)
     mine, total = store.list(owner=ablations.OWNER)
-    assert total == len(ablations.ABLATIONS) and len(sleeping_children) == 1
+    assert total == len(ablations.ablation_variants()) and len(sleeping_children) == 1
     assert all(r.status == "cancelled" and r.error.startswith(INTERRUPTED) for r in mine)
     assert store.get(other.id).status == "queued"
     assert f"cancelled {total} ablation run(s)" in capsys.readouterr().err
