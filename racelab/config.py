@@ -2,7 +2,9 @@
 
 `RaceConfig` is one experiment: the racing task (`env`), PPO (`ppo`) and the run (`train`). Defaults are
 the seed paper's final configuration (tables I, III, IV, V); `experiments/racing.yaml` writes it out.
-An unknown key or a bad value is an error naming the file, the key and what is allowed.
+An unknown key or a bad value is an error naming the file, the key and what is allowed. The reward's
+scales have one field per term of `racelab.tasks.reward_terms`; a renamed key (the reward weights'
+w_prog, c_death, ...) is read as its new one with a `DeprecatedKeyWarning` that names both.
 """
 
 from __future__ import annotations
@@ -516,7 +518,7 @@ def load_config(path: str | Path, overrides: dict[str, Any] | None = None) -> Ra
     A file may start from another: `base: racing.yaml` (a path relative to the file) takes that file's
     configuration and sets this file's keys over it, mapping by mapping (a list replaces the base's). A
     recipe on a base (this file sets train.stages) takes its length from its stages, not the base's
-    train.iterations.
+    train.iterations. A deprecated key in a file or an override is read as its new one, with a warning.
     """
     path = Path(path)
     raw = _read_yaml(path)
@@ -540,10 +542,11 @@ def _read_yaml(path: Path, seen: tuple[Path, ...] = ()) -> dict:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
     if not isinstance(raw, dict):
         raise ConfigError(f"{path}: expected a mapping at the top level")
-    reward = (raw.get("env") or {}).get("reward") if isinstance(raw.get("env"), dict) else None
+    env = raw.get("env")
+    reward = env.get("reward") if isinstance(env, dict) else None
     if isinstance(reward, dict):  # each file on its own, before a base's keys are merged in
         try:
-            raw["env"]["reward"], messages = rename_legacy_reward_keys(reward, where=str(path))
+            env["reward"], messages = rename_legacy_reward_keys(reward, where=str(path))
         except ValueError as exc:
             raise ConfigError(f"{path}: {exc}") from None
         _warn_deprecated(messages)
@@ -570,7 +573,8 @@ def _merge(base: dict, over: dict) -> dict:
 
 def apply_override(raw: dict, dotted: str, value: Any) -> None:
     """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way); a numeric part indexes a
-    list ("env.curriculum.stages.0.until"), which must then exist in `raw`.
+    list ("env.curriculum.stages.0.until"), which must then exist in `raw`. A deprecated key is set as its new
+    one (`canonical_key`), with a DeprecatedKeyWarning.
     """
     new = canonical_key(dotted)
     if new != dotted:

@@ -21,7 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-TERM_PREFIX = "Episode_Reward/"
+from racelab.tasks.reward_terms import LOG_PREFIX
+
+#: The per-episode metrics of the reward terms (the term registry's, reward programs' terms too).
+TERM_PREFIX = LOG_PREFIX
 GATES = "Episode/gates_passed"
 SLICES = 10
 
