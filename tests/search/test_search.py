@@ -6,10 +6,10 @@ import optuna
 import pytest
 import yaml
 
-from racelab.config import ConfigError, load_config
+from racelab.config import ConfigError, DeprecatedKeyWarning, load_config
 from racelab.runs import RunStore
 from racelab.search.runner import run_search
-from racelab.search.study import available_studies, load_study, objective_value
+from racelab.search.study import available_studies, load_study, objective_value, params_from_optuna
 
 TINY = {
     "env.num_envs": 4,
@@ -44,6 +44,22 @@ def test_bad_study_file_names_the_key(tmp_path):
         load_study(str(f))
     with pytest.raises(ConfigError, match="unknown study 'nope'"):
         load_study("nope")
+
+
+def test_a_study_file_with_older_keys_searches_their_new_keys(tmp_path):
+    f = tmp_path / "old.yaml"
+    f.write_text(yaml.safe_dump({"name": "old", "space": {"env.reward.w_gate": {"low": 10.0, "high": 90.0}},
+                                 "presets": {"quick": {"overrides": {"env.reward.c_death": -5.0}}}}))
+    with pytest.warns(DeprecatedKeyWarning) as caught:
+        spec, _ = load_study(str(f))
+    assert [str(w.message) for w in caught] == [
+        f"{f}: space: env.reward.w_gate is deprecated; read as env.reward.scales.gate (write that instead)",
+        f"{f}: presets.quick overrides: env.reward.c_death is deprecated; read as env.reward.scales.death (write "
+        "that instead)"]
+    assert list(spec.space) == ["env.reward.scales.gate"]
+    assert spec.presets["quick"].overrides == {"env.reward.scales.death": -5.0}
+    # trials stored under the older key (an earlier study file) are read under the new one
+    assert params_from_optuna(spec, {"env.reward.w_gate": 40.0}) == {"env.reward.scales.gate": 40.0}
 
 
 def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
