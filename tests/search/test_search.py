@@ -6,10 +6,10 @@ import optuna
 import pytest
 import yaml
 
-from racelab.config import ConfigError, load_config
+from racelab.config import ConfigError, DeprecatedKeyWarning, load_config
 from racelab.runs import RunStore
 from racelab.search.runner import run_search
-from racelab.search.study import available_studies, load_study, objective_value
+from racelab.search.study import available_studies, load_study, objective_value, params_from_optuna
 
 TINY = {
     "env.num_envs": 4,
@@ -39,11 +39,27 @@ def test_objective_ranks_any_completed_laps_above_partial_progress():
 
 def test_bad_study_file_names_the_key(tmp_path):
     f = tmp_path / "s.yaml"
-    f.write_text(yaml.safe_dump({"name": "s", "space": {"env.reward.w_gate": {"low": 5, "high": 1}}}))
-    with pytest.raises(ConfigError, match="s.yaml: space.env.reward.w_gate"):
+    f.write_text(yaml.safe_dump({"name": "s", "space": {"env.reward.scales.gate": {"low": 5, "high": 1}}}))
+    with pytest.raises(ConfigError, match="s.yaml: space.env.reward.scales.gate"):
         load_study(str(f))
     with pytest.raises(ConfigError, match="unknown study 'nope'"):
         load_study("nope")
+
+
+def test_a_study_file_with_older_keys_searches_their_new_keys(tmp_path):
+    f = tmp_path / "old.yaml"
+    f.write_text(yaml.safe_dump({"name": "old", "space": {"env.reward.w_gate": {"low": 10.0, "high": 90.0}},
+                                 "presets": {"quick": {"overrides": {"env.reward.c_death": -5.0}}}}))
+    with pytest.warns(DeprecatedKeyWarning) as caught:
+        spec, _ = load_study(str(f))
+    assert [str(w.message) for w in caught] == [
+        f"{f}: space: env.reward.w_gate is deprecated; read as env.reward.scales.gate (write that instead)",
+        f"{f}: presets.quick overrides: env.reward.c_death is deprecated; read as env.reward.scales.death (write "
+        "that instead)"]
+    assert list(spec.space) == ["env.reward.scales.gate"]
+    assert spec.presets["quick"].overrides == {"env.reward.scales.death": -5.0}
+    # trials stored under the older key (an earlier study file) are read under the new one
+    assert params_from_optuna(spec, {"env.reward.w_gate": 40.0}) == {"env.reward.scales.gate": 40.0}
 
 
 def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
@@ -51,7 +67,7 @@ def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     study_file.write_text(yaml.safe_dump({
         "name": "tiny",
         "base": "experiments/racing.yaml",
-        "space": {"env.reward.w_gate": {"low": 10.0, "high": 100.0}, "env.reward.w_speed": {
+        "space": {"env.reward.scales.gate": {"low": 10.0, "high": 100.0}, "env.reward.scales.speed": {
             "low": 0.1, "high": 1.0, "optional": True}},
         "sampler": "random",
         "trials": 2,
@@ -75,5 +91,5 @@ def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     assert store.list(study="tiny")[1] == 3
     # The best configuration is a loadable experiment with the searched value and the base's budget.
     best = load_config(best_yaml)
-    assert best.env.reward.w_gate == pytest.approx(study.best_trial.params["env.reward.w_gate"])
+    assert best.env.reward.scales.gate == pytest.approx(study.best_trial.params["env.reward.scales.gate"])
     assert best.train.iterations == 1500 and best.env.num_envs == 4096
