@@ -12,12 +12,14 @@ c_death on a failure step. Each term is a named function below; per-episode sums
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
 import warp as wp
 from tensordict import TensorDict
 
-from racelab.config import EnvConfig, RandomizationConfig
+from racelab.config import EnvConfig, RandomizationConfig, RewardConfig
 from racelab.sim import QuadSim
 from racelab.tasks import task_kernels
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
@@ -32,12 +34,15 @@ except ImportError:  # pragma: no cover - rsl-rl-lib is a dependency
 GATE_X = 0.1
 
 
-def reward_progress(t: StepTransition, *, clip_tight_pair: bool) -> torch.Tensor:
+def reward_progress(t: StepTransition, *, clip_tight_pair: bool | torch.Tensor) -> torch.Tensor:
     """r_prog = clamp(G(t) − G(t−1), −1, 1) (eq. 3); 0 on a gate-pass step (no double counting with the
-    gate bonus); negative increments clipped to 0 while flying the tight same-direction pair.
+    gate bonus); negative increments clipped to 0 while flying the tight same-direction pair
+    (`clip_tight_pair`: one flag, or one per environment, shape (num_envs,), bool).
     """
     r = t.progress_delta.clamp(-1.0, 1.0)
-    if clip_tight_pair:
+    if isinstance(clip_tight_pair, torch.Tensor):
+        r = torch.where(t.tight_pair & clip_tight_pair, r.clamp(min=0.0), r)
+    elif clip_tight_pair:
         r = torch.where(t.tight_pair, r.clamp(min=0.0), r)
     return torch.where(t.passed, torch.zeros_like(r), r)
 
@@ -52,8 +57,8 @@ def reward_time(t: StepTransition) -> torch.Tensor:
     return torch.ones_like(t.speed)
 
 
-def reward_speed(t: StepTransition, *, scale: float) -> torch.Tensor:
-    """Ablated speed bonus tanh(|v| / scale)."""
+def reward_speed(t: StepTransition, *, scale: float | torch.Tensor) -> torch.Tensor:
+    """Ablated speed bonus tanh(|v| / scale) (`scale` [m/s]: one, or one per environment)."""
     return torch.tanh(t.speed / scale)
 
 
@@ -88,32 +93,48 @@ def tight_pairs(positions: torch.Tensor, normals: torch.Tensor, max_distance: fl
     return out
 
 
-def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.Generator) -> None:
-    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place.
+def sample_env_params(sim: QuadSim, cfg: RandomizationConfig, generator: torch.Generator, *,
+                      envs: slice = slice(None)) -> None:
+    """Domain randomisation of seed table IV, per environment, written into `sim.params` in place (the
+    environments `envs`, by default all: a population randomises each member's slice with its own generator).
 
     The factors are drawn by `generator` on the CPU and then copied to the simulator's device: torch's CUDA
     generator draws other numbers than its CPU generator from the same seed, and the same seed must give
     the same vehicles on every device (a robust evaluation on the CPU reproduces the GPU's; the CUDA task
     kernels are tested against the CPU's). It runs once per environment set, so the copy costs nothing.
     """
-    n, dev = sim.num_envs, sim.device
+    n, dev = len(range(sim.num_envs)[envs]), sim.device
     v = sim.vehicle
 
     def factor(r) -> torch.Tensor:
         return (r.low + (r.high - r.low) * torch.rand(n, generator=generator)).to(dev)
 
     p = sim.params
-    p.thrust_to_weight.copy_(v.thrust_to_weight * factor(cfg.thrust_to_weight))
-    p.drag_coef[:, 0] = v.drag_coef[0] * (xy := factor(cfg.drag_xy))
-    p.drag_coef[:, 1] = v.drag_coef[1] * xy
-    p.drag_coef[:, 2] = v.drag_coef[2] * factor(cfg.drag_z)
+    p.thrust_to_weight[envs] = v.thrust_to_weight * factor(cfg.thrust_to_weight)
+    p.drag_coef[envs, 0] = v.drag_coef[0] * (xy := factor(cfg.drag_xy))
+    p.drag_coef[envs, 1] = v.drag_coef[1] * xy
+    p.drag_coef[envs, 2] = v.drag_coef[2] * factor(cfg.drag_z)
     kp_rp, ki_rp, kd_rp = factor(cfg.kp_roll_pitch), factor(cfg.ki_roll_pitch), factor(cfg.kd_roll_pitch)
     for axis in (0, 1):
-        p.kp[:, axis] = v.kp[axis] * kp_rp
-        p.ki[:, axis] = v.ki[axis] * ki_rp
-        p.kd[:, axis] = v.kd[axis] * kd_rp
-    p.kp[:, 2] = v.kp[2] * factor(cfg.kp_yaw)
-    p.ki[:, 2] = v.ki[2] * factor(cfg.ki_yaw)
+        p.kp[envs, axis] = v.kp[axis] * kp_rp
+        p.ki[envs, axis] = v.ki[axis] * ki_rp
+        p.kd[envs, axis] = v.kd[axis] * kd_rp
+    p.kp[envs, 2] = v.kp[2] * factor(cfg.kp_yaw)
+    p.ki[envs, 2] = v.ki[2] * factor(cfg.ki_yaw)
+
+
+def reward_terms(r: RewardConfig) -> dict[str, tuple[float, Callable[[StepTransition], torch.Tensor]]]:
+    """The built-in reward terms `r` switches on, by name: (weight, term function), in the order of eq. 1."""
+    terms = {
+        "progress": (r.w_prog, lambda t: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress)),
+        "gate": (r.w_gate, reward_gate),
+        "time": (r.w_time, reward_time),
+        "speed": (r.w_speed, lambda t: reward_speed(t, scale=r.speed_scale)),
+        "smooth": (r.w_smooth, reward_smooth),
+        "crash": (r.w_crash, reward_crash),
+        "entry": (r.w_entry, reward_entry),
+    }
+    return {k: v for k, v in terms.items() if v[0] != 0.0}
 
 
 class RacingTaskBase:
@@ -148,8 +169,7 @@ class RacingTaskBase:
         self.start_iteration = start_iteration
         self.race_starts_only = race_starts_only
         self.common_step_counter = 0
-        if cfg.randomization.enabled:
-            sample_env_params(self.sim, cfg.randomization, self.params_generator)
+        self._randomize()
 
         track = self.sim.track
         self.num_gates = track.num_gates
@@ -162,6 +182,11 @@ class RacingTaskBase:
         self.tight_second[pairs] = True
         self.loop_pair = pairs[0] if pairs else None  # the gate reached through a mid-loop reset
 
+    def _randomize(self) -> None:
+        """Domain randomisation of every environment from `params_generator` (when the config enables it)."""
+        if self.cfg.randomization.enabled:
+            sample_env_params(self.sim, self.cfg.randomization, self.params_generator)
+
     @property
     def iteration(self) -> int:
         """The training iteration this step belongs to (for ρ)."""
@@ -172,21 +197,26 @@ class RacingTaskBase:
         """ρ = k / K of seed section IV, in [0, 1]."""
         return min(1.0, self.iteration / max(1, self.total_iterations))
 
-    def curriculum_stage(self, rho: float | None = None) -> tuple[int, int, float]:
-        """(stage number from 1, unlocked gates U, p0) at ρ (default: now), seed table III."""
+    def curriculum_stage(self, rho: float | None = None, cfg: EnvConfig | None = None) -> tuple[int, int, float]:
+        """(stage number from 1, unlocked gates U, p0) at ρ (default: now), seed table III, of `cfg`'s
+        curriculum (default: this task's; a population member's own).
+        """
         rho = self.progress_ratio if rho is None else rho
-        stages = self.cfg.curriculum.stages
+        stages = (cfg or self.cfg).curriculum.stages
         for k, s in enumerate(stages):
             if rho < s.until:
                 return k + 1, min(s.unlocked, self.num_gates), s.p0
         s = stages[-1]
         return len(stages), min(s.unlocked, self.num_gates), s.p0
 
-    def midloop_share(self, rho: float | None = None) -> float:
-        """Share of resets given to the mid-loop branch at ρ: 0 until `start`, linear up to `fraction`."""
-        m = self.cfg.curriculum.midloop
+    def midloop_share(self, rho: float | None = None, cfg: EnvConfig | None = None) -> float:
+        """Share of resets given to the mid-loop branch at ρ: 0 until `start`, linear up to `fraction` (of
+        `cfg`'s curriculum, default this task's).
+        """
+        curriculum = (cfg or self.cfg).curriculum
+        m = curriculum.midloop
         rho = self.progress_ratio if rho is None else rho
-        if not (m.enabled and self.cfg.curriculum.enabled) or self.loop_pair is None or rho <= m.start:
+        if not (m.enabled and curriculum.enabled) or self.loop_pair is None or rho <= m.start:
             return 0.0
         if m.full_at <= m.start:
             return m.fraction
@@ -271,23 +301,14 @@ class RacingEnv(RacingTaskBase, VecEnv):
         self._progress_delta, self._speed, self._action_delta_sq = buf(), buf(), buf()
         self._local, self._causes = buf(3), buf(len(self.CAUSES))
         self._obs_buf, self._priv_buf = buf(36), buf(6)
-        self._knobs = torch.zeros(4, device=dev)  # unlocked, p0, mid-loop share, ϑ_max (see _set_knobs)
+        self._knobs = buf(4)  # per environment: unlocked, p0, mid-loop share, ϑ_max (see _set_knobs)
         self._knob_values: tuple[float, ...] | None = None
-        rng = np.random.default_rng(seed).integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
-        self._rng = wp.array(rng, dtype=wp.uint32, device=self.sim.wp_device)
+        self._rng = wp.array(self._initial_rng_states(seed), dtype=wp.uint32, device=self.sim.wp_device)
         wp.synchronize_device(self.sim.wp_device)  # the upload ran on Warp's stream; the kernels use torch's
 
         r = cfg.reward
-        self.terms = {
-            "progress": (r.w_prog, lambda t: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress)),
-            "gate": (r.w_gate, reward_gate),
-            "time": (r.w_time, reward_time),
-            "speed": (r.w_speed, lambda t: reward_speed(t, scale=r.speed_scale)),
-            "smooth": (r.w_smooth, reward_smooth),
-            "crash": (r.w_crash, reward_crash),
-            "entry": (r.w_entry, reward_entry),
-        }
-        self.terms = {k: v for k, v in self.terms.items() if v[0] != 0.0}
+        self.terms = self._make_terms()
+        self._death_cost: float | torch.Tensor = r.c_death  # per environment in a population
         self.reward_program = load_reward_program(r.code) if r.code else None
         self._bind_kernels()
         self._done.fill_(True)  # every environment starts with a reset
@@ -319,6 +340,14 @@ class RacingEnv(RacingTaskBase, VecEnv):
     def episode_length_buf(self, value: torch.Tensor) -> None:
         # rsl-rl assigns a new tensor (init_at_random_ep_len); the kernels hold views of this one.
         self._episode_length.copy_(value)
+
+    def _make_terms(self) -> dict[str, tuple[float | torch.Tensor, Callable[[StepTransition], torch.Tensor]]]:
+        """The built-in reward terms of the config: name → (weight, term function)."""
+        return reward_terms(self.cfg.reward)
+
+    def _initial_rng_states(self, seed: int) -> np.ndarray:
+        """The Warp RNG state of each environment at construction. Shape: (num_envs,), uint32."""
+        return np.random.default_rng(seed).integers(0, 2**32, self.num_envs, dtype=np.uint64).astype(np.uint32)
 
     def _bind_kernels(self) -> None:
         cfg, sim = self.cfg, self.sim
@@ -377,18 +406,21 @@ class RacingEnv(RacingTaskBase, VecEnv):
         )
 
     # ------------------------------------------------------------------ curriculum
+    def _curriculum_knobs(self, cfg: EnvConfig) -> tuple[float, float, float, float]:
+        """The reset parameters of `cfg`'s curriculum at the current ρ: (U, p0, mid-loop share, ϑ_max)."""
+        m = cfg.curriculum.midloop
+        if self.race_starts_only or not cfg.curriculum.enabled:
+            return (0.0, 1.0, 0.0, 0.0)  # U = 0: every reset is a race start
+        _, unlocked, p0 = self.curriculum_stage(cfg=cfg)
+        theta_max = m.theta_max_early if self.progress_ratio < m.theta_switch else m.theta_max
+        return (float(unlocked), p0, self.midloop_share(cfg=cfg), theta_max)
+
     def _set_knobs(self) -> None:
         """The curriculum's reset parameters at the current ρ, copied to the device when they change."""
-        m = self.cfg.curriculum.midloop
-        if self.race_starts_only or not self.cfg.curriculum.enabled:
-            values = (0.0, 1.0, 0.0, 0.0)  # U = 0: every reset is a race start
-        else:
-            _, unlocked, p0 = self.curriculum_stage()
-            theta_max = m.theta_max_early if self.progress_ratio < m.theta_switch else m.theta_max
-            values = (float(unlocked), p0, self.midloop_share(), theta_max)
+        values = self._curriculum_knobs(self.cfg)
         if values != self._knob_values:
             for k, v in enumerate(values):  # fills, not a host-to-device copy: no sync
-                self._knobs[k].fill_(v)
+                self._knobs[:, k].fill_(v)
             self._knob_values = values
 
     # ------------------------------------------------------------------ resets
@@ -454,7 +486,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         terms = self._reward_terms(self._transition())
         values = torch.stack([terms[k] for k in self._term_names], dim=1)  # the columns of _sums
         values = values.masked_fill(died[:, None], 0.0)
-        death = died.float() * self.cfg.reward.c_death
+        death = died.float() * self._death_cost
         reward = torch.where(died, death, values.sum(dim=1))
         self._sums += torch.cat([values, death[:, None]], dim=1)
 
@@ -464,8 +496,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         if not self.cfg.termination.wrong_way:
             stats[3] = self._causes[:, :-1]
         # where, not a product with the done mask: a non-finite value of a running episode must not leak in.
-        self._log_sum += torch.where(done[:, None], torch.cat(stats, dim=1), 0.0).sum(dim=0)
-        self._log_count += done.sum()
+        self._add_episode_stats(torch.where(done[:, None], torch.cat(stats, dim=1), 0.0), done)
         self._sums.masked_fill_(done[:, None], 0.0)
 
         # "gate_passed": the crossing test fired this step (before any reset), for lap timing.
@@ -476,6 +507,13 @@ class RacingEnv(RacingTaskBase, VecEnv):
         self._launch_reset()
         self._obs = self._observations()
         return self._obs, reward, dones, extras
+
+    def _add_episode_stats(self, ended: torch.Tensor, done: torch.Tensor) -> None:
+        """Add the statistics of the episodes that ended this step (rows of the others are 0) to the log's
+        sums. Shape of `ended`: (num_envs, statistics).
+        """
+        self._log_sum += ended.sum(dim=0)
+        self._log_count += done.sum()
 
     def _transition(self) -> StepTransition:
         """The last step as the reward terms see it (the kernel's outputs; more fields for programs).

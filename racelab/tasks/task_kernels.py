@@ -254,7 +254,8 @@ def task_step(
 def reset_and_observe(
     prm: TaskParams,
     rp: ResetParams,
-    knobs: wp.array(dtype=float),  # unlocked gates U (0: race starts only), p0, mid-loop share, ϑ_max
+    knobs: wp.array2d(dtype=float),  # (N, 4), per environment: unlocked gates U (0: race starts only), p0,
+    # mid-loop share, ϑ_max (a population's members each fill their own rows)
     gates: Gates,
     reset_mask: wp.array(dtype=wp.bool),
     rng: wp.array(dtype=wp.uint32),
@@ -278,15 +279,15 @@ def reset_and_observe(
     i = wp.tid()
     if reset_mask[i]:
         state = rng[i]
-        unlocked = int(knobs[0])
+        unlocked = int(knobs[i, 0])
         g = int(0)
         loop = False
         if unlocked > 0:
             other = 1 + wp.randi(state, 0, wp.max(1, unlocked - 1))  # U{1, …, max(1, U − 1)}
-            take_off = wp.randf(state) < knobs[1] or unlocked <= 1
+            take_off = wp.randf(state) < knobs[i, 1] or unlocked <= 1
             if not take_off:
                 g = other
-            loop = wp.randf(state) < knobs[2] and rp.loop_pair >= 0
+            loop = wp.randf(state) < knobs[i, 2] and rp.loop_pair >= 0
 
         # Gate start: 0.5–3.0 m behind gate g along its normal, lateral ±1 m, facing the gate. Gate 0 is a
         # race start on the ground; later gates start in the air at ± 0.3 m of the gate's height with
@@ -320,7 +321,7 @@ def reset_and_observe(
             j = rp.loop_pair
             k = (j - 1 + prm.num_gates) % prm.num_gates
             alpha = wp.randf(state)
-            theta = alpha * knobs[3]
+            theta = alpha * knobs[i, 3]
             r_j = gates.rot[j]
             n_axis = wp.vec3(r_j[0, 0], r_j[1, 0], r_j[2, 0])
             up = wp.vec3(0.0, 0.0, 1.0)

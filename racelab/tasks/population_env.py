@@ -1,0 +1,191 @@
+"""The racing task of a population: K members' environments as one `RacingEnv` of K·N environments.
+
+Member k owns the environment slice k·N:(k+1)·N. The simulator, the two task kernels and the reward
+arithmetic run once for all K·N environments; what differs between members lives in per-environment
+parameter arrays filled from each member's `EnvConfig`:
+
+- the reward weights and the torch-side term parameters (`reward.clip_tight_pair_progress`,
+  `reward.speed_scale`) and the death cost `c_death`, one value per environment;
+- the curriculum: the reset kernel reads its knobs (U, p0, mid-loop share, ϑ_max) per environment;
+- domain randomisation: each member's slice is drawn by its own CPU generator from its own ranges;
+- the Warp RNG state of each environment: member k's N states are the ones a lone `RacingEnv` of N
+  environments seeded with member k's seed starts from.
+
+So slice k steps exactly as a lone `RacingEnv(member_k, seed=seed_k)` would: the random streams depend on
+(seed, index within the member), never on k or K. The keys the kernels take as one constant for all
+environments (track, terminations, reset placement, the progress measure, ...) must be equal across the
+members; `racelab.train.population.members.check_members` checks that before anything is built.
+
+A term that some members switch off (weight 0) is a column of zeros in their slices: adding 0 to a sum is
+exact, so each member's reward is the sum of its own terms, as alone. Episode statistics are summed per
+member and logged under each member's own term names.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from racelab.config import EnvConfig
+from racelab.tasks.racing_env import (
+    RacingEnv,
+    reward_progress,
+    reward_speed,
+    reward_terms,
+    sample_env_params,
+)
+from racelab.tasks.transition import StepTransition
+
+
+def _merged_order(lists: Sequence[Sequence[str]]) -> list[str]:
+    """One order of all names that keeps each list's own order (each list is a subsequence of one order)."""
+    out: list[str] = []
+    for names in lists:
+        at = 0
+        for name in names:
+            if name in out:
+                at = out.index(name) + 1
+            else:
+                out.insert(at, name)
+                at += 1
+    return out
+
+
+class PopulationEnv(RacingEnv):
+    """K members' racing tasks in one set of K·N environments (see the module docstring).
+
+    Attributes:
+        members: Each member's environment configuration (its `num_envs` is N).
+        num_members: K.
+        envs_per_member: N; member k owns environments k·N:(k+1)·N.
+        member_term_names: Per member, the names of its reward terms (as a lone run names them).
+    """
+
+    def __init__(
+        self,
+        members: Sequence[EnvConfig],
+        *,
+        seeds: Sequence[int],
+        device: str = "cpu",
+        total_iterations: int = 1500,
+        num_steps_per_env: int = 24,
+        start_iteration: int = 0,
+    ) -> None:
+        """Build the K·N environments. `seeds`: each member's environment seed (a lone run's
+        `train.seed + start_iteration`).
+        """
+        if not members:
+            raise ValueError("a population needs at least one member")
+        if len(seeds) != len(members):
+            raise ValueError(f"{len(members)} members but {len(seeds)} seeds")
+        self.members = [m.model_copy(deep=True) for m in members]
+        self.num_members = len(self.members)
+        self.envs_per_member = self.members[0].num_envs
+        self._member_seeds = [int(s) for s in seeds]
+        shared = self.members[0].model_copy(deep=True)
+        shared.num_envs = self.num_members * self.envs_per_member
+        super().__init__(shared, device=device, seed=self._member_seeds[0], total_iterations=total_iterations,
+                         num_steps_per_env=num_steps_per_env, start_iteration=start_iteration)
+        k = self.num_members
+        self._death_cost = self._per_env([m.reward.c_death for m in self.members])
+        own = [list(reward_terms(m.reward)) or ["none"] for m in self.members]
+        if self.reward_program is not None:  # one program for all: its names are every member's
+            own = [list(self._term_names)] * k
+        self.member_term_names = own
+        stats = self._stat_names
+        # Per member: the columns of the statistics a lone run of it logs, in its order.
+        self._member_stats = [
+            [stats.index(f"Episode_Reward/{t}") for t in [*own[j], "death"]]
+            + [i for i, s in enumerate(stats) if not s.startswith("Episode_Reward/")]
+            for j in range(k)
+        ]
+        self._log_sum = torch.zeros(k, len(stats), device=self.device)
+        self._log_count = torch.zeros(k, device=self.device)
+
+    # ------------------------------------------------------------------ per member
+    def member_slice(self, k: int) -> slice:
+        """The environments of member k."""
+        n = self.envs_per_member
+        return slice(k * n, (k + 1) * n)
+
+    def _per_env(self, values: Sequence[float | bool], dtype=torch.float32) -> torch.Tensor:
+        """One value per member, repeated over its N environments. Shape: (K·N,)."""
+        return torch.tensor(list(values), dtype=dtype, device=self.device).repeat_interleave(self.envs_per_member)
+
+    def _randomize(self) -> None:
+        """Each member's slice from its own generator, seeded as a lone run's `params_generator`."""
+        self.params_generators = [torch.Generator().manual_seed(s) for s in self._member_seeds]
+        for k, (member, generator) in enumerate(zip(self.members, self.params_generators, strict=True)):
+            if member.randomization.enabled:
+                sample_env_params(self.sim, member.randomization, generator, envs=self.member_slice(k))
+
+    def _initial_rng_states(self, seed: int) -> np.ndarray:
+        n = self.envs_per_member
+        return np.concatenate([np.random.default_rng(s).integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)
+                               for s in self._member_seeds])
+
+    def _make_terms(self) -> dict[str, tuple[torch.Tensor, Callable[[StepTransition], torch.Tensor]]]:
+        """Every term some member uses, each weighted per environment (0 in the slices of the members
+        that switch it off), with the term parameters per environment.
+        """
+        own = [reward_terms(m.reward) for m in self.members]
+        names = _merged_order([list(t) or ["none"] for t in own])
+        rewards = [m.reward for m in self.members]
+        clip = self._per_env([r.clip_tight_pair_progress for r in rewards], dtype=torch.bool)
+        scale = self._per_env([r.speed_scale for r in rewards])
+        params: dict[str, Callable[[StepTransition], torch.Tensor]] = {
+            "progress": lambda t: reward_progress(t, clip_tight_pair=clip),
+            "speed": lambda t: reward_speed(t, scale=scale),
+            "none": lambda t: torch.zeros_like(t.speed),
+        }
+        terms = {}
+        for name in names:
+            weight = self._per_env([t[name][0] if name in t else 0.0 for t in own])
+            fn = params.get(name) or next(t[name][1] for t in own if name in t)
+            terms[name] = (weight, fn)
+        return terms
+
+    def _reward_terms(self, t: StepTransition) -> dict[str, torch.Tensor]:
+        if self.reward_program is not None:
+            return super()._reward_terms(t)
+        return {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
+
+    def _set_knobs(self) -> None:
+        """Each member's curriculum knobs into its rows, when any of them changes."""
+        values = tuple(self._curriculum_knobs(m) for m in self.members)
+        if values != self._knob_values:
+            for k, knobs in enumerate(values):
+                rows = self.member_slice(k)
+                for j, v in enumerate(knobs):
+                    self._knobs[rows, j].fill_(v)
+            self._knob_values = values
+
+    # ------------------------------------------------------------------ episode log
+    def _add_episode_stats(self, ended: torch.Tensor, done: torch.Tensor) -> None:
+        k, n = self.num_members, self.envs_per_member
+        self._log_sum += ended.view(k, n, -1).sum(dim=1)
+        self._log_count += done.view(k, n).sum(dim=1)
+
+    def _episode_log(self) -> list[dict[str, torch.Tensor | float]]:  # type: ignore[override]
+        """Per member, the log a lone run of it gives at the end of an iteration (its own term names)."""
+        counts = self._log_count.tolist()  # the one host sync of an iteration
+        means = self._log_sum / self._log_count.clamp(min=1.0)[:, None]
+        self._log_sum.zero_()
+        self._log_count.zero_()
+        rho = min(1.0, (self.iteration - 1) / max(1, self.total_iterations))
+        logs = []
+        for k, member in enumerate(self.members):
+            log: dict[str, torch.Tensor | float] = {}
+            if counts[k] > 0:
+                own = [*self.member_term_names[k], "death"]
+                names = [f"Episode_Reward/{t}" for t in own] + [s for s in self._stat_names
+                                                                 if not s.startswith("Episode_Reward/")]
+                log = {name: means[k, col] for name, col in zip(names, self._member_stats[k], strict=True)}
+            stage, _, _ = self.curriculum_stage(rho, cfg=member)
+            log["Curriculum/rho"] = rho
+            log["Curriculum/stage"] = float(stage)
+            log["Curriculum/midloop_share"] = self.midloop_share(rho, cfg=member)
+            logs.append(log)
+        return logs
