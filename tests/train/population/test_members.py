@@ -1,0 +1,64 @@
+"""The up-front check of a population's configurations, and its environment: slice k is a lone env."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from racelab.config import ConfigError
+from racelab.tasks import RacingEnv
+from racelab.tasks.population_env import PopulationEnv
+from racelab.train.population import check_members
+from tests.train.population.conftest import tiny_member
+
+
+@pytest.mark.parametrize(("key", "value", "named"), [
+    ("env.num_envs", 32, "env.num_envs"),
+    ("env.reward.sigma_d", 2.0, "env.reward.sigma_d"),
+    ("env.termination.z_max", 4.0, "env.termination"),
+    ("ppo.actor_hidden_dims", [64, 64], "ppo.actor_hidden_dims"),
+    ("ppo.num_mini_batches", 4, "ppo.num_mini_batches"),
+    ("train.iterations", 5, "train.iterations"),
+])
+def test_a_shared_key_that_differs_is_named_with_the_members(key, value, named):
+    members = [tiny_member("a", 0), tiny_member("b", 1), tiny_member("c", 2, **{key: value})]
+    with pytest.raises(ConfigError, match=rf"^{named} must be the same .*member 0 \(a\).*member 2 \(c\)") as err:
+        check_members(members)
+    assert "member 1" not in str(err.value)
+
+
+def test_per_member_knobs_pass_and_unsupported_settings_are_refused():
+    check_members([tiny_member("a", 0), tiny_member("b", 5, **{
+        "ppo.learning_rate": 1e-3, "ppo.gamma": 0.9, "env.reward.w_gate": 1.0, "env.curriculum.enabled": False,
+        "env.randomization.kp_yaw": {"low": 1.0, "high": 1.0}, "ppo.init_noise_std": 0.3})])
+    with pytest.raises(ConfigError, match="train.eval_interval: member 1 \\(b\\) sets 5; a population needs 0"):
+        check_members([tiny_member("a", 0), tiny_member("b", 0, **{"train.eval_interval": 5})])
+    with pytest.raises(ConfigError, match="distinct names"):
+        check_members([tiny_member("a", 0), tiny_member("a", 1)])
+
+
+def test_each_slice_of_the_population_env_steps_as_a_lone_env():
+    """Rewards, dones, observations and the curriculum's resets of member k equal those of a lone RacingEnv
+    with member k's config and seed, under the same actions."""
+    members = [tiny_member("a", 0), tiny_member("b", 1, **{
+        "env.reward.w_speed": 0.5, "env.reward.c_death": -10.0, "env.randomization.drag_xy": {"low": 1.5, "high": 2.0},
+        "env.curriculum.stages": [{"until": 1.0, "unlocked": 7, "p0": 0.0}]})]
+    seeds = [3, 4]
+    pop = PopulationEnv([m.env for m in members], seeds=seeds, total_iterations=2, num_steps_per_env=8)
+    alone = [RacingEnv(m.env, seed=s, total_iterations=2, num_steps_per_env=8)
+             for m, s in zip(members, seeds, strict=True)]
+    g = torch.Generator().manual_seed(0)
+    for step in range(16):
+        actions = [torch.rand(16, 4, generator=g) * 2 - 1 for _ in alone]
+        obs, rew, done, extras = pop.step(torch.cat(actions))
+        for k, env in enumerate(alone):
+            o, r, d, e = env.step(actions[k])
+            rows = pop.member_slice(k)
+            assert torch.equal(obs["policy"][rows], o["policy"]) and torch.equal(rew[rows], r)
+            assert torch.equal(done[rows], d) and torch.equal(pop.reset_kind[rows], env.reset_kind)
+            if (step + 1) % 8 == 0:
+                assert extras["log"][k].keys() == e["log"].keys()
+                for name, value in e["log"].items():
+                    assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
+    assert torch.equal(pop.sim.params.drag_coef[16:], alone[1].sim.params.drag_coef)
+    assert "speed" in pop.member_term_names[1] and "speed" not in pop.member_term_names[0]
