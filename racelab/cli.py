@@ -189,11 +189,16 @@ def train(
     set_: list[str] = typer.Option(
         None, "--set", help="Override a config key: KEY=VALUE, dotted key, YAML value (repeatable)."
     ),
+    population_config: Path = typer.Option(
+        None, "--population-config", help="Train the members of this population file together in one process "
+        "(one run each, one group; --set and the options apply to every member)."
+    ),
 ) -> None:
-    """Train a policy (or a recipe's stages) with PPO.
+    """Train a policy (or a recipe's stages, or a population's members) with PPO.
 
-    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another. Every stage is a run in the run
-    store; the folder keeps its checkpoints, metrics and TensorBoard logs.
+    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another, a population's members side by
+    side in one process. Every stage or member is a run in the run store; the folder keeps its
+    checkpoints and metrics.
     """
     from racelab.config import ConfigError
     from racelab.runs.foreground import Cancelled
@@ -205,6 +210,11 @@ def train(
     if (sets or options) and resume is not None:
         _fail("--set and the config options cannot change a training being resumed (its config.yaml is the "
               "run's record); --fork it into a new --run-dir instead")
+    if population_config is not None and (fork is not None or resume is not None):
+        _fail("--population-config starts a new population: --resume FOLDER goes on with one, without it")
+    if population_config is not None or (resume is not None and (resume / "population.json").is_file()):
+        _train_population(population_config, resume, {**options, **sets}, run_dir, db)
+        return
     for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
                         ("--critic-warmup-lr", critic_warmup_lr), ("--fork-std-scale", fork_std_scale)):
         if value is not None and fork is None:
@@ -239,6 +249,59 @@ def train(
         f"steps/s on {trained[-1].get('device_name')}); three laps {'—' if lap is None else f'{lap:.2f} s'}; "
         f"runs {', '.join(str(r.id) for r in runs)} in {store.url}; last in {last.run_dir}"
     )
+
+
+def _train_population(file: Path | None, resume: Path | None, overrides: dict, run_dir: Path | None,
+                      db: str | None) -> None:
+    """`platform train --population-config FILE` (or `--resume FOLDER` of one): queue the members as one
+    group, train them together in the foreground, evaluate each; one line per member at the end.
+    """
+    from racelab.config import ConfigError
+    from racelab.runs.foreground import Cancelled, read_recipe_file
+    from racelab.runs.population import (
+        perform_population_here,
+        read_population_file,
+        resume_population,
+        write_population_file,
+    )
+    from racelab.runs.store import FOREGROUND
+    from racelab.sim.track import check_track
+    from racelab.train.population.config import load_population
+
+    try:
+        if resume is not None:
+            folder = resume
+            store = _store(db or read_population_file(folder)["db"])
+            resume_population(store, folder)
+        else:
+            name, members = load_population(file, overrides)
+            check_track(members[0])
+            folder = run_dir or Path("runs") / name
+            if read_population_file(folder) is not None or read_recipe_file(folder) is not None:
+                raise FileExistsError(f"{folder} already holds a training; use --resume {folder} or another "
+                                      "--run-dir")
+            store = _store(db)
+            runs = store.create_population(
+                members=[{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed} for m in members],
+                experiment=str(file), device=members[0].train.device.split(":")[0],
+                owner=f"{FOREGROUND}{folder.resolve()}"[:200])
+            write_population_file(folder, store, name, runs)
+        runs = perform_population_here(store, folder, log=typer.echo)
+    except Cancelled as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        typer.echo(f"\ninterrupted: run `platform train --resume {folder}` to go on from every member's last "
+                   "checkpoint", err=True)
+        raise typer.Exit(130) from None
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+        _fail(str(exc))
+    for run in runs:
+        lap = run.three_lap_time_s
+        reason = ((run.error or "").strip().splitlines() or [""])[-1]
+        outcome = (f"three laps {'—' if lap is None else f'{lap:.2f} s'}, success {100 * (run.success_rate or 0):.0f} %"
+                   if run.status == "succeeded" else f"{run.status}: {reason}")
+        typer.echo(f"{run.name}: run {run.id}, {outcome}; {run.run_dir}")
+    typer.echo(f"done: population of {len(runs)} (group {runs[0].group_id}) in {store.url}; {folder}")
 
 
 def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | None, db: str | None, *,

@@ -163,6 +163,12 @@ class RunRow(Base):
     #: Where the run was performed: {"executor": "local" | "ray", "node": …, "node_id": …, "gpu_ids": […]} (the
     #: last attempt's). Added after the first release: older databases get the column on open.
     placement: Mapped[dict | None] = mapped_column(JSON, nullable=True)
+    #: The population a run was trained in (`racelab.train.population`): the id of the group's first member
+    #: run (it names itself), None for a run trained alone. A column of its own, not the recipe lineage of
+    #: parent_id/root_id: a recipe's stages follow each other (a stage waits for its parent, cancelling one
+    #: cancels the later ones), while a population's members train side by side and each succeeds or fails
+    #: on its own. Added after the first release: older databases get the column on open.
+    group_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
 
 
 @dataclass(frozen=True)
@@ -202,6 +208,7 @@ class Run:
     owner: str | None = None
     uid: str | None = None
     placement: dict | None = None
+    group_id: int | None = None
 
     @property
     def stage_name(self) -> str | None:
@@ -359,6 +366,38 @@ class RunStore:
                 runs.append(Run.of(row))
                 parent = row
         return runs
+
+    def create_population(self, *, members: list[dict], experiment: str = "", study: str | None = None,
+                          device: str = "cpu", git_commit: str = "", evaluation: dict | None = None,
+                          owner: str | None = None) -> list[Run]:
+        """Queue a population: one run per member (`members`: [{"name", "config", "seed"}, optional
+        "trial", "origin"]), all of one group whose id is the first member's run id.
+        """
+        if not members:
+            raise ValueError("a population needs at least one member")
+        git_commit = git_commit or _current_commit()
+        runs = []
+        with self.session() as s:
+            now = utcnow()
+            group: int | None = None
+            for m in members:
+                row = RunRow(name=m["name"], config=m["config"], seed=m["seed"], experiment=experiment, study=study,
+                             trial=m.get("trial"), device=device, git_commit=git_commit, status="queued",
+                             created_at=now, evaluation=evaluation, origin=m.get("origin"), owner=owner,
+                             uid=uuid.uuid4().hex, group_id=group)
+                s.add(row)
+                s.flush()
+                if group is None:
+                    group = row.group_id = row.id
+                    s.flush()
+                runs.append(Run.of(row))
+        return runs
+
+    def group_of(self, group_id: int) -> list[Run]:
+        """The member runs of the population `group_id`, in member order."""
+        with self.session() as s:
+            rows = s.scalars(select(RunRow).where(RunRow.group_id == group_id).order_by(RunRow.id)).all()
+            return [Run.of(r) for r in rows]
 
     def stages_of(self, root_id: int) -> list[Run]:
         """The runs of the recipe whose root is `root_id`, in stage order."""

@@ -288,7 +288,7 @@ def _free_path(parent: Path, name: str, uid: str, taken: set[Path]) -> Path:
 
 
 def _parse_row(record: dict[str, Any]) -> dict[str, Any]:
-    values = {k: record.get(k) for k in _COLUMNS if k in record and k not in ("id", "parent_id", "root_id")}
+    values = {k: record.get(k) for k in _COLUMNS if k in record and k not in ("id", "parent_id", "root_id", "group_id")}
     for k in _DATETIMES:
         if isinstance(values.get(k), str):
             values[k] = dt.datetime.fromisoformat(values[k])
@@ -363,6 +363,7 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 r = by_id[sid]
                 row.parent_id = ids.get(r["parent_id"]) if r.get("parent_id") is not None else None
                 row.root_id = ids.get(r["root_id"]) if r.get("root_id") is not None else None
+                row.group_id = ids.get(r["group_id"]) if r.get("group_id") is not None else None  # a population
             # A run imported before without the runs it goes on from (--no-with-lineage) gets its links now.
             for r in records:
                 if r["id"] in skipped and (r.get("parent_id") in rows or r.get("root_id") in rows):

@@ -237,13 +237,14 @@ def _export(actor, path: Path) -> None:
 
 def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Path], *, resume: bool = False,
                      label: str | None = None, log: Callable[[str], None] | None = None,
-                     on_iteration: Callable[[int, list[dict[str, Any]]], None] | None = None) -> list[dict[str, Any]]:
+                     on_iteration: Callable[[int, list[dict[str, Any]]], None] | None = None,
+                     on_failure: Callable[[int, str], None] | None = None) -> list[dict[str, Any]]:
     """Train the K `members` together, member k into `run_dirs[k]`; returns each member's summary (a lone
     run's train.json; a failed member's has "error" and "failed_at" instead of the final numbers).
 
     `resume`: go on from every member's last checkpoint. `label` starts every progress line; `log` prints
     them (default: stdout). `on_iteration(it, rows)`: called after each iteration with every member's
-    metrics row (empty for a failed member).
+    metrics row (empty for a failed member). `on_failure(k, reason)`: called when member k fails.
     """
     check_members(members)
     log = log or (lambda line: print(line, flush=True))
@@ -327,6 +328,8 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             result = updates[m.index]
             if result.error is not None:
                 _fail(m, it, result.error, ppo, log, prefix)
+                if on_failure is not None:
+                    on_failure(m.index, result.error)
                 continue
             rows[m.index] = _row(m, it, result, extras["log"][m.index], collect, learn, t * n)
             m.metrics.append(rows[m.index])
