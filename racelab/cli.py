@@ -87,6 +87,49 @@ def bench_sim(
         typer.echo(f"speed-up        {r.speedup:.1f}×")
 
 
+@bench_app.command("train")
+def bench_train(
+    population: int = typer.Option(4, min=1, help="Members K of the population (and single runs to compare)."),
+    envs: int = typer.Option(4096, min=1, help="Environments per member (and per single run)."),
+    iterations: int = typer.Option(3, min=1, help="Iterations timed per training, after the warm-up."),
+    warmup: int = typer.Option(1, min=0, help="Iterations left out first (compilation, graph capture)."),
+    budget: int = typer.Option(None, min=1, help="Full-budget iterations of a trial (default train.iterations)."),
+    device: str = typer.Option("cpu", help="cpu or cuda (cuda:N for a given GPU)."),
+    threads: int = typer.Option(None, min=1, help="torch CPU threads (default: torch's)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Time K members as one population against K single runs.
+
+    Full-budget trials per hour of a population of K members against K single runs trained one after
+    another, both measured in this process for a few iterations and extrapolated to the budget.
+    """
+    import torch
+
+    from racelab.train.population.bench import bench_population
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise typer.BadParameter("no CUDA device is visible to torch", param_hint="--device")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise typer.BadParameter(f"{device!r}: expected cpu, cuda or cuda:N", param_hint="--device")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    r = bench_population(population=population, envs=envs, iterations=iterations, device=device, warmup=warmup,
+                         budget=budget)
+    if as_json:
+        typer.echo(json.dumps(r))
+        return
+    pop, single = r["phase_s"]["population"], r["phase_s"]["single"]
+    typer.echo(f"device          {r['device']} ({r['device_name']}), commit {r['commit']}, {r['population']} × "
+               f"{r['envs']} envs, {r['iterations']} iterations timed, budget {r['budget_iterations']}")
+    typer.echo(f"population      {r['trials_per_hour']:10.2f} trials/h {r['steps_per_s']:12.0f} env steps/s   "
+               f"collect {pop['collect_s']:.3f} s  learn {pop['learn_s']:.3f} s per iteration")
+    typer.echo(f"single runs     {r['baseline_trials_per_hour']:10.2f} trials/h {r['baseline_steps_per_s']:12.0f} "
+               f"env steps/s   collect {single['collect_s']:.3f} s  learn {single['learn_s']:.3f} s per iteration")
+    typer.echo(f"speed-up        {r['speedup']:.2f}×")
+    if "gpu_memory_per_member_mb" in r:
+        typer.echo(f"GPU memory      {r['gpu_memory_per_member_mb']:.0f} MB per member")
+
+
 def _overrides(device: str | None, envs: int | None, iterations: int | None, seed: int | None) -> dict:
     out: dict = {}
     if device is not None:

@@ -145,7 +145,7 @@ class BatchedMLPModels:
         """The members' action distributions for the means `mean` (K, B, actions), as rsl-rl's
         `GaussianDistribution.update` builds them (torch broadcasts the std over the batch).
         """
-        return Normal(mean, self.std())
+        return Normal(mean, self.std(), validate_args=False)  # no host-side argument checks
 
 
 def sample(dist: Normal, generators: Sequence[torch.Generator]) -> torch.Tensor:

@@ -23,7 +23,8 @@ summation order when batched (the advantage normalisation over the whole rollout
 - CUDA: with `capture=True` on a CUDA device the mini-batch step (gather, forward, losses, backward,
   clipping, Adam) is captured once in a CUDA graph and replayed, as `GraphedPPO` does for a lone run:
   capturable Adam, tensor learning rates, the storage at fixed addresses, the indices copied into a
-  static buffer, nothing read back to the host inside the step. On the CPU the same step runs eagerly.
+  static buffer, the members' generators registered with the graph, nothing read back to the host inside
+  the step. On the CPU the same step runs eagerly; the CPU tests do not exercise the captured path.
 """
 
 from __future__ import annotations
@@ -239,7 +240,8 @@ class BatchedPPO:
         values = self.critic.forward(self.critic.inputs(batch["obs"]))  # (K, B, 1)
         entropy = dist.entropy().sum(dim=-1)
         with torch.no_grad():
-            kl = kl_divergence(Normal(batch["mu"], batch["sigma"]), Normal(dist.loc, dist.scale)).sum(dim=-1)
+            old = Normal(batch["mu"], batch["sigma"], validate_args=False)  # no host-side argument checks
+            kl = kl_divergence(old, Normal(dist.loc, dist.scale, validate_args=False)).sum(dim=-1)
             self._adapt_learning_rates(torch.mean(kl, dim=1))
 
         ratio = torch.exp(log_prob - torch.squeeze(batch["old_log_prob"], -1))
@@ -362,6 +364,8 @@ class BatchedPPO:
             main.wait_stream(self._stream)
             return
         graph = torch.cuda.CUDAGraph()
+        for generator in self.generators:  # the members' own generators advance inside the graph too
+            graph.register_generator_state(generator)
         self.optimizer.zero_grad(set_to_none=True)  # the captured backward allocates the gradients in its pool
         try:
             with torch.cuda.graph(graph, stream=self._stream):
