@@ -237,7 +237,7 @@ def train(
         "(one run each, one group; --set and the options apply to every member)."
     ),
 ) -> None:
-    """Train a policy (or a recipe's stages, or a population's members) with PPO.
+    """Train a policy, a recipe's stages or a population with PPO.
 
     Trains with rsl-rl-lib's PPO; a recipe's stages run one after another, a population's members side by
     side in one process. Every stage or member is a run in the run store; the folder keeps its
@@ -818,6 +818,10 @@ def search(
     address: str = typer.Option(None, help=_ADDRESS_HELP),
     cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
     gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
+    population: int = typer.Option(
+        None, min=1, help="Optuna studies: train K trials at a time as one population in this process, pruned "
+        "by successive halving (racelab/search/population_search.py)."
+    ),
 ) -> None:
     """Run or resume a study (Optuna, or a reward-code search).
 
@@ -837,6 +841,8 @@ def search(
         _check_device(device)
     try:
         kind = study_kind(find_study(study))
+        if kind == "reward_code" and population is not None:
+            raise typer.BadParameter("Optuna studies only", param_hint="--population")
         if kind == "reward_code":
             from racelab.search.code_search import load_code_study, run_code_search
 
@@ -854,6 +860,15 @@ def search(
         from racelab.search.runner import run_search
 
         spec, _ = load_study(study)
+        if population is not None:
+            if not embedded or options or slots != 1:
+                raise typer.BadParameter("a population trains here, in one process (no --no-worker, --executor "
+                                         "or --slots)", param_hint="--population")
+            from racelab.search.population_search import run_population_search
+
+            run_population_search(spec, store=_store(db), population=population, preset=preset, trials=trials,
+                                  device=device, output=output)
+            return
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
                    embedded_worker=embedded, output=output, executor=options)
     except (ConfigError, TrackError, ExecutorError) as exc:

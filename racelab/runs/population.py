@@ -29,6 +29,7 @@ from racelab.runs.foreground import Cancelled
 from racelab.runs.store import Run, RunStore
 
 POPULATION_FILE = "population.json"
+PRUNED = "cancelled: its trial was pruned"  # the error of a pruned member's run, as a search's pruned runs
 
 
 def member_dir(folder: Path, index: int, run: Run) -> Path:
@@ -79,14 +80,16 @@ class _Heartbeats(threading.Thread):
 
 
 def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float = 2.0,
-                            log: Callable[[str], None] | None = None) -> list[Run]:
+                            log: Callable[[str], None] | None = None,
+                            on_iteration: Callable[[int, list[dict]], list[int] | None] | None = None) -> list[Run]:
     """Train the queued members of the population in `folder` together, evaluate each, finish each run;
-    returns all member runs as they end. Members already succeeded or failed (with `failure.json`) are
-    not trained again.
+    returns all member runs as they end. Members already succeeded, failed (with `failure.json`) or
+    pruned are not trained again. `on_iteration(it, rows)` (rows of the members trained here, in order)
+    may return the indices (into those rows) of members to prune: their runs end cancelled, "pruned".
     """
     from racelab.train.evaluate import evaluate
     from racelab.train.population import train_population
-    from racelab.train.population.trainer import FAILURE_FILE
+    from racelab.train.population.trainer import FAILURE_FILE, PRUNED_FILE
     from racelab.train.trainer import latest_checkpoint
 
     record = read_population_file(folder)
@@ -113,7 +116,8 @@ def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float
         cfg.train.seed = int(runs[k].seed)
         members.append(cfg)
     member_dirs = [dirs[k] for k in todo]
-    resume = any(latest_checkpoint(d) is not None or (d / FAILURE_FILE).is_file() for d in member_dirs)
+    resume = any(latest_checkpoint(d) is not None or (d / FAILURE_FILE).is_file() or (d / PRUNED_FILE).is_file()
+                 for d in member_dirs)
     beat = _Heartbeats(store, {runs[k].id: dirs[k] for k in todo}, worker, heartbeat_s)
 
     def failed(j: int, reason: str) -> None:
@@ -124,12 +128,18 @@ def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float
 
     try:
         beat.start()
-        summaries = train_population(members, member_dirs, resume=resume, log=log, on_failure=failed)
+        summaries = train_population(members, member_dirs, resume=resume, log=log, on_failure=failed,
+                                     on_iteration=on_iteration)
         for j, summary in enumerate(summaries):
             run = runs[todo[j]]
             if "error" in summary:
                 if run.id in claimed:  # a member that had failed before this attempt
                     failed(j, summary["error"])
+                continue
+            if "pruned_at" in summary:
+                store.finish(run.id, worker, status="cancelled",
+                             error=f"{PRUNED} at iteration {summary['pruned_at'] + 1}")
+                claimed.pop(run.id, None)
                 continue
             ev = run.evaluation or {"protocol": "flying", "num_envs": 1}
             result = evaluate(dirs[todo[j]], protocol=ev.get("protocol", "flying"), num_envs=ev.get("num_envs"),
@@ -168,7 +178,7 @@ def resume_population(store: RunStore, folder: Path) -> list[Run]:
     """Queue again the members of `folder` that stopped without finishing (killed while running, handed
     back, cancelled, or failed other than by their own NaN); returns the member runs.
     """
-    from racelab.train.population.trainer import FAILURE_FILE
+    from racelab.train.population.trainer import FAILURE_FILE, PRUNED_FILE
 
     record = read_population_file(folder)
     if record is None:
@@ -178,8 +188,10 @@ def resume_population(store: RunStore, folder: Path) -> list[Run]:
         run = store.get(run_id)
         if run is None:
             raise FileNotFoundError(f"--resume: run {run_id} of {folder} is not in {store.url}")
-        own_failure = (Path(record["dirs"][str(run_id)]) / FAILURE_FILE).is_file()
-        if run.status in ("running", "cancelled") or (run.status == "failed" and not own_failure):
+        d = Path(record["dirs"][str(run_id)])
+        own_failure, pruned = (d / FAILURE_FILE).is_file(), (d / PRUNED_FILE).is_file()
+        if (run.status == "running" or (run.status == "cancelled" and not pruned)
+                or (run.status == "failed" and not own_failure)):
             store.retry(run_id)
         runs.append(store.get(run_id))
     return runs

@@ -17,9 +17,9 @@ summation order when batched (the advantage normalisation over the whole rollout
   SyncFreePPO lists them), each group's learning rate a view of the (K,) learning-rate tensor that the
   adaptive rule updates on the device. A fused Adam updates each element independently, so grouping the
   members changes none of their numbers.
-- A failed member (NaN observations or rewards, non-finite losses): `fail(k)` removes its group from the
-  optimiser and its loss from the sum; it stops learning and its rollout actions are zero from then on.
-  The other members go on unchanged.
+- A failed or pruned member (NaN observations or rewards, non-finite losses; a search's pruning):
+  `stop(k)` removes its group from the optimiser and its loss from the sum; it stops learning and its
+  rollout actions are zero from then on. The other members go on unchanged.
 - CUDA: with `capture=True` on a CUDA device the mini-batch step (gather, forward, losses, backward,
   clipping, Adam) is captured once in a CUDA graph and replayed, as `GraphedPPO` does for a lone run:
   capturable Adam, tensor learning rates, the storage at fixed addresses, the indices copied into a
@@ -320,8 +320,10 @@ class BatchedPPO:
                 captured.copy_(current)
                 module._buffers[name] = captured
 
-    def fail(self, k: int) -> None:
-        """Member k stops learning: its parameter group leaves the optimiser and its loss the sum."""
+    def stop(self, k: int) -> None:
+        """Member k stops learning (failed or pruned): its parameter group leaves the optimiser and its loss
+        the sum.
+        """
         if not self.active[k]:
             return
         self.active[k] = False

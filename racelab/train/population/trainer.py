@@ -18,8 +18,12 @@ trained alone with the same seed; tests/train/population checks losses, learning
 
 Failed members: a member whose rollout has NaN observations or rewards, or whose losses are not finite,
 fails alone. Its iteration is not logged or saved, `failure.json` in its run directory records the
-iteration and the reason (a lone run's error message), its slot stops learning (`BatchedPPO.fail`) and
+iteration and the reason (a lone run's error message), its slot stops learning (`BatchedPPO.stop`) and
 its environments go on with zero actions; the other members are not affected. Its last checkpoint stays.
+A pruned member (a search's successive halving, `on_iteration`) stops the same way, with `pruned.json`.
+Its slot is left idle rather than refilled: the members share one iteration counter, so a new trial in
+the slot would start its curriculum at the population's ρ instead of 0 and train fewer iterations; and
+an idle slot costs only its share of the batched rollout.
 
 Resume (after a kill -9): every member that has not failed goes on from its newest readable checkpoint;
 all of them must be at the same iteration (they save together), and each draws as a resumed lone run
@@ -54,6 +58,7 @@ from racelab.train.population.members import check_members
 from racelab.train.trainer import latest_checkpoint, runner_config
 
 FAILURE_FILE = "failure.json"
+PRUNED_FILE = "pruned.json"
 
 
 def member_models(cfg: RaceConfig, obs: TensorDict, device: str | torch.device):
@@ -142,7 +147,13 @@ class _Member:
     lengths: deque = field(default_factory=lambda: deque(maxlen=100))
     error: str | None = None
     failed_at: int | None = None
+    pruned_at: int | None = None
     last_row: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def stopped(self) -> bool:
+        """Failed or pruned: its slot no longer learns."""
+        return self.error is not None or self.pruned_at is not None
 
 
 class _EpisodeReturns:
@@ -186,7 +197,7 @@ def _start_iteration(run_dirs: Sequence[Path], resume: bool) -> tuple[int, dict[
                 raise FileExistsError(f"{d} already holds checkpoints; resume the population or use other "
                                       "run directories")
         return 0, {}, set()
-    failed = {k for k, d in enumerate(run_dirs) if (d / FAILURE_FILE).is_file()}
+    failed = {k for k, d in enumerate(run_dirs) if (d / FAILURE_FILE).is_file() or (d / PRUNED_FILE).is_file()}
     found: dict[int, Path] = {}
     for k, d in enumerate(run_dirs):
         if k in failed:
@@ -237,14 +248,16 @@ def _export(actor, path: Path) -> None:
 
 def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Path], *, resume: bool = False,
                      label: str | None = None, log: Callable[[str], None] | None = None,
-                     on_iteration: Callable[[int, list[dict[str, Any]]], None] | None = None,
+                     on_iteration: Callable[[int, list[dict[str, Any]]], list[int] | None] | None = None,
                      on_failure: Callable[[int, str], None] | None = None) -> list[dict[str, Any]]:
     """Train the K `members` together, member k into `run_dirs[k]`; returns each member's summary (a lone
     run's train.json; a failed member's has "error" and "failed_at" instead of the final numbers).
 
     `resume`: go on from every member's last checkpoint. `label` starts every progress line; `log` prints
     them (default: stdout). `on_iteration(it, rows)`: called after each iteration with every member's
-    metrics row (empty for a failed member). `on_failure(k, reason)`: called when member k fails.
+    metrics row (empty for a stopped member); it may return the indices of members to prune: they stop
+    learning from the next iteration on, keep their checkpoints and end with "pruned_at" in their summary
+    (and `pruned.json`). `on_failure(k, reason)`: called when member k fails.
     """
     check_members(members)
     log = log or (lambda line: print(line, flush=True))
@@ -270,7 +283,10 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             (d / "reward.py").write_text(cfg.env.reward.code)
         state.append(_Member(k, cfg, d, MetricsFile(d / "metrics.csv")))
     for k in failed_before:
-        state[k].error = json.loads((run_dirs[k] / FAILURE_FILE).read_text()).get("error", "failed")
+        if (run_dirs[k] / PRUNED_FILE).is_file():
+            state[k].pruned_at = int(json.loads((run_dirs[k] / PRUNED_FILE).read_text())["iteration"])
+        else:
+            state[k].error = json.loads((run_dirs[k] / FAILURE_FILE).read_text()).get("error", "failed")
 
     t, n = first.ppo.num_steps_per_env, first.env.num_envs
     env = PopulationEnv([m.env for m in members], seeds=[m.train.seed + start_iteration for m in members],
@@ -293,9 +309,9 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             state[k].env_steps = int(float(last["env_steps"] or 0))
         log(f"{prefix}resuming {state[k].run_dir} from {path.name} at iteration {start_iteration}")
     for k in failed_before:
-        ppo.fail(k)
-    if checkpoints or (not resume and first.train.random_episode_clock):
-        # rsl-rl's init_at_random_ep_len, one draw per member from its generator.
+        ppo.stop(k)
+    if checkpoints or first.train.random_episode_clock:
+        # rsl-rl's init_at_random_ep_len (a lone run's resume always draws it), one draw per member.
         env.episode_length_buf = torch.cat([
             torch.randint(0, int(env.max_episode_length), (n,), dtype=env.episode_length_buf.dtype,
                           generator=g, device=env.device) for g in generators])
@@ -321,7 +337,7 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             ppo.compute_returns(obs)
         updates = ppo.update()
         learn = time.time() - t1
-        live = [m for m in state if m.error is None]
+        live = [m for m in state if not m.stopped]
         episodes.flush(live)
         rows = [{} for _ in state]
         for m in live:
@@ -335,11 +351,13 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             m.metrics.append(rows[m.index])
             m.last_row = rows[m.index]
         for m in state:
-            if m.error is None and it % first.train.save_interval == 0:
+            if not m.stopped and it % first.train.save_interval == 0:
                 _save(m.run_dir / f"model_{it}.pt", actors[m.index], critics[m.index], ppo, m.index, it)
         log(_progress_line(prefix, it, total, state, collect + learn, t * n, started, start_iteration))
         if on_iteration is not None:
-            on_iteration(it, rows)
+            for k in on_iteration(it, rows) or ():
+                if not state[k].stopped:
+                    _prune(state[k], it, ppo, log, prefix)
     wall = time.time() - started
     remaining = total - start_iteration
     summaries = []
@@ -347,6 +365,9 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         if m.error is not None:
             summaries.append({"name": m.cfg.name, "error": m.error, "failed_at": m.failed_at,
                               "seed": m.cfg.train.seed})
+            continue
+        if m.pruned_at is not None:
+            summaries.append({"name": m.cfg.name, "pruned_at": m.pruned_at, "seed": m.cfg.train.seed})
             continue
         actor = actors[m.index]
         if remaining > 0:
@@ -374,10 +395,17 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
 
 def _fail(m: _Member, it: int, error: str, ppo: BatchedPPO, log: Callable[[str], None], prefix: str) -> None:
     m.error, m.failed_at = error, it
-    ppo.fail(m.index)
+    ppo.stop(m.index)
     (m.run_dir / FAILURE_FILE).write_text(json.dumps({"iteration": it, "error": error}, indent=2))
     log(f"{prefix}{m.cfg.name} failed at iteration {it + 1}: {error}")
     print(f"{prefix}{m.cfg.name}: {error}", file=sys.stderr, flush=True)
+
+
+def _prune(m: _Member, it: int, ppo: BatchedPPO, log: Callable[[str], None], prefix: str) -> None:
+    m.pruned_at = it
+    ppo.stop(m.index)
+    (m.run_dir / PRUNED_FILE).write_text(json.dumps({"iteration": it}, indent=2))
+    log(f"{prefix}{m.cfg.name} pruned after iteration {it + 1}")
 
 
 def _row(m: _Member, it: int, result: MemberUpdate, episode_log: dict, collect: float, learn: float,
@@ -404,13 +432,13 @@ def _row(m: _Member, it: int, result: MemberUpdate, episode_log: dict, collect: 
 def _progress_line(prefix: str, it: int, total: int, state: Sequence[_Member], seconds: float, steps: int,
                    started: float, first_it: int) -> str:
     """One line per iteration: throughput of the population, then each member's reward and gates."""
-    live = [m for m in state if m.error is None]
+    live = [m for m in state if not m.stopped]
     done = it + 1 - first_it
     eta = (time.time() - started) / done * (total - it - 1)
     parts = []
     for m in state:
-        if m.error is not None:
-            parts.append(f"{m.cfg.name} failed")
+        if m.stopped:
+            parts.append(f"{m.cfg.name} {'failed' if m.error is not None else 'pruned'}")
             continue
         reward, gates = m.last_row.get("mean_reward", ""), m.last_row.get("Episode/gates_passed", "")
         parts.append(f"{m.cfg.name} {'-' if reward == '' else format(reward, '.2f')}"

@@ -1,0 +1,164 @@
+"""`platform search --study NAME --population K`: an Optuna study whose trials train K at a time as one
+population (`racelab.train.population`) in this process.
+
+Each round asks Optuna for up to K trials (ask/tell), queues their runs (one per seed of a trial) as one
+population of the run store (one group, the study's name and the trial number on every run), trains them
+together, evaluates each run by the study's protocol and tells Optuna each trial's objective from its
+runs' results, as `platform search` does for runs trained one by one.
+
+Pruning is successive halving on the study's intermediate value (`intermediate_value` of the gates per
+episode, reported every iteration): Optuna's `SuccessiveHalvingPruner` (asynchronous successive halving,
+rungs at r·2^k iterations from r = `pruner_warmup` · train.iterations, the better half of the values seen
+at a rung going on), over every trial of the study, this round's and the earlier ones. A pruned trial's
+members stop learning at once, their runs end cancelled ("pruned") and the trial is told PRUNED. Its slot
+is left idle until the round ends rather than refilled with a new trial: the members share one iteration
+counter (the curriculum's ρ), so a trial started mid-round would train fewer iterations from a later
+curriculum stage; a new round starts every trial from iteration 0 instead. A study with `pruner: none`
+prunes nothing.
+
+An interrupted round hands its runs back to the queue; the trials it had asked stay RUNNING in Optuna
+and are not resumed by the next search (which asks new ones).
+"""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+from typing import Any
+
+import optuna
+
+from racelab.config import ConfigError, resolve
+from racelab.runs import RunStore
+from racelab.runs.population import PRUNED, perform_population_here, write_population_file
+from racelab.search.runner import _format_row, optuna_storage, study_owner
+from racelab.search.study import (
+    StudySpec,
+    apply_preset,
+    base_config,
+    check_device,
+    intermediate_value,
+    objective_value,
+    params_from_optuna,
+    suggest,
+    write_best_config,
+)
+from racelab.sim.track import check_track
+from racelab.train.population.members import check_members
+
+_DONE = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
+
+
+def make_population_study(spec: StudySpec, url: str, iterations: int) -> optuna.Study:
+    """The study of `spec` with the successive-halving pruner of a population search (the sampler as
+    `platform search` makes it).
+    """
+    sampler = (optuna.samplers.TPESampler(seed=spec.sampler_seed, n_startup_trials=max(2, spec.trials // 4))
+               if spec.sampler == "tpe" else optuna.samplers.RandomSampler(seed=spec.sampler_seed))
+    pruner = (optuna.pruners.SuccessiveHalvingPruner(min_resource=max(1, int(spec.pruner_warmup * iterations)),
+                                                     reduction_factor=2)
+              if spec.pruner != "none" else optuna.pruners.NopPruner())
+    return optuna.create_study(study_name=spec.name, storage=optuna_storage(url), direction="minimize",
+                               sampler=sampler, pruner=pruner, load_if_exists=True)
+
+
+def run_population_search(spec: StudySpec, *, store: RunStore, population: int, preset: str | None = None,
+                          trials: int | None = None, device: str | None = None, workspace: Path | None = None,
+                          output: Path | None = None) -> dict[str, Any]:
+    """Run the study until it has `trials` finished trials, `population` trials at a time; returns the
+    best trial as `racelab.search.runner.run_search` does. Training folders go to `workspace`
+    (default runs/populations/<study>-g<group>).
+    """
+    if population < 1:
+        raise ConfigError(f"--population must be at least 1 (got {population})")
+    spec, preset_overrides = apply_preset(spec, preset)
+    if trials is not None:
+        spec.trials = trials
+    if device is not None:
+        preset_overrides["train.device"] = device
+    base = base_config(spec)
+    resolved = resolve(preset_overrides, base)
+    check_track(resolved)
+    check_device(resolved.train.device, "train.device")
+    iterations = resolved.train.iterations
+    study = make_population_study(spec, store.url, iterations)
+    owner = study_owner(spec.name)
+    workspace = workspace or Path("runs") / "populations"
+    print(f"study {spec.name!r}: {spec.trials} trials × {spec.seeds_per_trial} seed(s), {population} trials per "
+          f"population, preset {preset or 'none'}, database {store.url}", flush=True)
+
+    def finished() -> int:
+        return len(study.get_trials(deepcopy=False, states=_DONE))
+
+    while finished() < spec.trials:
+        asked = []
+        for _ in range(min(population, spec.trials - finished())):
+            trial = study.ask()
+            asked.append((trial, suggest(trial, spec)))
+        members, owners = [], []  # owners[j]: the trial of member j
+        for trial, params in asked:
+            cfg = resolve({**params, **preset_overrides}, base)
+            for s in range(spec.seeds_per_trial):
+                member = resolve({"name": f"{spec.name}-t{trial.number}-s{s}", "train.seed": s}, cfg)
+                members.append(member)
+                owners.append(trial)
+        try:
+            check_members(members)
+        except ConfigError as exc:
+            for trial, _ in asked:
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            raise ConfigError(f"study {spec.name}: its trials cannot train as one population: {exc}") from None
+        runs = store.create_population(
+            members=[{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed,
+                      "trial": t.number} for m, t in zip(members, owners, strict=True)],
+            experiment=spec.base, study=spec.name, device=resolved.train.device.split(":")[0],
+            evaluation=spec.evaluation.model_dump(), owner=owner)
+        folder = workspace / f"{spec.name}-g{runs[0].group_id}"
+        write_population_file(folder, store, folder.name, runs)
+        print(f"population {folder.name}: trials {', '.join(str(t.number) for t, _ in asked)} "
+              f"(runs {runs[0].id}–{runs[-1].id})", flush=True)
+        pruned: set[int] = set()
+
+        def on_iteration(it: int, rows: list[dict], asked=asked, owners=owners, pruned=pruned) -> list[int]:
+            """Report each live trial's gates per episode at this iteration; prune by successive halving."""
+            stop = []
+            for trial, _ in asked:
+                if trial.number in pruned:
+                    continue
+                mine = [j for j, t in enumerate(owners) if t is trial]
+                gates = [rows[j]["Episode/gates_passed"] for j in mine if rows[j].get("Episode/gates_passed")
+                         not in (None, "")]
+                if len(gates) < len(mine):
+                    continue  # a member without ended episodes this iteration (or failed): nothing to report
+                trial.report(intermediate_value(statistics.mean(gates)), it)
+                if it + 1 < iterations and trial.should_prune():  # after the last iteration: evaluate instead
+                    pruned.add(trial.number)
+                    stop.extend(mine)
+            return stop
+
+        done = perform_population_here(store, folder, log=lambda _line: None, on_iteration=on_iteration)
+        for trial, params in asked:
+            mine = [r for r in done if r.trial == trial.number]
+            if trial.number in pruned or any((r.error or "").startswith(PRUNED) for r in mine):
+                study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+                print(_format_row(trial.number, "pruned", None, mine, params), flush=True)
+            elif all(r.status == "succeeded" and r.results for r in mine):
+                value = objective_value([r.results for r in mine])
+                study.tell(trial, values=value)
+                print(_format_row(trial.number, "complete", value, mine, params), flush=True)
+            else:
+                study.tell(trial, state=optuna.trial.TrialState.FAIL)
+                errors = [((r.error or "").strip().splitlines() or [""])[-1] for r in mine if r.status != "succeeded"]
+                print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)
+
+    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+    if not complete:
+        print("no trial completed", flush=True)
+        return {"study": spec.name, "best": None}
+    best = study.best_trial
+    params = params_from_optuna(spec, best.params)
+    out = output or Path("experiments") / "generated" / f"{spec.name}_best.yaml"
+    write_best_config(spec, params, out)
+    print(f"best: trial {best.number}, objective {best.value:.2f}; configuration written to {out}", flush=True)
+    return {"study": spec.name, "best": {"trial": best.number, "value": best.value, "params": params,
+                                         "config": str(out)}}

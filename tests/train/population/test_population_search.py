@@ -1,0 +1,68 @@
+"""`platform search --study NAME --population K` at K = 3 on a tiny budget (CPU): Optuna's trials train as one
+population of the store, pruned by successive halving on the intermediate value, told their results."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import optuna
+
+from racelab.runs.store import RunStore
+from racelab.search.population_search import run_population_search
+from racelab.search.study import load_study
+
+RACING = Path(__file__).resolve().parents[3] / "experiments" / "racing.yaml"
+# 0.2 s episodes from gate starts and take-offs in the searched share p0: every iteration ends episodes,
+# and the trials' gates per episode (the intermediate value) differ from the first rung on.
+BASE = f"""base: {RACING}
+env:
+  num_envs: 64
+  termination: {{episode_length_s: 0.2}}
+  curriculum:
+    stages: [{{until: 1.0, unlocked: 7, p0: 0.5}}]
+    midloop: {{enabled: false}}
+ppo: {{num_steps_per_env: 8, num_mini_batches: 2}}
+train: {{iterations: 4, save_interval: 2}}
+"""
+STUDY = """name: tiny_population
+base: {base}
+space:
+  env.reward.w_gate: {{low: 10.0, high: 60.0}}
+  env.curriculum.stages.0.p0: {{low: 0.0, high: 1.0}}
+sampler: random
+pruner: median
+pruner_warmup: 0.25
+trials: 3
+evaluation: {{protocol: flying, num_envs: 1}}
+"""
+
+
+def test_a_population_search_asks_trains_prunes_and_tells_three_trials_at_once(tmp_path, one_thread, capsys):
+    (tmp_path / "base.yaml").write_text(BASE)
+    path = tmp_path / "tiny_population.yaml"
+    path.write_text(STUDY.format(base=tmp_path / "base.yaml"))
+    spec, _ = load_study(str(path))
+    store = RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
+    best = run_population_search(spec, store=store, population=3, workspace=tmp_path / "ws",
+                                 output=tmp_path / "best.yaml")
+    study = optuna.load_study(study_name="tiny_population", storage=store.url)
+    states = [t.state for t in study.trials]
+    assert len(states) == 3 and set(states) <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}
+    assert optuna.trial.TrialState.COMPLETE in states  # successive halving always lets the best go on
+    assert optuna.trial.TrialState.PRUNED in states  # and stops the worse half at a rung
+    assert all(t.intermediate_values for t in study.trials)  # reported every iteration with ended episodes
+    runs, total = store.list(study="tiny_population")
+    assert total == 3 and {r.group_id for r in runs} == {min(r.id for r in runs)}
+    assert sorted(r.trial for r in runs) == [0, 1, 2]
+    for t in study.trials:
+        run = next(r for r in runs if r.trial == t.number)
+        if t.state == optuna.trial.TrialState.PRUNED:
+            assert run.status == "cancelled" and run.error.startswith("cancelled: its trial was pruned")
+            pruned_at = max(t.intermediate_values)  # it stopped learning there: no later checkpoint
+            assert (Path(run.run_dir) / "pruned.json").is_file() and not (Path(run.run_dir) / "model_3.pt").exists()
+            assert pruned_at < 3
+        else:
+            assert run.status == "succeeded" and t.value is not None and "three_lap_time_s" in run.results
+            assert run.config["env"]["reward"]["w_gate"] == t.params["env.reward.w_gate"]
+    assert best["best"]["trial"] in [t.number for t in study.trials] and (tmp_path / "best.yaml").is_file()
+    assert "population tiny_population-g" in capsys.readouterr().out
