@@ -12,6 +12,8 @@ import json
 import pytest
 import torch
 
+from racelab.config import load_config
+from racelab.train.evaluate import checkpoint_actor
 from racelab.train.population import train_population
 from racelab.train.population.batched_ppo import NAN_REWARDS
 from racelab.train.trainer import train
@@ -86,8 +88,10 @@ def test_a_member_equals_its_config_trained_alone(runs, name):
     assert float(a["param_groups"][0]["lr"]) == pytest.approx(float(b["param_groups"][0]["lr"]), rel=1e-6)
     for i, state in b["state"].items():
         torch.testing.assert_close(a["state"][i]["exp_avg_sq"], state["exp_avg_sq"], rtol=1e-5, atol=1e-9)
+    # The member's last checkpoint is what `platform eval RUN/model_<k>.pt` flies: its exported policy.
     exported = torch.jit.load(str(pop / "policy.pt"))
-    assert exported(torch.zeros(2, 36)).shape == (2, 4)
+    obs = torch.randn(8, 36, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(checkpoint_actor(pop / "model_2.pt", load_config(pop / "config.yaml"))(obs), exported(obs))
     assert json.loads((pop / "train.json").read_text())["population"]["members"] == len(MEMBERS)
 
 
