@@ -4,8 +4,9 @@ Member k owns the environment slice k·N:(k+1)·N. The simulator, the two task k
 arithmetic run once for all K·N environments; what differs between members lives in per-environment
 parameter arrays filled from each member's `EnvConfig`:
 
-- the reward weights and the torch-side term parameters (`reward.clip_tight_pair_progress`,
-  `reward.speed_scale`) and the death cost `c_death`, one value per environment;
+- the reward weights, the term parameters (`reward.progress`, `sigma_d`, `entry_threshold`, read by the
+  task kernels per environment; `clip_tight_pair_progress`, `speed_scale` on the torch side) and the
+  death cost `c_death`, one value per environment;
 - the curriculum: the reset kernel reads its knobs (U, p0, mid-loop share, ϑ_max) per environment;
 - domain randomisation: each member's slice is drawn by its own CPU generator from its own ranges;
 - the Warp RNG state of each environment: member k's N states are the ones a lone `RacingEnv` of N
@@ -16,9 +17,10 @@ So slice k steps exactly as a lone `RacingEnv(member_k, seed=seed_k)` would: the
 environments (track, terminations, reset placement, the progress measure, ...) must be equal across the
 members; `racelab.train.population.members.check_members` checks that before anything is built.
 
-A term that some members switch off (weight 0) is a column of zeros in their slices: adding 0 to a sum is
-exact, so each member's reward is the sum of its own terms, as alone. Episode statistics are summed per
-member and logged under each member's own term names.
+A term that some members switch off (weight 0) is a column of zeros in their slices. Each member's reward
+is summed over its own terms only (members with the same terms together): torch sums five or more
+columns pairwise, so a sum that included another member's zero columns would round differently from the
+lone run's. Episode statistics are summed per member and logged under each member's own term names.
 """
 
 from __future__ import annotations
@@ -103,6 +105,17 @@ class PopulationEnv(RacingEnv):
         ]
         self._log_sum = torch.zeros(k, len(stats), device=self.device)
         self._log_count = torch.zeros(k, device=self.device)
+        # Members with the same terms, summed together: (environment rows, term columns) per term set.
+        columns = list(self._term_names)
+        by_terms: dict[tuple[str, ...], list[int]] = {}
+        for j, names in enumerate(own):
+            by_terms.setdefault(tuple(names), []).append(j)
+        self._reward_groups = [
+            (torch.cat([torch.arange(j * self.envs_per_member, (j + 1) * self.envs_per_member) for j in js]).to(
+                self.device), torch.tensor([columns.index(t) for t in names], device=self.device))
+            for names, js in by_terms.items()
+        ]
+        self._all_terms_shared = len(by_terms) == 1 and list(next(iter(by_terms))) == columns
 
     # ------------------------------------------------------------------ per member
     def member_slice(self, k: int) -> slice:
@@ -120,6 +133,12 @@ class PopulationEnv(RacingEnv):
         for k, (member, generator) in enumerate(zip(self.members, self.params_generators, strict=True)):
             if member.randomization.enabled:
                 sample_env_params(self.sim, member.randomization, generator, envs=self.member_slice(k))
+
+    def _term_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Each member's progress measure (global or projection, σ_d) and entry threshold in its rows."""
+        rewards = [m.reward for m in self.members]
+        return (self._per_env([int(r.progress == "projection") for r in rewards], dtype=torch.int32),
+                self._per_env([r.sigma_d for r in rewards]), self._per_env([r.entry_threshold for r in rewards]))
 
     def _initial_rng_states(self, seed: int) -> np.ndarray:
         n = self.envs_per_member
@@ -151,6 +170,15 @@ class PopulationEnv(RacingEnv):
         if self.reward_program is not None:
             return super()._reward_terms(t)
         return {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
+
+    def _total_reward(self, values: torch.Tensor) -> torch.Tensor:
+        """Each member's sum over its own terms (see the module docstring). Shape: (K·N, terms) → (K·N,)."""
+        if self._all_terms_shared:
+            return values.sum(dim=1)
+        total = torch.empty(values.shape[0], device=values.device, dtype=values.dtype)
+        for rows, cols in self._reward_groups:
+            total[rows] = values[rows][:, cols].sum(dim=1)
+        return total
 
     def _set_knobs(self) -> None:
         """Each member's curriculum knobs into its rows, when any of them changes."""

@@ -345,27 +345,31 @@ class RacingEnv(RacingTaskBase, VecEnv):
         """The built-in reward terms of the config: name → (weight, term function)."""
         return reward_terms(self.cfg.reward)
 
+    def _term_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The task kernels' per-environment term parameters: (projection progress 0/1 int32, σ_d [m], entry
+        threshold [m]), each of shape (num_envs,).
+        """
+        r, n, dev = self.cfg.reward, self.num_envs, self.device
+        return (torch.full((n,), int(r.progress == "projection"), dtype=torch.int32, device=dev),
+                torch.full((n,), r.sigma_d, device=dev), torch.full((n,), r.entry_threshold, device=dev))
+
     def _initial_rng_states(self, seed: int) -> np.ndarray:
         """The Warp RNG state of each environment at construction. Shape: (num_envs,), uint32."""
         return np.random.default_rng(seed).integers(0, 2**32, self.num_envs, dtype=np.uint64).astype(np.uint32)
 
     def _bind_kernels(self) -> None:
         cfg, sim = self.cfg, self.sim
-        t, r, rc, m = cfg.termination, cfg.reward, cfg.resets, cfg.curriculum.midloop
+        t, rc, m = cfg.termination, cfg.resets, cfg.curriculum.midloop
         prm = task_kernels.TaskParams()
         prm.num_gates = self.num_gates
         prm.gate_x = GATE_X
         prm.half_opening = 0.5
-        prm.entry_threshold = r.entry_threshold
         prm.crash_warmup = t.crash_warmup_steps
         prm.crash_threshold = t.crash_threshold
         prm.z_max, prm.z_min, prm.z_min_after_s = t.z_max, t.z_min, t.z_min_after_s
         prm.dt = self.dt
         prm.max_episode_length = self.max_episode_length
         prm.wrong_way = int(t.wrong_way)
-        prm.projection = int(r.progress == "projection")
-        prm.sigma_d = r.sigma_d
-        prm.clip_tight_pair = int(r.clip_tight_pair_progress)
         rp = task_kernels.ResetParams()
         rp.dist_low, rp.dist_high = rc.distance
         rp.lateral, rp.height_noise = rc.lateral, rc.height_noise
@@ -380,6 +384,10 @@ class RacingEnv(RacingTaskBase, VecEnv):
         def w(x: torch.Tensor, dtype=None):
             return wp.from_torch(x, dtype=dtype) if dtype is not None else wp.from_torch(x)
 
+        self._projection, self._sigma_d, self._entry_threshold = self._term_params()
+        terms = task_kernels.TermParams()
+        terms.projection, terms.sigma_d = w(self._projection), w(self._sigma_d)
+        terms.entry_threshold = w(self._entry_threshold)
         s = sim.warp_state()
         self._tight_i32 = self.tight_second.int()
         gates = task_kernels.Gates()
@@ -393,14 +401,14 @@ class RacingEnv(RacingTaskBase, VecEnv):
         dev = sim.wp_device
         self._step_cmd = wp.launch(
             task_kernels.task_step, dim=self.num_envs, device=dev, record_cmd=True,
-            inputs=[prm, gates, s["pos"], s["lin_vel"], s["contact"], s["actions"], st, w(self._passed),
+            inputs=[prm, terms, gates, s["pos"], s["lin_vel"], s["contact"], s["actions"], st, w(self._passed),
                     w(self._tight), w(self._crash), w(self._entry), w(self._died), w(self._time_out), w(self._done),
                     w(self._progress_delta), w(self._speed), w(self._action_delta_sq), w(self._local, wp.vec3),
                     w(self._causes)],
         )
         self._reset_cmd = wp.launch(
             task_kernels.reset_and_observe, dim=self.num_envs, device=dev, record_cmd=True,
-            inputs=[prm, rp, w(self._knobs), gates, w(self._done), self._rng, s["pos"], s["quat"], s["lin_vel"],
+            inputs=[prm, terms, rp, w(self._knobs), gates, w(self._done), self._rng, s["pos"], s["quat"], s["lin_vel"],
                     s["ang_vel"], s["motor_speeds"], s["rate_integral"], s["prev_rate"], s["contact"],
                     s["contact_count"], st, w(self.reset_kind), w(self._obs_buf), w(self._priv_buf)],
         )
@@ -487,7 +495,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
         values = torch.stack([terms[k] for k in self._term_names], dim=1)  # the columns of _sums
         values = values.masked_fill(died[:, None], 0.0)
         death = died.float() * self._death_cost
-        reward = torch.where(died, death, values.sum(dim=1))
+        reward = torch.where(died, death, self._total_reward(values))
         self._sums += torch.cat([values, death[:, None]], dim=1)
 
         # Episode statistics of the environments that finished, summed until the log is emitted.
@@ -507,6 +515,10 @@ class RacingEnv(RacingTaskBase, VecEnv):
         self._launch_reset()
         self._obs = self._observations()
         return self._obs, reward, dones, extras
+
+    def _total_reward(self, values: torch.Tensor) -> torch.Tensor:
+        """The sum of the weighted terms of each environment. Shape: (num_envs, terms) → (num_envs,)."""
+        return values.sum(dim=1)
 
     def _add_episode_stats(self, ended: torch.Tensor, done: torch.Tensor) -> None:
         """Add the statistics of the episodes that ended this step (rows of the others are 0) to the log's

@@ -29,7 +29,6 @@ class TaskParams:
     num_gates: int
     gate_x: float  # eq. 4 threshold on the gate-frame x
     half_opening: float  # |y_g|, |z_g| below this count as inside the aperture
-    entry_threshold: float
     crash_warmup: int
     crash_threshold: int
     z_max: float
@@ -38,9 +37,17 @@ class TaskParams:
     dt: float
     max_episode_length: int
     wrong_way: int  # 1: a wrong-way pass is a death
-    projection: int  # 1: projection progress, 0: global progress (eq. 2)
-    sigma_d: float
-    clip_tight_pair: int
+
+
+@wp.struct
+class TermParams:
+    """Parameters of the progress measure and the entry term, one value per environment (views of the
+    task's torch tensors; a population's members each fill their own environments).
+    """
+
+    projection: wp.array(dtype=wp.int32)  # 1: projection progress, 0: global progress (eq. 2)
+    sigma_d: wp.array(dtype=float)  # σ_d of eq. 2 [m]
+    entry_threshold: wp.array(dtype=float)  # gate-frame x [m] that counts as back on the approach side
 
 
 @wp.struct
@@ -134,10 +141,13 @@ def gate_local(gates: Gates, g: int, p: wp.vec3) -> wp.vec3:
 
 
 @wp.func
-def progress_measure(prm: TaskParams, gates: Gates, target: int, passed: int, p: wp.vec3) -> float:
-    """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or n_passed + the clamped projection on the segment."""
-    if prm.projection == 0:
-        return float(passed) + 1.0 - wp.tanh(wp.length(p - gates.pos[target]) / prm.sigma_d)
+def progress_measure(prm: TaskParams, terms: TermParams, i: int, gates: Gates, target: int, passed: int,
+                     p: wp.vec3) -> float:
+    """G = n_passed + 1 − tanh(d/σ_d) (eq. 2), or n_passed + the clamped projection on the segment, with
+    environment i's parameters.
+    """
+    if terms.projection[i] == 0:
+        return float(passed) + 1.0 - wp.tanh(wp.length(p - gates.pos[target]) / terms.sigma_d[i])
     start = gates.pos[(target - 1 + prm.num_gates) % prm.num_gates]
     seg = gates.pos[target] - start
     length = wp.max(wp.length(seg), 1.0e-6)
@@ -154,6 +164,7 @@ def finite3(v: wp.vec3) -> bool:
 @wp.kernel
 def task_step(
     prm: TaskParams,
+    terms: TermParams,
     gates: Gates,
     pos: wp.array(dtype=wp.vec3),
     lin_vel: wp.array(dtype=wp.vec3),
@@ -198,10 +209,10 @@ def task_step(
         local_new = gate_local(gates, t_new, p)
     # Progress against the target after the pass: G jumps by one there, but that step's progress reward
     # is zeroed anyway.
-    progress = progress_measure(prm, gates, t_new, gp, p)
+    progress = progress_measure(prm, terms, i, gates, t_new, gp, p)
     # Entry half-plane: once per visit of the pair's second gate as target, back on its approach side.
     given = st.entry_given[i]
-    entry = gates.tight_second[t_new] != 0 and given == 0 and local_new[0] > prm.entry_threshold
+    entry = gates.tight_second[t_new] != 0 and given == 0 and local_new[0] > terms.entry_threshold[i]
     if passed:
         st.entry_given[i] = 0
     elif entry:
@@ -253,6 +264,7 @@ def task_step(
 @wp.kernel
 def reset_and_observe(
     prm: TaskParams,
+    terms: TermParams,
     rp: ResetParams,
     knobs: wp.array2d(dtype=float),  # (N, 4), per environment: unlocked gates U (0: race starts only), p0,
     # mid-loop share, ϑ_max (a population's members each fill their own rows)
@@ -363,7 +375,7 @@ def reset_and_observe(
         st.prev_actions[i] = wp.vec4(0.0)
         st.entry_given[i] = 0
         st.prev_gate_x[i] = gate_local(gates, g, p)[0]
-        st.prev_progress[i] = progress_measure(prm, gates, g, 0, p)
+        st.prev_progress[i] = progress_measure(prm, terms, i, gates, g, 0, p)
         rng[i] = state
 
     # Observation (table II, eq. 6): v^b = R_bwᵀ v, R_bw row-major, the corners of the target and of the

@@ -3,7 +3,8 @@
 A population is K `RaceConfig`s trained in one process on one environment of K·N envs. Everything a
 member's numbers depend on that the batched computation can hold per member may differ:
 
-- reward: every weight, `c_death`, `clip_tight_pair_progress`, `speed_scale`;
+- reward: every weight, `c_death`, the progress measure (`progress`, `sigma_d`), `entry_threshold`,
+  `clip_tight_pair_progress`, `speed_scale`;
 - curriculum: `enabled`, its stages, the mid-loop branch's schedule (`enabled`, `start`, `full_at`,
   `fraction`, `theta_*`);
 - domain randomisation: `enabled` and every range;
@@ -30,9 +31,6 @@ SHARED_KEYS: dict[str, str] = {
     "env.privileged_critic": "the critic's observation groups (its input shape)",
     "env.termination": "constants of the task kernel",
     "env.resets": "constants of the reset kernel",
-    "env.reward.sigma_d": "a constant of the task kernels' progress measure",
-    "env.reward.progress": "a constant of the task kernels' progress measure",
-    "env.reward.entry_threshold": "a constant of the task kernel",
     "env.reward.code": "one reward program for all members",
     "env.curriculum.midloop.height_base": "a constant of the reset kernel",
     "env.curriculum.midloop.height_span": "a constant of the reset kernel",

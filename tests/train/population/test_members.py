@@ -14,7 +14,7 @@ from tests.train.population.conftest import tiny_member
 
 @pytest.mark.parametrize(("key", "value", "named"), [
     ("env.num_envs", 32, "env.num_envs"),
-    ("env.reward.sigma_d", 2.0, "env.reward.sigma_d"),
+    ("env.reward.code", "def reward_terms(s):\n    return {}\n", "env.reward.code"),
     ("env.termination.z_max", 4.0, "env.termination"),
     ("ppo.actor_hidden_dims", [64, 64], "ppo.actor_hidden_dims"),
     ("ppo.num_mini_batches", 4, "ppo.num_mini_batches"),
@@ -42,8 +42,10 @@ def test_each_slice_of_the_population_env_steps_as_a_lone_env():
     with member k's config and seed, under the same actions."""
     members = [tiny_member("a", 0), tiny_member("b", 1, **{
         "env.reward.w_speed": 0.5, "env.reward.c_death": -10.0, "env.randomization.drag_xy": {"low": 1.5, "high": 2.0},
-        "env.curriculum.stages": [{"until": 1.0, "unlocked": 7, "p0": 0.0}]})]
-    seeds = [3, 4]
+        "env.curriculum.stages": [{"until": 1.0, "unlocked": 7, "p0": 0.0}], "env.reward.progress": "projection",
+        "env.reward.entry_threshold": 0.3, "env.reward.w_entry": 1.0}),
+        tiny_member("c", 2, **{"env.reward.sigma_d": 1.0, "env.reward.w_entry": 2.0})]
+    seeds = [3, 4, 5]
     pop = PopulationEnv([m.env for m in members], seeds=seeds, total_iterations=2, num_steps_per_env=8)
     alone = [RacingEnv(m.env, seed=s, total_iterations=2, num_steps_per_env=8)
              for m, s in zip(members, seeds, strict=True)]
@@ -60,5 +62,5 @@ def test_each_slice_of_the_population_env_steps_as_a_lone_env():
                 assert extras["log"][k].keys() == e["log"].keys()
                 for name, value in e["log"].items():
                     assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
-    assert torch.equal(pop.sim.params.drag_coef[16:], alone[1].sim.params.drag_coef)
+    assert torch.equal(pop.sim.params.drag_coef[16:32], alone[1].sim.params.drag_coef)
     assert "speed" in pop.member_term_names[1] and "speed" not in pop.member_term_names[0]
