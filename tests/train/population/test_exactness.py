@@ -20,7 +20,8 @@ from racelab.train.trainer import train
 from tests.train.population.conftest import tiny_member
 
 # Same seed as "base" but other PPO hyper-parameters and reward weights; "other" differs in nearly every
-# per-member knob (curriculum, randomisation ranges, schedule, clip, initial std, death cost).
+# per-member knob (curriculum, randomisation ranges, schedule, clip, initial std, death cost, progress
+# measure, and six reward terms against base's three).
 MEMBERS = {
     "base": {},
     "tuned": {"ppo.learning_rate": 1e-3, "ppo.entropy_coef": 0.01, "ppo.gamma": 0.98, "ppo.lam": 0.9,
@@ -28,7 +29,9 @@ MEMBERS = {
               "env.reward.w_speed": 0.5, "env.reward.w_gate": 30.0},
     "other": {"train.seed": 2, "ppo.schedule": "fixed", "ppo.clip_param": 0.1, "ppo.init_noise_std": 0.5,
               "env.curriculum.enabled": False, "env.randomization.drag_xy": {"low": 0.9, "high": 1.1},
-              "env.reward.c_death": -20.0, "env.reward.clip_tight_pair_progress": False},
+              "env.reward.c_death": -20.0, "env.reward.clip_tight_pair_progress": False,
+              "env.reward.progress": "projection", "env.reward.w_smooth": -0.01, "env.reward.w_entry": 1.0,
+              "env.reward.w_crash": -1.0},
 }
 
 
