@@ -55,6 +55,7 @@ from racelab.tasks.population_env import PopulationEnv
 from racelab.train.population.batched_policy import BatchedMLPModels
 from racelab.train.population.batched_ppo import BatchedPPO, MemberUpdate
 from racelab.train.population.members import check_members
+from racelab.train.population.memory import check_fits
 from racelab.train.trainer import latest_checkpoint, runner_config
 
 FAILURE_FILE = "failure.json"
@@ -274,6 +275,8 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         raise RuntimeError("train.device is cuda but torch sees no CUDA device")
     if device == "cpu":
         torch.set_flush_denormal(True)
+    if device.startswith("cuda"):
+        check_fits(members, torch.cuda.mem_get_info(torch.device(device))[0])
     start_iteration, checkpoints, failed_before = _start_iteration(run_dirs, resume)
     state = []
     for k, (cfg, d) in enumerate(zip(members, run_dirs, strict=True)):

@@ -64,3 +64,15 @@ def test_each_slice_of_the_population_env_steps_as_a_lone_env():
                     assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
     assert torch.equal(pop.sim.params.drag_coef[16:32], alone[1].sim.params.drag_coef)
     assert "speed" in pop.member_term_names[1] and "speed" not in pop.member_term_names[0]
+
+
+def test_a_population_that_cannot_fit_the_device_is_refused_with_the_estimate():
+    from racelab.config import RaceConfig
+    from racelab.train.population.memory import check_fits, estimate_bytes
+
+    members = [RaceConfig() for _ in range(16)]  # the seed's 4096 envs each
+    one = estimate_bytes(members[:1])
+    assert estimate_bytes(members) > 15 * one  # grows with K (the same per member)
+    check_fits(members, free_bytes=80 * 2**30)
+    with pytest.raises(ConfigError, match=r"16 members × 4096 envs needs at least \d+\.\d GiB .* at most 3 such"):
+        check_fits(members, free_bytes=int(3.5 * one))
