@@ -103,6 +103,49 @@ def bench_sim(
         typer.echo(f"speed-up        {r.speedup:.1f}×")
 
 
+@bench_app.command("train")
+def bench_train(
+    population: int = typer.Option(4, min=1, help="Members K of the population (and single runs to compare)."),
+    envs: int = typer.Option(4096, min=1, help="Environments per member (and per single run)."),
+    iterations: int = typer.Option(3, min=1, help="Iterations timed per training, after the warm-up."),
+    warmup: int = typer.Option(1, min=0, help="Iterations left out first (compilation, graph capture)."),
+    budget: int = typer.Option(None, min=1, help="Full-budget iterations of a trial (default train.iterations)."),
+    device: str = typer.Option("cpu", help="cpu or cuda (cuda:N for a given GPU)."),
+    threads: int = typer.Option(None, min=1, help="torch CPU threads (default: torch's)."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object instead of a table."),
+) -> None:
+    """Time K members as one population against K single runs.
+
+    Full-budget trials per hour of a population of K members against K single runs trained one after
+    another, both measured in this process for a few iterations and extrapolated to the budget.
+    """
+    import torch
+
+    from racelab.train.population.bench import bench_population
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise typer.BadParameter("no CUDA device is visible to torch", param_hint="--device")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise typer.BadParameter(f"{device!r}: expected cpu, cuda or cuda:N", param_hint="--device")
+    if threads is not None:
+        torch.set_num_threads(threads)
+    r = bench_population(population=population, envs=envs, iterations=iterations, device=device, warmup=warmup,
+                         budget=budget)
+    if as_json:
+        typer.echo(json.dumps(r))
+        return
+    pop, single = r["phase_s"]["population"], r["phase_s"]["single"]
+    typer.echo(f"device          {r['device']} ({r['device_name']}), commit {r['commit']}, {r['population']} × "
+               f"{r['envs']} envs, {r['iterations']} iterations timed, budget {r['budget_iterations']}")
+    typer.echo(f"population      {r['trials_per_hour']:10.2f} trials/h {r['steps_per_s']:12.0f} env steps/s   "
+               f"collect {pop['collect_s']:.3f} s  learn {pop['learn_s']:.3f} s per iteration")
+    typer.echo(f"single runs     {r['baseline_trials_per_hour']:10.2f} trials/h {r['baseline_steps_per_s']:12.0f} "
+               f"env steps/s   collect {single['collect_s']:.3f} s  learn {single['learn_s']:.3f} s per iteration")
+    typer.echo(f"speed-up        {r['speedup']:.2f}×")
+    if "gpu_memory_per_member_mb" in r:
+        typer.echo(f"GPU memory      {r['gpu_memory_per_member_mb']:.0f} MB per member")
+
+
 def _overrides(device: str | None, envs: int | None, iterations: int | None, seed: int | None) -> dict:
     out: dict = {}
     if device is not None:
@@ -205,11 +248,16 @@ def train(
     set_: list[str] = typer.Option(
         None, "--set", help="Override a config key: KEY=VALUE, dotted key, YAML value (repeatable)."
     ),
+    population_config: Path = typer.Option(
+        None, "--population-config", help="Train the members of this population file together in one process "
+        "(one run each, one group; --set and the options apply to every member)."
+    ),
 ) -> None:
-    """Train a policy (or a recipe's stages) with PPO.
+    """Train a policy, a recipe's stages or a population with PPO.
 
-    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another. Every stage is a run in the run
-    store; the folder keeps its checkpoints, metrics and TensorBoard logs.
+    Trains with rsl-rl-lib's PPO; a recipe's stages run one after another, a population's members side by
+    side in one process. Every stage or member is a run in the run store; the folder keeps its
+    checkpoints and metrics.
     """
     from racelab.config import ConfigError
     from racelab.runs.foreground import Cancelled
@@ -221,6 +269,11 @@ def train(
     if (sets or options) and resume is not None:
         _fail("--set and the config options cannot change a training being resumed (its config.yaml is the "
               "run's record); --fork it into a new --run-dir instead")
+    if population_config is not None and (fork is not None or resume is not None):
+        _fail("--population-config starts a new population: --resume FOLDER goes on with one, without it")
+    if population_config is not None or (resume is not None and (resume / "population.json").is_file()):
+        _train_population(population_config, resume, {**options, **sets}, run_dir, db)
+        return
     for name, value in (("--fork-lr", fork_lr), ("--critic-warmup", critic_warmup),
                         ("--critic-warmup-lr", critic_warmup_lr), ("--fork-std-scale", fork_std_scale)):
         if value is not None and fork is None:
@@ -255,6 +308,59 @@ def train(
         f"steps/s on {trained[-1].get('device_name')}); three laps {'—' if lap is None else f'{lap:.2f} s'}; "
         f"runs {', '.join(str(r.id) for r in runs)} in {store.url}; last in {last.run_dir}"
     )
+
+
+def _train_population(file: Path | None, resume: Path | None, overrides: dict, run_dir: Path | None,
+                      db: str | None) -> None:
+    """`platform train --population-config FILE` (or `--resume FOLDER` of one): queue the members as one
+    group, train them together in the foreground, evaluate each; one line per member at the end.
+    """
+    from racelab.config import ConfigError
+    from racelab.runs.foreground import Cancelled, read_recipe_file
+    from racelab.runs.population import (
+        perform_population_here,
+        read_population_file,
+        resume_population,
+        write_population_file,
+    )
+    from racelab.runs.store import FOREGROUND
+    from racelab.sim.track import check_track
+    from racelab.train.population.config import load_population
+
+    try:
+        if resume is not None:
+            folder = resume
+            store = _store(db or read_population_file(folder)["db"])
+            resume_population(store, folder)
+        else:
+            name, members = load_population(file, overrides)
+            check_track(members[0])
+            folder = run_dir or Path("runs") / name
+            if read_population_file(folder) is not None or read_recipe_file(folder) is not None:
+                raise FileExistsError(f"{folder} already holds a training; use --resume {folder} or another "
+                                      "--run-dir")
+            store = _store(db)
+            runs = store.create_population(
+                members=[{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed} for m in members],
+                experiment=str(file), device=members[0].train.device.split(":")[0],
+                owner=f"{FOREGROUND}{folder.resolve()}"[:200])
+            write_population_file(folder, store, name, runs)
+        runs = perform_population_here(store, folder, log=typer.echo)
+    except Cancelled as exc:
+        _fail(str(exc))
+    except KeyboardInterrupt:
+        typer.echo(f"\ninterrupted: run `platform train --resume {folder}` to go on from every member's last "
+                   "checkpoint", err=True)
+        raise typer.Exit(130) from None
+    except (ConfigError, FileNotFoundError, FileExistsError, RuntimeError, ValueError) as exc:
+        _fail(str(exc))
+    for run in runs:
+        lap = run.three_lap_time_s
+        reason = ((run.error or "").strip().splitlines() or [""])[-1]
+        outcome = (f"three laps {'—' if lap is None else f'{lap:.2f} s'}, success {100 * (run.success_rate or 0):.0f} %"
+                   if run.status == "succeeded" else f"{run.status}: {reason}")
+        typer.echo(f"{run.name}: run {run.id}, {outcome}; {run.run_dir}")
+    typer.echo(f"done: population of {len(runs)} (group {runs[0].group_id}) in {store.url}; {folder}")
 
 
 def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | None, db: str | None, *,
@@ -729,6 +835,10 @@ def search(
     address: str = typer.Option(None, help=_ADDRESS_HELP),
     cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
     gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
+    population: int = typer.Option(
+        None, min=1, help="Optuna studies: train K trials at a time as one population in this process, pruned "
+        "by successive halving (racelab/search/population_search.py)."
+    ),
 ) -> None:
     """Run or resume a study (Optuna, or a reward-code search).
 
@@ -748,6 +858,8 @@ def search(
         _check_device(device)
     try:
         kind = study_kind(find_study(study))
+        if kind == "reward_code" and population is not None:
+            raise typer.BadParameter("Optuna studies only", param_hint="--population")
         if kind == "reward_code":
             from racelab.search.code_search import load_code_study, run_code_search
 
@@ -765,6 +877,15 @@ def search(
         from racelab.search.runner import run_search
 
         spec, _ = load_study(study)
+        if population is not None:
+            if not embedded or options or slots != 1:
+                raise typer.BadParameter("a population trains here, in one process (no --no-worker, --executor "
+                                         "or --slots)", param_hint="--population")
+            from racelab.search.population_search import run_population_search
+
+            run_population_search(spec, store=_store(db), population=population, preset=preset, trials=trials,
+                                  device=device, output=output)
+            return
         run_search(spec, store=_store(db), preset=preset, trials=trials, device=device, slots=slots,
                    embedded_worker=embedded, output=output, executor=options)
     except (ConfigError, TrackError, ExecutorError) as exc:
