@@ -24,6 +24,7 @@ from racelab.config import (
     suggest_key,
 )
 from racelab.tasks.reward_terms import LEGACY_KEYS, REWARD_TERMS
+from racelab.train.population.config import load_population
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -163,4 +164,7 @@ def test_the_shipped_files_use_the_new_keys():
         for path in sorted((ROOT / "experiments").glob("**/*.yaml")):
             if path.parent.name in ("studies", "tracks"):
                 continue
-            load_config(path)
+            if path.parent.name == "populations":
+                load_population(path)
+            else:
+                load_config(path)
