@@ -778,8 +778,8 @@ def report_ablations(
     embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
     """
     from racelab.config import ConfigError
-    from racelab.report.ablations import ablation_runs
     from racelab.report.build import build_ablation_report
+    from racelab.search.ablations import ablation_runs
     from racelab.sim.track import TrackError
 
     _check_device(device)

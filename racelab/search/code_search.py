@@ -15,7 +15,7 @@ fails the static or the numeric check (racelab.search.reward_code.check_program:
 in a process of its own with time and memory limits, so a module that hangs or exhausts memory is refused,
 not fatal), or a proposer that fails, is recorded as a failed run with the reason and the search goes on.
 When a run finishes, its reward reflection (racelab.search.reflection) and objective
-(racelab.search.study.objective_value) are added to its results. The best program over all rounds so far
+(racelab.train.objective.objective_value) are added to its results. The best program over all rounds so far
 is carried forward.
 
 Resumable: the candidates are found again in the run store by (round, sample); rerunning the command
@@ -43,7 +43,6 @@ from racelab.runs.executor import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.reflection import format_reflection, reflect_run
-from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
 from racelab.search.study import (
     Evaluation,
@@ -52,11 +51,12 @@ from racelab.search.study import (
     base_config,
     check_device,
     find_study,
-    objective_value,
     study_kind,
     validate_study_file,
 )
 from racelab.sim.track import check_track
+from racelab.tasks.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
+from racelab.train.objective import objective_value
 
 
 class CodePreset(PresetBase):

@@ -18,7 +18,7 @@ seeded `random.Random` so that a search (and its resumption) draws the same cand
     recombine per family, the term of one parent or the other (uniform crossover)
 
 `check_program` is the gate every program passes before training: the static check
-(racelab.search.reward_check), then the numeric check in a separate process (racelab.search.reward_sandbox):
+(racelab.tasks.reward_check), then the numeric check in a separate process (racelab.search.reward_sandbox):
 every term finite on batches of synthetic states (`probe_states`) that include the degenerate and edge ones
 a division or a normalisation trips over (hovering, sitting on the gate centre, the next gate on top of
 the target, saturated actions, crash and pass steps, the first step after a reset), at 256 and at the
@@ -36,8 +36,8 @@ from pathlib import Path
 import jinja2
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from racelab.search.reward_check import RewardCodeError
 from racelab.search.reward_sandbox import DEFAULT_TRAIN_ENVS, default_sandbox, probe_states
+from racelab.tasks.reward_check import RewardCodeError
 
 TEMPLATES = Path(__file__).parent / "templates"
 

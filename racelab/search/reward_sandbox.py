@@ -1,6 +1,6 @@
 """The numeric check of reward code, run in a process of its own (`RewardSandbox`).
 
-A program that passed the static check (racelab.search.reward_check) is loaded and run by a check
+A program that passed the static check (racelab.tasks.reward_check) is loaded and run by a check
 process, never by the caller: whatever it does (a computation that does not end, an allocation of all
 memory, a crash of the interpreter) costs the caller a rejection with the reason, not a hang or an abort.
 The process is started once (it imports torch, the expensive part) and serves candidates one at a time
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from racelab.search.reward_check import RewardCodeError, check_reward_code
+from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 
 #: A program may take at most this many times the seed reward's time per call, at the training env count.
 #: On the CPU at thousands of environments the cost of a call is mostly per-operation overhead: a program

@@ -31,13 +31,12 @@ from racelab.search.study import (
     apply_preset,
     base_config,
     check_device,
-    intermediate_value,
-    objective_value,
     params_from_optuna,
     suggest,
     write_best_config,
 )
 from racelab.sim.track import check_track
+from racelab.train.objective import intermediate_value, objective_value
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 

@@ -5,17 +5,12 @@ log-scaled or switchable off, an integer range, or a list of choices), the sampl
 number of trials, seeds per trial, the evaluation, and budget presets (`quick`, `full`) that override any
 of these plus config keys.
 
-The objective (minimised) ranks any completed three laps above any partial progress:
-    completed (success rate s > 0):   mean three-lap time + 30 s · (1 − s)          (< 60)
-    otherwise:                         1000 − 10 · mean gates passed                  (≥ 780 on 7 gates)
-averaged over the trial's seeds. Intermediate values for pruning use the same partial-progress scale on
-the training episodes' gates per episode.
+The objective a trial minimises is `racelab.train.objective.objective_value` over the trial's seeds.
 """
 
 from __future__ import annotations
 
 import os
-import statistics
 import time
 from pathlib import Path
 from typing import Any, Literal, TypeVar
@@ -223,24 +218,6 @@ def params_from_optuna(spec: StudySpec, optuna_params: dict[str, Any]) -> dict[s
         elif key in optuna_params:
             out[key] = optuna_params[key]
     return out
-
-
-def objective_value(results: list[dict]) -> float:
-    """The study objective from the runs' evaluation results (see the module docstring)."""
-    values = []
-    for r in results:
-        s = float(r.get("success_rate") or 0.0)
-        t = r.get("three_lap_time_s")
-        if s > 0 and t is not None:
-            values.append(float(t) + 30.0 * (1.0 - s))
-        else:
-            values.append(1000.0 - 10.0 * float(r.get("gates_passed_mean") or 0.0))
-    return statistics.mean(values)
-
-
-def intermediate_value(gates_per_episode: float) -> float:
-    """The partial-progress scale of the objective, for pruning on training progress."""
-    return 1000.0 - 10.0 * gates_per_episode
 
 
 def write_best_config(spec: StudySpec, params: dict[str, Any], out: Path) -> Path:

@@ -3,7 +3,7 @@
 A program is a module defining `reward_terms(s) -> dict[str, Tensor]`: named, already weighted
 per-environment terms whose sum is the step reward (the death cost still overrides it on a failure step).
 `s` is a `racelab.tasks.transition.StepTransition`; the fields a program may read are
-`racelab.search.reward_check.STATE_FIELDS`. Every program is checked statically first (no imports, no
+`racelab.tasks.reward_check.STATE_FIELDS`. Every program is checked statically first (no imports, no
 loops, no writes, whitelisted names only) and then run with a namespace holding nothing but `torch`, `math`
 and four builtins, so the check is the only way in.
 
@@ -21,7 +21,7 @@ from types import SimpleNamespace
 
 import torch
 
-from racelab.search.reward_check import ENTRY, STATE_FIELDS, RewardCodeError, check_reward_code
+from racelab.tasks.reward_check import ENTRY, STATE_FIELDS, RewardCodeError, check_reward_code
 
 RewardFunction = Callable[[object], dict[str, torch.Tensor]]
 

@@ -172,7 +172,8 @@ def checkpoint_actor(path: str | Path, cfg: RaceConfig) -> torch.jit.ScriptModul
     from rsl_rl.models import MLPModel
     from tensordict import TensorDict
 
-    from racelab.train.trainer import mlp_output_dim, runner_config
+    from racelab.train.checkpoints import mlp_output_dim
+    from racelab.train.runner_config import runner_config
 
     try:  # weights only: tensors and plain containers, no code from the file is run
         saved = torch.load(str(path), map_location="cpu", weights_only=True)

@@ -134,7 +134,7 @@ def start_stage(parent_dir: Path, run_dir: Path, cfg: RaceConfig, transition: di
     fork.json yet) is made again from the start; one that completed is left as it is (the stage resumes
     from its own checkpoints). Returns the fork record.
     """
-    from racelab.train.trainer import fork_run, read_fork_record
+    from racelab.train.fork import fork_run, read_fork_record
 
     record = read_fork_record(run_dir)
     if record is not None:

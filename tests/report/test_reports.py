@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 import yaml
 
-from racelab.report.ablations import ablation_runs
 from racelab.report.build import ABLATIONS, build_ablation_report, build_study_report
 from racelab.runs import RunStore
+from racelab.search.ablations import ablation_runs
 
 TINY = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2,
         "train.save_interval": 1}

@@ -75,7 +75,7 @@ def test_the_live_table_shows_each_running_run():
 
 
 def test_the_ablation_header_says_run_k_of_n():
-    from racelab.report.ablations import ablation_header
+    from racelab.search.ablations import ablation_header
 
     runs = [run(1, "succeeded", took_s=60.0), run(2, "running", {"iteration": 49, "wall_s": 30.0}), run(3, "queued")]
     assert ablation_header(runs) == "run 2 of 3, ETA 1m30s"
@@ -83,7 +83,7 @@ def test_the_ablation_header_says_run_k_of_n():
 
 def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(tmp_path, monkeypatch, capsys,
                                                                              sleeping_children):
-    from racelab.report import ablations
+    from racelab.search import ablations
 
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     other = store.create_run(name="someone-elses", config={}, seed=0, owner="study:x", git_commit="x")

@@ -13,7 +13,6 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from racelab.search.reward_check import RewardCodeError, check_reward_code
 from racelab.search.reward_code import (
     FAMILIES,
     TERM_LIBRARY,
@@ -28,6 +27,7 @@ from racelab.search.reward_code import (
     render_program,
 )
 from racelab.tasks.racing_env import reward_gate, reward_progress, reward_time
+from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 from racelab.tasks.reward_program import evaluate_program, load_reward_program
 
 SEED_SPEC = ProgramSpec(terms=[TermSpec(form="progress", weight=15.0), TermSpec(form="gate", weight=55.0),

@@ -9,7 +9,8 @@ import yaml
 from racelab.config import ConfigError, load_config
 from racelab.runs import RunStore
 from racelab.search.runner import run_search
-from racelab.search.study import available_studies, load_study, objective_value
+from racelab.search.study import available_studies, load_study
+from racelab.train.objective import objective_value
 
 TINY = {
     "env.num_envs": 4,

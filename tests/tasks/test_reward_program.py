@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from racelab.config import EnvConfig
-from racelab.search.reward_check import RewardCodeError
 from racelab.tasks import RacingEnv
+from racelab.tasks.reward_check import RewardCodeError
 
 BUILTIN_AS_PROGRAM = '''"""The seed's reward written as a program (table I weights)."""
 

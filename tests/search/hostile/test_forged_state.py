@@ -86,7 +86,7 @@ def test_a_forging_program_changes_nothing_the_task_counts():
 
 
 def test_the_forging_program_is_refused_before_training():
-    from racelab.search.reward_check import RewardCodeError
+    from racelab.tasks.reward_check import RewardCodeError
 
     with pytest.raises(RewardCodeError, match="line 3: augmented assignment"):
         env(FORGING_SOURCE)

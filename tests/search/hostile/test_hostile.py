@@ -12,8 +12,8 @@ import time
 
 import pytest
 
-from racelab.search.reward_check import RewardCodeError, check_reward_code
 from racelab.search.reward_sandbox import RewardSandbox
+from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 from racelab.tasks.reward_program import load_reward_program
 from tests.search.hostile.cases import GOOD, HANG, REASONS, TABLE
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from racelab.search.reward_check import RewardCodeError, check_reward_code
+from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 
 GOOD = '''"""Progress, gates and a velocity-alignment term."""
 
