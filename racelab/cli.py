@@ -261,7 +261,7 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     if is_recipe(cfg) and fork_of is not None:
         raise ConfigError("--fork: the configuration to fork into cannot be a recipe")
     plans = plan_recipe(cfg, origin=str(config))
-    from racelab.sim.track import check_track
+    from racelab.tasks.tracks import check_track
 
     for plan in plans:  # a bad track is one line now, not a traceback in a run directory later
         check_track(plan.config)
@@ -365,7 +365,7 @@ def eval_policy(
     the policy's folder; the command prints where.
     """
     from racelab.config import ConfigError
-    from racelab.sim.track import TrackError
+    from racelab.tasks.tracks import TrackError
     from racelab.train.evaluate import PROTOCOLS, evaluate, format_table, write_result
 
     if protocol not in PROTOCOLS:
@@ -632,7 +632,7 @@ _GPUS_HELP = ("With --executor ray: GPUs each run on a CUDA device declares (def
 
 def _executor_options(executor: str, address: str | None, cpus_per_run: float | None,
                       gpus_per_run: float | None) -> dict:
-    from racelab.runs.executor import EXECUTORS
+    from racelab.runs.executors import EXECUTORS
 
     if executor not in EXECUTORS:
         raise typer.BadParameter(f"{executor!r}: choose one of {', '.join(EXECUTORS)}", param_hint="--executor")
@@ -664,7 +664,8 @@ def worker(
     Serves the whole queue (any command's runs but a foreground `platform train`'s): heartbeats,
     cancellation, stale-run recovery.
     """
-    from racelab.runs.executor import ExecutorError, make_executor
+    from racelab.runs.executor import ExecutorError
+    from racelab.runs.executors import make_executor
 
     options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
     if slots is None and executor == "local":
@@ -722,7 +723,7 @@ def search(
     from racelab.config import ConfigError
     from racelab.runs.executor import ExecutorError
     from racelab.search.study import find_study, load_study, study_kind
-    from racelab.sim.track import TrackError
+    from racelab.tasks.tracks import TrackError
 
     options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
     if not embedded and options:
@@ -778,14 +779,15 @@ def report_ablations(
     embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
     """
     from racelab.config import ConfigError
-    from racelab.report.build import build_ablation_report
+    from racelab.report.build import ABLATIONS, build_ablation_report
     from racelab.search.ablations import ablation_runs
-    from racelab.sim.track import TrackError
+    from racelab.tasks.tracks import TrackError
 
     _check_device(device)
     store = _store(db)
     try:
-        runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
+        runs, evaluation = ablation_runs(store, variants=ABLATIONS, preset=preset, seeds=seeds, device=device,
+                                         slots=slots)
     except (ConfigError, TrackError) as exc:
         _fail(str(exc))
     except KeyboardInterrupt:

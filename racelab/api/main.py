@@ -19,7 +19,7 @@ from racelab.api.models import Health
 from racelab.api.routes import reports, runs, studies
 from racelab.api.settings import Settings
 from racelab.runs import RunStore
-from racelab.runs.executor import make_executor
+from racelab.runs.executors import make_executor
 
 
 class Background:
@@ -85,7 +85,7 @@ async def reap_forever(store: RunStore, settings: Settings) -> None:
 def create_app(settings: Settings | None = None, *, embedded_workers: int = 1,
                executor: dict[str, Any] | None = None) -> FastAPI:
     """Build the app. `embedded_workers`: slots of the worker inside the server (0: none); `executor`: its options
-    (`racelab.runs.executor.make_executor`, e.g. {"executor": "ray", "address": …}; default the local one).
+    (`racelab.runs.executors.make_executor`, e.g. {"executor": "ray", "address": …}; default the local one).
     """
     settings = settings or Settings()
     store = RunStore(settings.db_url)

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from matplotlib.collections import LineCollection  # noqa: E402
 
 from racelab.report.plots import png_bytes  # noqa: E402
-from racelab.sim.track import Track, load_track  # noqa: E402
+from racelab.tasks.tracks import Track, load_track  # noqa: E402
 
 
 def lap_marks(pass_steps: np.ndarray, num_gates: int, dt: float) -> list[tuple[int, float | None]]:

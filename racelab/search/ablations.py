@@ -1,4 +1,5 @@
-"""Run (or reuse) the ablation variants, K seeds each, through the run store.
+"""Run (or reuse) the ablation variants, K seeds each, through the run store: the trainings behind
+`platform report ablations` (racelab.report.build renders them from the store).
 
 The runs are owned by "report:ablations" (the embedded worker performs only them). Interrupted (Ctrl-C),
 the runs that had not finished are cancelled; the next `platform report ablations` queues them again.
@@ -9,14 +10,14 @@ from __future__ import annotations
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from racelab.config import resolve
-from racelab.report.build import ABLATIONS
 from racelab.runs import FINAL, Run, RunStore, Worker
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.study import apply_preset, base_config, check_device, load_study
-from racelab.sim.track import check_track
+from racelab.tasks.tracks import check_track
 
 #: Ablations share the budgets of the reward_weights study (quick: 2 CPU cores; full: the seed's, on a GPU).
 BUDGET_STUDY = "reward_weights"
@@ -27,6 +28,7 @@ OWNER = "report:ablations"
 def ablation_runs(
     store: RunStore,
     *,
+    variants: list[dict[str, Any]],
     preset: str | None,
     seeds: int,
     device: str | None = None,
@@ -36,7 +38,8 @@ def ablation_runs(
     overrides: dict | None = None,
 ) -> tuple[dict[str, list[Run]], dict]:
     """Queue the runs of every variant × seed that have not succeeded yet, perform them with an embedded
-    worker, and return the finished runs by variant (with the evaluation used).
+    worker, and return the finished runs by variant (with the evaluation used). `variants`: {"name",
+    "overrides"} each (the seed paper's: racelab.report.build.ABLATIONS).
     """
     spec, preset_overrides = apply_preset(load_study(BUDGET_STUDY)[0], preset)
     preset_overrides.update(overrides or {})
@@ -45,7 +48,7 @@ def ablation_runs(
     base = base_config(spec)
     existing, _ = store.list(study="ablations", limit=100000)
     wanted: dict[str, list[int]] = {}
-    for variant in ABLATIONS:
+    for variant in variants:
         cfg = resolve({**variant["overrides"], **preset_overrides}, base)
         check_track(cfg)
         check_device(cfg.train.device, "train.device")

@@ -39,7 +39,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore
-from racelab.runs.executor import make_executor
+from racelab.runs.executors import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.reflection import format_reflection, reflect_run
@@ -54,8 +54,8 @@ from racelab.search.study import (
     study_kind,
     validate_study_file,
 )
-from racelab.sim.track import check_track
 from racelab.tasks.reward_check import ENTRY, STATE_FIELDS, RewardCodeError
+from racelab.tasks.tracks import check_track
 from racelab.train.objective import objective_value
 
 
@@ -255,7 +255,7 @@ class CodeSearch:
         self.poll_s = poll_s
         self.slots = slots
         self.owner = f"study:{self.spec.name}"[:200]
-        # `executor`: the embedded executor's options (racelab.runs.executor.make_executor), e.g. {"executor": "ray"}.
+        # `executor`: the embedded executor's options (racelab.runs.executors.make_executor), e.g. {"executor": "ray"}.
         self.worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
                                      owner=self.owner, **(executor or {}))
                        if embedded_worker else None)

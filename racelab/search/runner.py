@@ -23,7 +23,8 @@ import optuna
 
 from racelab.config import resolve
 from racelab.runs import FINAL, RunStore
-from racelab.runs.executor import Executor, make_executor
+from racelab.runs.executor import Executor
+from racelab.runs.executors import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.study import (
@@ -35,7 +36,7 @@ from racelab.search.study import (
     suggest,
     write_best_config,
 )
-from racelab.sim.track import check_track
+from racelab.tasks.tracks import check_track
 from racelab.train.objective import intermediate_value, objective_value
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -214,7 +215,7 @@ def run_search(
 
     Interrupted (KeyboardInterrupt), the runs it queued that have not finished are cancelled (and queued
     again by the next run_search of the study) and the KeyboardInterrupt goes on to the caller.
-    `executor`: the embedded executor's options (`racelab.runs.executor.make_executor`: {"executor": "ray",
+    `executor`: the embedded executor's options (`racelab.runs.executors.make_executor`: {"executor": "ray",
     "address": …}).
     """
     spec, preset_overrides = apply_preset(spec, preset)

@@ -170,16 +170,6 @@ def yaml_problem(exc: yaml.YAMLError) -> str:
     return what + (f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else "")
 
 
-def check_track(cfg) -> None:
-    """Load the track of a configuration (`cfg.env.track`) before anything is queued or written: a bad track
-    is one TrackError naming the key and the file.
-    """
-    try:
-        load_track(cfg.env.track)
-    except TrackError as exc:
-        raise TrackError(f"env.track: {exc}") from None
-
-
 def load_track(name_or_path: str | os.PathLike[str]) -> Track:
     """Load and validate a track file; errors name the file and the offending key."""
     path = resolve_track_path(name_or_path)

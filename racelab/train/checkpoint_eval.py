@@ -10,6 +10,8 @@ import numpy as np
 import torch
 
 from racelab.config import RaceConfig
+from racelab.train.evaluate import evaluate
+from racelab.train.objective import objective_value
 
 
 class CheckpointEvaluator:
@@ -32,9 +34,6 @@ class CheckpointEvaluator:
 
     def __call__(self, it: int) -> dict[str, float | str]:
         """Evaluate now; returns the metrics.csv columns of this evaluation."""
-        from racelab.train.evaluate import evaluate
-        from racelab.train.objective import objective_value
-
         t = self.cfg.train
         candidate = self.run_dir / "policy_eval.pt"
         self.runner.export_policy_to_jit(str(self.run_dir), candidate.name)

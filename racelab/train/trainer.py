@@ -107,7 +107,7 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False, label: 
         start_iteration = int(saved["iter"]) + 1
         actor_only = "critic_state_dict" not in saved  # the partial checkpoint of `_fork_actor`
         del saved
-    fork = json.loads((run_dir / "fork.json").read_text()) if (run_dir / "fork.json").is_file() else {}
+    fork = read_fork_record(run_dir) or {}
     env = RacingEnv(
         cfg.env,
         device=device,

@@ -42,12 +42,13 @@ def open_in_browser(path, tmp_path) -> str:
 
 def test_ablation_report_from_recorded_runs(tmp_path):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
-    runs, evaluation = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", poll_s=0.2,
-                                     overrides=TINY)
+    runs, evaluation = ablation_runs(store, variants=ABLATIONS, preset="quick", seeds=1, workspace=tmp_path / "ws",
+                                     poll_s=0.2, overrides=TINY)
     assert set(runs) == {a["name"] for a in ABLATIONS}
     assert all(r.status == "succeeded" for rs in runs.values() for r in rs)
     # A second call reuses the finished runs instead of training again.
-    again, _ = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", poll_s=0.2, overrides=TINY)
+    again, _ = ablation_runs(store, variants=ABLATIONS, preset="quick", seeds=1, workspace=tmp_path / "ws", poll_s=0.2,
+                             overrides=TINY)
     assert {k: [r.id for r in v] for k, v in again.items()} == {k: [r.id for r in v] for k, v in runs.items()}
     out = build_ablation_report(store, runs, budget="preset quick (tiny test budget)", out=tmp_path / "r" / "a.html",
                                 evaluation=evaluation)

@@ -83,6 +83,7 @@ def test_the_ablation_header_says_run_k_of_n():
 
 def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(tmp_path, monkeypatch, capsys,
                                                                              sleeping_children):
+    from racelab.report.build import ABLATIONS
     from racelab.search import ablations
 
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
@@ -94,12 +95,14 @@ def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(t
     monkeypatch.setattr(ablations, "time", types.SimpleNamespace(sleep=sleep))
     tiny = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2}
     with pytest.raises(KeyboardInterrupt):
-        ablations.ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=tiny)
+        ablations.ablation_runs(store, variants=ABLATIONS, preset="quick", seeds=1, workspace=tmp_path / "ws",
+                                overrides=tiny)
     mine, total = store.list(owner=ablations.OWNER)
-    assert total == len(ablations.ABLATIONS) and len(sleeping_children) == 1
+    assert total == len(ABLATIONS) and len(sleeping_children) == 1
     assert all(r.status == "cancelled" and r.error.startswith(INTERRUPTED) for r in mine)
     assert store.get(other.id).status == "queued"
     assert f"cancelled {total} ablation run(s)" in capsys.readouterr().err
     with pytest.raises(KeyboardInterrupt):  # the same command again: the same runs, queued again
-        ablations.ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=tiny)
+        ablations.ablation_runs(store, variants=ABLATIONS, preset="quick", seeds=1, workspace=tmp_path / "ws",
+                                overrides=tiny)
     assert store.list(owner=ablations.OWNER)[1] == total

@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 
 from racelab.cli import app
 from racelab.runs import RunStore
-from racelab.runs.executor import ExecutorError, make_executor
+from racelab.runs.executor import ExecutorError
+from racelab.runs.executors import make_executor
 from tests.runs.test_store import tiny_config
 
 RAY_MISSING = "Ray is not installed: the Ray executor's tests need it (pip install 'racelab[ray]')"
@@ -295,7 +296,7 @@ def test_runs_on_a_cuda_device_share_the_gpu_by_the_fraction_they_declare(tmp_pa
 _DRIVER = """
 import sys
 from racelab.runs import RunStore
-from racelab.runs.executor import make_executor
+from racelab.runs.executors import make_executor
 make_executor(RunStore(sys.argv[1]), executor="ray", address=sys.argv[2], workspace=sys.argv[3], heartbeat_s=0.3,
               name="doomed-driver").serve()
 """

@@ -17,7 +17,7 @@ from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
 from racelab.config import ConfigError, load_config, resolve
 from racelab.runs import STATUSES, Run
-from racelab.sim.track import available_tracks
+from racelab.tasks.tracks import available_tracks
 from racelab.train.recipe import StagePlan, plan_recipe, store_stages
 
 router = APIRouter(prefix="/runs", tags=["runs"])
