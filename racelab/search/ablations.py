@@ -7,15 +7,14 @@ the runs that had not finished are cancelled; the next `platform report ablation
 
 from __future__ import annotations
 
-import sys
-import time
 from pathlib import Path
 from typing import Any
 
 from racelab.config import resolve
-from racelab.runs import FINAL, Run, RunStore, Worker
+from racelab.runs import FINAL, Run, RunStore
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
+from racelab.search.driver import RunDriver
 from racelab.search.study import apply_preset, base_config, check_device, load_study
 from racelab.tasks.tracks import check_track
 
@@ -39,7 +38,7 @@ def ablation_runs(
 ) -> tuple[dict[str, list[Run]], dict]:
     """Queue the runs of every variant × seed that have not succeeded yet, perform them with an embedded
     worker, and return the finished runs by variant (with the evaluation used). `variants`: {"name",
-    "overrides"} each (the seed paper's: racelab.report.build.ABLATIONS).
+    "overrides"} each (racelab.report.build.ABLATIONS: the seed paper's).
     """
     spec, preset_overrides = apply_preset(load_study(BUDGET_STUDY)[0], preset)
     preset_overrides.update(overrides or {})
@@ -81,28 +80,20 @@ def ablation_runs(
             ids.append(run.id)
         wanted[variant["name"]] = ids
     all_ids = [i for ids in wanted.values() for i in ids]
-    worker = Worker(store, slots=slots, workspace=workspace, name="report:ablations", owner=OWNER)
     labels = {i: f"{variant} s{k}" for variant, ids in wanted.items() for k, i in enumerate(ids)}
-    try:
-        with RunProgress("ablations") as progress:
-            while True:
-                runs = [store.get(i) for i in all_ids]
-                if all(r.status in FINAL for r in runs):
-                    break
-                worker.poll()
-                progress.update(runs, labels, header=ablation_header(runs, slots))
-                time.sleep(poll_s)
-    except KeyboardInterrupt:
-        worker.stop()
-        worker.serve()  # the running runs go back to the queue, and are cancelled with the others
-        cancelled = store.cancel_pending(owner=OWNER, run_ids=all_ids, reason=f"{INTERRUPTED} the report was stopped")
-        print(f"\ninterrupted: cancelled {len(cancelled)} ablation run(s) that had not finished"
-              + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
-              + "; run the same command again to go on", file=sys.stderr, flush=True)
-        raise
-    finally:
-        worker.stop()
-        worker.serve()
+    driver = RunDriver(store, owner=OWNER, name="report:ablations", title="ablations", slots=slots,
+                       workspace=workspace, poll_s=poll_s)
+    runs: list[Run] = []
+
+    def settle() -> bool:
+        runs[:] = [store.get(i) for i in all_ids]
+        return all(r.status in FINAL for r in runs)
+
+    def show(progress: RunProgress) -> None:
+        progress.update(runs, labels, header=ablation_header(runs, slots))
+
+    with driver.running(what="ablation run(s)", stopped="the report was stopped", again="go on", run_ids=all_ids):
+        driver.wait(settle, show=show)
     return {k: [store.get(i) for i in ids] for k, ids in wanted.items()}, spec.evaluation.model_dump()
 
 

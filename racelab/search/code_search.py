@@ -29,7 +29,6 @@ from __future__ import annotations
 import json
 import shlex
 import subprocess
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -39,9 +38,8 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore
-from racelab.runs.executors import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
-from racelab.runs.store import INTERRUPTED
+from racelab.search.driver import RunDriver
 from racelab.search.reflection import format_reflection, reflect_run
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
 from racelab.search.study import (
@@ -252,14 +250,12 @@ class CodeSearch:
         if embedded_worker:
             check_device(self.base.train.device, "train.device")
         self.output = output or Path("experiments") / "generated" / f"{self.spec.name}_best.yaml"
-        self.poll_s = poll_s
         self.slots = slots
         self.owner = f"study:{self.spec.name}"[:200]
         # `executor`: the embedded executor's options (racelab.runs.executors.make_executor), e.g. {"executor": "ray"}.
-        self.worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{self.spec.name}",
-                                     owner=self.owner, **(executor or {}))
-                       if embedded_worker else None)
-        self.progress: RunProgress | None = None
+        self.driver = RunDriver(store, owner=self.owner, name=f"search:{self.spec.name}",
+                                title=f"study {self.spec.name}", slots=slots, workspace=workspace,
+                                embedded_worker=embedded_worker, executor=executor, poll_s=poll_s)
         self.reported: set[int] = set()
 
     # -------------------------------------------------------------------------- making candidates
@@ -358,32 +354,23 @@ class CodeSearch:
 
     def _wait(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
         keys = [k for k in sorted(have) if k[0] == round_]
-        while True:
-            if self.worker is not None:
-                self.worker.poll()
+
+        def settle() -> bool:
             for k in keys:
                 have[k] = self._settle(have[k])
                 if have[k].run.status in FINAL:
                     self._report(have[k])
-            if all(have[k].run.status in FINAL for k in keys):
-                return
-            if self.progress is not None:
-                runs = [have[k].run for k in keys]
-                done = sum(r.status in FINAL for r in runs)
-                eta = batch_eta_s(runs, self.slots)
-                self.progress.update(runs, {c.run.id: f"round {r} cand {j}" for (r, j), c in have.items()},
-                                     header=f"round {round_}: {done} of {len(keys)} candidates finished"
-                                     + (f", the rest in {format_duration(eta)}" if eta is not None else ""))
-            time.sleep(self.poll_s)
+            return all(have[k].run.status in FINAL for k in keys)
 
-    def _requeue_orphans(self) -> None:
-        """Runs left running by this search's dead worker go back to the queue."""
-        if self.worker is None:
-            return
-        runs, _ = self.store.list(study=self.spec.name, status="running", limit=1_000_000)
-        for run in runs:
-            if run.worker == self.worker.name:
-                self.store.requeue(run.id, run.worker, "requeued: the search resumed")
+        def show(progress: RunProgress) -> None:
+            runs = [have[k].run for k in keys]
+            done = sum(r.status in FINAL for r in runs)
+            eta = batch_eta_s(runs, self.slots)
+            progress.update(runs, {c.run.id: f"round {r} cand {j}" for (r, j), c in have.items()},
+                            header=f"round {round_}: {done} of {len(keys)} candidates finished"
+                            + (f", the rest in {format_duration(eta)}" if eta is not None else ""))
+
+        self.driver.wait(settle, show=show)
 
     # -------------------------------------------------------------------------- the loop
     def run(self) -> dict[str, Any]:
@@ -393,39 +380,22 @@ class CodeSearch:
         shown = self.preset or f"none (--preset: {', '.join(s.presets) or 'none'})"
         print(f"study {s.name!r}: {s.rounds} rounds × {s.samples} candidates from {source}, preset {shown}, "
               f"database {self.store.url}", flush=True)
-        self._requeue_orphans()
+        self.driver.requeue_orphans(self.store.list(study=s.name, status="running", limit=1_000_000)[0])
         have = load_candidates(self.store, s.name)
         again = self.store.requeue_interrupted([c.run.id for c in have.values()], self.owner)
         if again:
             print(f"run {', '.join(map(str, again))} queued again (interrupted before)", flush=True)
             have = load_candidates(self.store, s.name)
-        self.progress = RunProgress(f"study {s.name}")
-        try:
-            with self.progress:
-                for r in range(1, s.rounds + 1):
-                    self.queue_round(r, have)
-                    self._wait(r, have)
-                    best = ranked(list(have.values()))
-                    if best:
-                        print(f"after round {r}: best run {best[0].run.id} (objective {best[0].objective:.2f}): "
-                              f"{best[0].run.origin.get('how')}", flush=True)
-        except KeyboardInterrupt:
-            self._stop_worker()
-            cancelled = self.store.cancel_pending(owner=self.owner, reason=f"{INTERRUPTED} the search was stopped")
-            print(f"\ninterrupted: cancelled {len(cancelled)} run(s) of study {s.name!r} that had not finished"
-                  + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
-                  + "; run the same command again to resume", file=sys.stderr, flush=True)
-            raise
-        finally:
-            self._stop_worker()
+        with self.driver.running(what=f"run(s) of study {s.name!r}", stopped="the search was stopped",
+                                 again="resume"):
+            for r in range(1, s.rounds + 1):
+                self.queue_round(r, have)
+                self._wait(r, have)
+                best = ranked(list(have.values()))
+                if best:
+                    print(f"after round {r}: best run {best[0].run.id} (objective {best[0].objective:.2f}): "
+                          f"{best[0].run.origin.get('how')}", flush=True)
         return self._finish([c for (r, k), c in sorted(have.items()) if r <= s.rounds and k < s.samples])
-
-    def _stop_worker(self) -> None:
-        """Stop the embedded worker: its running runs are killed and handed back to the queue."""
-        if self.worker is not None:
-            self.worker.stop()
-            self.worker.serve()
-            self.worker.close()
 
     def _finish(self, candidates: list[Candidate]) -> dict[str, Any]:
         print("\n" + "\n".join(format_candidate(c) for c in candidates), flush=True)

@@ -13,8 +13,6 @@ their runs are gone.
 
 from __future__ import annotations
 
-import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,10 +21,9 @@ import optuna
 
 from racelab.config import resolve
 from racelab.runs import FINAL, RunStore
-from racelab.runs.executor import Executor
-from racelab.runs.executors import make_executor
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
+from racelab.search.driver import RunDriver
 from racelab.search.study import (
     StudySpec,
     apply_preset,
@@ -175,14 +172,6 @@ def reconcile(store: RunStore, spec: StudySpec) -> None:
         settle_trial(study, number, p, store)
 
 
-def _stop(worker: Executor | None) -> None:
-    """Stop the embedded worker: its running runs are killed and handed back to the queue."""
-    if worker is not None:
-        worker.stop()
-        worker.serve()
-        worker.close()
-
-
 def _show_progress(progress: RunProgress, store: RunStore, pending: dict[int, _Pending], finished: int,
                    trials: int, slots: int) -> None:
     """The running trials' iteration, gates per episode and ETA (from the runs' heartbeat progress)."""
@@ -230,17 +219,13 @@ def run_search(
         check_device(resolved.train.device, "train.device")
     study = make_study(spec, store.url, resolved.train.iterations)
     owner = study_owner(spec.name)
-    worker = (make_executor(store, slots=slots, workspace=workspace, name=f"search:{spec.name}", owner=owner,
-                            **(executor or {}))
-              if embedded_worker else None)
+    driver = RunDriver(store, owner=owner, name=f"search:{spec.name}", title=f"study {spec.name}", slots=slots,
+                       workspace=workspace, embedded_worker=embedded_worker, executor=executor, poll_s=poll_s)
 
     # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
     pending = open_trials(study, spec, store)
     for p in pending.values():
-        for rid in p.run_ids:  # runs still marked running by the dead search's worker go back to the queue
-            run = store.get(rid)
-            if run and run.status == "running" and worker is not None and run.worker == worker.name:
-                store.requeue(rid, run.worker, "requeued: the search resumed")
+        driver.requeue_orphans(store.get(rid) for rid in p.run_ids)
         again = store.requeue_interrupted(p.run_ids, owner)
         if again:
             print(f"trial {p.trial.number}: run {', '.join(map(str, again))} queued again (interrupted before)",
@@ -253,29 +238,22 @@ def run_search(
         done = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
         return len(study.get_trials(deepcopy=False, states=done))
 
-    progress = RunProgress(f"study {spec.name}")
-    try:
-        with progress:
-            while finished() < spec.trials or pending:
-                while len(pending) < slots and finished() + len(pending) < spec.trials:
-                    p = queue_trial(study, spec, base, preset_overrides, store, owner)
-                    pending[p.trial.number] = p
-                if worker is not None:
-                    worker.poll()
-                for number, p in list(pending.items()):
-                    if settle_trial(study, number, p, store) is not None:
-                        del pending[number]
-                _show_progress(progress, store, pending, finished(), spec.trials, slots)
-                time.sleep(poll_s)
-    except KeyboardInterrupt:
-        _stop(worker)
-        cancelled = store.cancel_pending(owner=owner, reason=f"{INTERRUPTED} the search was stopped")
-        print(f"\ninterrupted: cancelled {len(cancelled)} run(s) of study {spec.name!r} that had not finished"
-              + (f" ({', '.join(map(str, cancelled))})" if cancelled else "")
-              + "; run the same command again to resume", file=sys.stderr, flush=True)
-        raise
-    finally:
-        _stop(worker)
+    def queue() -> None:  # a trial per free slot, up to the study's count
+        while len(pending) < slots and finished() + len(pending) < spec.trials:
+            p = queue_trial(study, spec, base, preset_overrides, store, owner)
+            pending[p.trial.number] = p
+
+    def settle() -> bool:
+        for number, p in list(pending.items()):
+            if settle_trial(study, number, p, store) is not None:
+                del pending[number]
+        return finished() >= spec.trials and not pending
+
+    def show(progress: RunProgress) -> None:
+        _show_progress(progress, store, pending, finished(), spec.trials, slots)
+
+    with driver.running(what=f"run(s) of study {spec.name!r}", stopped="the search was stopped", again="resume"):
+        driver.wait(settle, queue=queue, show=show)
 
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:

@@ -137,7 +137,7 @@ def _tiny_study(folder):
 
 def test_an_interrupted_search_cancels_its_runs_and_resumes_them(tmp_path, monkeypatch, capsys, sleeping_children):
     from racelab.report.build import build_study_report
-    from racelab.search import runner
+    from racelab.search import driver, runner
     from racelab.search.study import load_study
 
     monkeypatch.setenv("RACELAB_STUDIES", str(tmp_path))
@@ -147,7 +147,7 @@ def test_an_interrupted_search_cancels_its_runs_and_resumes_them(tmp_path, monke
     def sleep(_s):  # Ctrl-C once the embedded worker has started the trial's run
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(runner, "time", types.SimpleNamespace(sleep=sleep))  # the search loop's sleep only
+    monkeypatch.setattr(driver, "time", types.SimpleNamespace(sleep=sleep))  # the search loop's sleep only
     spec, _ = load_study(str(study_file))
     with pytest.raises(KeyboardInterrupt):
         runner.run_search(spec, store=store, preset="quick", workspace=tmp_path / "ws", poll_s=0.01)
@@ -209,7 +209,7 @@ def test_a_trial_whose_runs_were_interrupted_stays_open_for_the_search_to_resume
 
 def test_an_interrupted_code_search_cancels_its_candidates_and_resumes_them(tmp_path, monkeypatch, capsys,
                                                                             sleeping_children):
-    from racelab.search import code_search
+    from racelab.search import driver
     from racelab.search.code_search import CodePreset, CodeSearch, load_code_study
     from racelab.search.study import Evaluation
 
@@ -221,7 +221,7 @@ def test_an_interrupted_code_search_cancels_its_candidates_and_resumes_them(tmp_
     def sleep(_s):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(code_search, "time", types.SimpleNamespace(sleep=sleep, strftime=lambda *a: ""))
+    monkeypatch.setattr(driver, "time", types.SimpleNamespace(sleep=sleep))
     with pytest.raises(KeyboardInterrupt):
         CodeSearch(spec, store=store, preset="tiny", rounds=1, samples=2, workspace=tmp_path / "ws").run()
     runs, total = store.list(study="reward_code")

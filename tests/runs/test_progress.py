@@ -84,7 +84,7 @@ def test_the_ablation_header_says_run_k_of_n():
 def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(tmp_path, monkeypatch, capsys,
                                                                              sleeping_children):
     from racelab.report.build import ABLATIONS
-    from racelab.search import ablations
+    from racelab.search import ablations, driver
 
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     other = store.create_run(name="someone-elses", config={}, seed=0, owner="study:x", git_commit="x")
@@ -92,7 +92,7 @@ def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(t
     def sleep(_s):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(ablations, "time", types.SimpleNamespace(sleep=sleep))
+    monkeypatch.setattr(driver, "time", types.SimpleNamespace(sleep=sleep))  # the run-driving loop's sleep
     tiny = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2}
     with pytest.raises(KeyboardInterrupt):
         ablations.ablation_runs(store, variants=ABLATIONS, preset="quick", seeds=1, workspace=tmp_path / "ws",

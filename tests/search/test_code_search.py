@@ -45,7 +45,7 @@ def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, c
     # A search that died right after queueing round 1, its worker holding the first run.
     crashed = CodeSearch(tiny_study(), store=store, preset="tiny", rounds=2, samples=2, workspace=tmp_path / "ws")
     crashed.queue_round(1, {})
-    assert store.claim_next(crashed.worker.name) is not None
+    assert store.claim_next(crashed.driver.worker.name) is not None
     first = load_candidates(store, "reward_code")
     assert sorted(first) == [(1, 0), (1, 1)]
     out = search(store, tmp_path, rounds=2, samples=2, slots=2)
