@@ -23,7 +23,6 @@ which without host syncs in the rollout moves GPU work still queued at the end o
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import statistics
 import sys
@@ -37,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from racelab import provenance  # noqa: E402
 from racelab.config import load_config  # noqa: E402
+from racelab.run_layout import read_metrics  # noqa: E402
 from racelab.train import trainer  # noqa: E402
 
 
@@ -54,14 +54,14 @@ def measure(env_class, update: str, device: str, envs: int, iterations: int,
     try:
         with tempfile.TemporaryDirectory() as tmp:
             trainer.train(cfg, tmp)
-            rows = list(csv.DictReader((Path(tmp) / "metrics.csv").open()))
+            metrics = read_metrics(tmp)
     finally:
         trainer.RacingEnv = original
-    walls = [float(r["wall_s"]) for r in rows]
+    walls = metrics["wall_s"].tolist()
     iteration = statistics.median(b - a for a, b in zip(walls[3:], walls[4:], strict=False))
-    rows = rows[3:]
-    collect = statistics.median(float(r["collect_s"]) for r in rows)
-    learn = statistics.median(float(r["learn_s"]) for r in rows)
+    rows = metrics.iloc[3:]
+    collect = float(rows["collect_s"].median())
+    learn = float(rows["learn_s"].median())
     steps = envs * cfg.ppo.num_steps_per_env
     return {"update": update, "critic_precision": critic_precision, "collect_s": collect, "learn_s": learn,
             "iteration_s": iteration,

@@ -196,6 +196,7 @@ def train(
     store; the folder keeps its checkpoints, metrics and TensorBoard logs.
     """
     from racelab.config import ConfigError
+    from racelab.run_layout import CONFIG
     from racelab.runs.foreground import Cancelled
 
     options = _overrides(device, envs, iterations, seed)
@@ -217,7 +218,7 @@ def train(
         elif fork is not None:
             transition = {"critic_warmup": critic_warmup, "critic_warmup_lr": critic_warmup_lr,
                           "learning_rate": fork_lr, "action_std_scale": fork_std_scale}
-            folder, runs, store = _queue_training(fork / "config.yaml", options, sets, run_dir, db,
+            folder, runs, store = _queue_training(fork / CONFIG, options, sets, run_dir, db,
                                                   fork_of=fork, transition=transition)
         else:
             folder, runs, store = _queue_training(config, options, sets, run_dir, db)
@@ -365,6 +366,7 @@ def eval_policy(
     the policy's folder; the command prints where.
     """
     from racelab.config import ConfigError
+    from racelab.run_layout import evaluation_trajectory
     from racelab.tasks.tracks import TrackError
     from racelab.train.evaluate import PROTOCOLS, evaluate, format_table, write_result
 
@@ -375,7 +377,7 @@ def eval_policy(
     if out is None:
         out = trajectories.parent if trajectories is not None else _eval_folder(path, protocol)
     if trajectories is None:
-        trajectories = out / f"eval-{protocol}.npz"
+        trajectories = out / evaluation_trajectory(protocol)
     try:
         out.mkdir(parents=True, exist_ok=True)
         trajectories.parent.mkdir(parents=True, exist_ok=True)

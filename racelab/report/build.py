@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
-import statistics
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,8 @@ import jinja2
 
 from racelab import __version__
 from racelab.provenance import git_commit
-from racelab.report import plots
+from racelab.report import plots, tables
+from racelab.run_layout import EVAL_TRAJECTORY
 from racelab.runs import Run, RunStore
 
 _ENV = jinja2.Environment(
@@ -63,6 +63,7 @@ ABLATIONS: list[dict[str, Any]] = [
 
 
 def _fmt(v: float | None, spec: str = ".2f") -> str:
+    v = tables.number(v)
     return "—" if v is None else format(v, spec)
 
 
@@ -145,20 +146,21 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     except KeyError:
         raise FileNotFoundError(f"study {name!r} has no trials in {store.url}; run `platform search` first") from None
     runs, _ = store.list(study=name, limit=100000)
+    per_trial = tables.per_trial(tables.runs_frame(runs))
     trials, values = [], []
     for t in study.get_trials(deepcopy=False):
         mine = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.seed)
-        gates = [r.gates_passed for r in mine if r.gates_passed is not None]
-        times = [r.three_lap_time_s for r in mine if r.three_lap_time_s is not None]
-        succ = [r.success_rate for r in mine if r.success_rate is not None]
+        row = per_trial.loc[t.number] if t.number in per_trial.index else {}
+        success = tables.number(row.get("success"))
         trials.append(
             {
                 "number": t.number,
                 "state": trial_state(t, mine),
                 "value_s": _fmt(t.value),
-                "gates": _fmt(statistics.mean(gates) if gates else None),
-                "time": _fmt(min(times) if times else None),
-                "success": _fmt(100 * statistics.mean(succ) if succ else None, ".0f") + (" %" if succ else ""),
+                "gates": _fmt(row.get("gates")),
+                "time": _fmt(row.get("time_best")),
+                "success": _fmt(None if success is None else 100 * success, ".0f") + (" %" if success is not None
+                                                                                     else ""),
                 "runs": _run_refs(mine, out.parent),
                 "params": {
                     k: (f"{v:.4g}" if isinstance(v, float) else v)
@@ -225,45 +227,39 @@ def build_ablation_report(
     store: RunStore, runs_by_variant: dict[str, list[Run]], *, budget: str, out: Path, evaluation: dict[str, Any]
 ) -> Path:
     """`reports/ablations.html` from finished runs of each variant."""
+    by_variant = {spec["name"]: runs_by_variant.get(spec["name"], []) for spec in ABLATIONS}
+    metrics = tables.run_metrics(r for runs in by_variant.values() for r in runs if r.status == "succeeded")
+    runs, table = tables.per_variant(by_variant, metrics)
     rows, curves_gates = [], {}
-    best_run, best_key = None, None
     for spec in ABLATIONS:
-        runs = [r for r in runs_by_variant.get(spec["name"], []) if r.status == "succeeded"]
-        times = [r.three_lap_time_s for r in runs if r.three_lap_time_s is not None]
-        succ = [r.success_rate for r in runs if r.success_rate is not None]
-        gates = []
-        for r in runs:
-            cols = plots.read_metrics(r.run_dir)
-            tail = [g for g in cols.get("Episode/gates_passed", [])[-20:] if g == g]
-            if tail:
-                gates.append(statistics.mean(tail))
-            key = ((r.success_rate or 0.0), (r.gates_passed or 0.0), -(r.three_lap_time_s or 1e9))
-            if best_key is None or key > best_key:
-                best_run, best_key = r, key
-        curves_gates[spec["name"]] = [plots.read_metrics(r.run_dir) for r in runs]
-        eval_gates = [r.gates_passed for r in runs if r.gates_passed is not None]
+        succeeded = [r for r in by_variant[spec["name"]] if r.status == "succeeded"]
+        curves_gates[spec["name"]] = [metrics[r.id] for r in succeeded]
+        v = table.loc[spec["name"]]
+        success = tables.number(v["success"])
         rows.append(
             {
                 "name": spec["name"],
                 "change": spec["change"],
                 "claim": spec["claim"],
-                "time_mean": _fmt(statistics.mean(times) if times else None),
-                "time_best": _fmt(min(times) if times else None),
-                "time_raw": min(times) if times else None,
-                "success": (_fmt(100 * statistics.mean(succ), ".0f") + " %") if succ else "—",
-                "success_raw": statistics.mean(succ) if succ else None,
-                "gates": _fmt(statistics.mean(gates) if gates else None),
-                "gates_raw": statistics.mean(gates) if gates else None,
-                "eval_gates": _fmt(statistics.mean(eval_gates) if eval_gates else None),
-                "runs": _run_refs(runs, out.parent),
+                "time_mean": _fmt(v["time_mean"]),
+                "time_best": _fmt(v["time_best"]),
+                "time_raw": tables.number(v["time_best"]),
+                "success": (_fmt(100 * success, ".0f") + " %") if success is not None else "—",
+                "success_raw": success,
+                "gates": _fmt(v["gates"]),
+                "gates_raw": tables.number(v["gates"]),
+                "eval_gates": _fmt(v["eval_gates"]),
+                "runs": _run_refs(succeeded, out.parent),
             }
         )
     base = rows[0]
     for row in rows:
         row["sentence"] = _compare(row, base)
     flight_png, caption = None, ""
-    if best_run is not None and (Path(best_run.run_dir) / "eval.npz").is_file():
-        flight_png = plots.flight_views(Path(best_run.run_dir) / "eval.npz")
+    best_id = tables.best_run(runs)
+    best_run = next((r for rs in by_variant.values() for r in rs if r.id == best_id), None)
+    if best_run is not None and (Path(best_run.run_dir) / EVAL_TRAJECTORY).is_file():
+        flight_png = plots.flight_views(Path(best_run.run_dir) / EVAL_TRAJECTORY)
         caption = (
             f"Run {best_run.id} ({best_run.name}, seed {best_run.seed}, {best_run.device}, commit "
             f"{best_run.git_commit or 'unknown'}): the first recorded race starts of its evaluation."

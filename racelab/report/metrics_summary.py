@@ -4,7 +4,7 @@ in-training evaluations), every iteration, at 5 significant digits, gzipped: ~40
 where the full file is ~1 MiB. `racelab.report.training_curve` plots either file.
 
 A recipe's whole curve is its last stage's metrics.csv (each stage starts from a copy of its parent's);
-`chain_rows` also joins runs whose files do not repeat the rows before them (a fork of a copied checkpoint).
+`chain_metrics` also joins runs whose files do not repeat the rows before them (a fork of a copied checkpoint).
 
 Usage: python -m racelab.report.metrics_summary RUN/metrics.csv OUT/metrics-summary.csv.gz
 """
@@ -14,73 +14,68 @@ from __future__ import annotations
 import csv
 import gzip
 import io
+import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+
+import pandas as pd
+
+from racelab.run_layout import METRICS, METRICS_SUMMARY, read_metrics
 
 COLUMNS = (
     "iteration", "wall_s", "steps_per_s", "mean_reward", "mean_episode_length", "learning_rate", "action_std",
     "Episode/gates_passed", "Episode/death_rate", "Curriculum/stage", "Eval/three_lap_time_s",
     "Eval/success_rate", "Eval/objective",
 )
-SUMMARY_FILE = "metrics-summary.csv.gz"
+SUMMARY_FILE = METRICS_SUMMARY
 
 
-def short(value: str) -> str:
-    """A number at 5 significant digits; text and empty cells as they are."""
-    try:
-        number = float(value)
-    except ValueError:
-        return value
-    return f"{number:.5g}"
+def short(value: float) -> str:
+    """A number at 5 significant digits; a missing one (NaN) empty."""
+    return "" if math.isnan(value) else f"{value:.5g}"
 
 
-def read_rows(metrics: str | Path) -> list[dict[str, str]]:
-    """The rows of a racelab metrics.csv (or a gzipped one), one dict per row, in file order."""
-    metrics = Path(metrics)
-    opener = gzip.open if metrics.suffix == ".gz" else open
-    with opener(metrics, "rt", newline="") as f:
-        reader = csv.DictReader(f)
-        if "iteration" not in (reader.fieldnames or []):
-            raise ValueError(f"{metrics}: no 'iteration' column; is this a racelab metrics.csv?")
-        return list(reader)
-
-
-def chain_rows(parts: Sequence[tuple[str, Path]], *, warn=print) -> list[dict[str, str]]:
+def chain_metrics(parts: Sequence[tuple[str, Path]], *, warn=print) -> pd.DataFrame:
     """The whole curve of a chain of runs (name, run directory), each going on from the one before: the last
     run's metrics rows, preceded by each earlier run's rows before the first iteration the curve holds so far
     (a run's file may or may not repeat its source's rows). A run without metrics.csv is skipped, with a
     warning.
     """
-    rows: list[dict[str, str]] = []
+    curve: pd.DataFrame | None = None
     for name, run in reversed(parts):
-        metrics = Path(run) / "metrics.csv"
-        if not metrics.is_file():
+        if not (Path(run) / METRICS).is_file():
             warn(f"part {name}: no metrics.csv in {run}; its iterations are missing from the curve")
             continue
-        first = int(rows[0]["iteration"]) if rows else None
-        rows = [r for r in read_rows(metrics) if first is None or int(r["iteration"]) < first] + rows
-    return rows
+        part = read_metrics(run)
+        if curve is not None and len(curve):
+            part = part[part["iteration"] < curve["iteration"].iloc[0]]
+        if curve is None:
+            curve = part
+        elif len(part):
+            curve = pd.concat([part, curve], ignore_index=True)
+    return pd.DataFrame() if curve is None else curve.reset_index(drop=True)
 
 
-def write_summary(rows: Sequence[dict[str, str]], out: str | Path) -> int:
-    """Write the summary of metrics `rows` to `out` (gzipped CSV, `COLUMNS`); returns the number of rows.
-    The gzip header carries no time stamp or name, so the same rows give the same bytes.
+def write_summary(metrics: pd.DataFrame, out: str | Path) -> int:
+    """Write the summary of the metrics rows `metrics` to `out` (gzipped CSV, `COLUMNS`; a column the run did not
+    log stays empty); returns the number of rows. The gzip header carries no time stamp or name, so the same
+    rows give the same bytes.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    columns = metrics.reindex(columns=list(COLUMNS)).astype(float)
     with open(out, "wb") as raw, gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as gz:
         with io.TextIOWrapper(gz, newline="", encoding="utf-8") as f:
             writer = csv.writer(f)
             writer.writerow(COLUMNS)
-            for row in rows:
-                writer.writerow([short(row.get(c) or "") for c in COLUMNS])
-    return len(rows)
+            writer.writerows([short(v) for v in row] for row in columns.itertuples(index=False))
+    return len(columns)
 
 
 def summarise(metrics: str | Path, out: str | Path) -> int:
     """Write the summary of the file `metrics` to `out`; returns the number of rows."""
-    return write_summary(read_rows(metrics), out)
+    return write_summary(read_metrics(metrics), out)
 
 
 def main(argv: list[str]) -> int:

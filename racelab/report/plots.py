@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import base64
-import csv
 import io
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib
 import matplotlib.ticker
@@ -13,6 +13,9 @@ import matplotlib.ticker
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def png_bytes(fig, *, dpi: int = 90, **savefig_kwargs) -> bytes:
@@ -41,31 +44,14 @@ def to_data_uri(fig) -> str:
     return "data:image/png;base64," + base64.b64encode(png_bytes(fig, bbox_inches="tight")).decode()
 
 
-def read_metrics(run_dir: str | Path) -> dict[str, list[float]]:
-    """metrics.csv of a run as columns (last row per iteration wins)."""
-    path = Path(run_dir) / "metrics.csv"
-    if not path.is_file():
-        return {}
-    rows: dict[int, dict[str, str]] = {}
-    with path.open() as f:
-        for row in csv.DictReader(f):
-            rows[int(float(row["iteration"]))] = row
-    cols: dict[str, list[float]] = {}
-    for it in sorted(rows):
-        for k, v in rows[it].items():
-            cols.setdefault(k, []).append(float(v) if v not in ("", None) else float("nan"))
-    return cols
-
-
-def training_curves(curves: dict[str, list[dict[str, list[float]]]], key: str, ylabel: str) -> str:
-    """One line per run, coloured by variant."""
+def training_curves(curves: dict[str, list[pd.DataFrame]], key: str, ylabel: str) -> str:
+    """One line per run (its metrics by iteration), coloured by variant."""
     fig, ax = plt.subplots(figsize=(7, 3.2))
     for i, (variant, runs) in enumerate(curves.items()):
-        for j, cols in enumerate(runs):
-            if key in cols:
-                ax.plot(
-                    cols["iteration"], cols[key], color=f"C{i}", lw=0.9, alpha=0.8, label=variant if j == 0 else None
-                )
+        for j, metrics in enumerate(runs):
+            if key in metrics.columns:
+                ax.plot(metrics["iteration"], metrics[key], color=f"C{i}", lw=0.9, alpha=0.8,
+                        label=variant if j == 0 else None)
     ax.set_xlabel("PPO iteration")
     ax.set_ylabel(ylabel)
     ax.grid(alpha=0.3)

@@ -29,13 +29,26 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from racelab.run_layout import (
+    CONFIG,
+    EVALUATIONS,
+    LINEAGE,
+    METRICS_SUMMARY,
+    POLICY,
+    POLICY_ONNX,
+    RESULT,
+    REWARD_PROGRAM,
+    RUN_SPEC,
+    TRAIN_SUMMARY,
+    TRAINING_CURVE,
+    by_iteration,
+    evaluation_trajectory,
+)
 from racelab.runs.store import DEFAULT_DB_ENV, Run, RunRow, RunStore, default_workspace
 
 DEFAULT_PROTOCOLS = ("flying", "race")
 #: Trajectory files above this size are left out of the folder (a folder stays small).
 MAX_NPZ_BYTES = 100 * 1024
-LINEAGE_FILE = "lineage.json"
-EVAL_FILE = "eval.json"
 
 
 @dataclass
@@ -154,10 +167,10 @@ def _iso(value: dt.datetime | None) -> str | None:
 def stage_record(stage: Stage) -> dict[str, Any]:
     """lineage.json's entry of one stage (store row first, the run directory's files where it has none)."""
     run, folder = stage.run, stage.run_dir
-    spec = _read_json(folder / "run.json") or {}
-    trained = ((run.results or {}).get("train") if run is not None else None) or _read_json(folder / "train.json") \
+    spec = _read_json(folder / RUN_SPEC) or {}
+    trained = ((run.results or {}).get("train") if run is not None else None) or _read_json(folder / TRAIN_SUMMARY) \
         or {}
-    result = (run.results if run is not None else None) or _read_json(folder / "result.json") or {}
+    result = (run.results if run is not None else None) or _read_json(folder / RESULT) or {}
     st = (run.stage if run is not None else spec.get("stage")) or {}
     config = (run.config if run is not None else spec.get("config")) or {}
     iterations = (config.get("train") or {}).get("iterations") or trained.get("iterations")
@@ -172,7 +185,7 @@ def stage_record(stage: Stage) -> dict[str, Any]:
         "start_iteration": st.get("start_iteration", trained.get("start_iteration", 0)),
         "end_iteration": st.get("end_iteration", iterations),
         "transition": st.get("transition", {}),
-        "status": run.status if run is not None else ("succeeded" if (folder / "result.json").is_file() else None),
+        "status": run.status if run is not None else ("succeeded" if (folder / RESULT).is_file() else None),
         "device": trained.get("device") or (run.device if run is not None else None),
         "device_name": trained.get("device_name"),
         "git_commit": run.git_commit if run is not None else None,
@@ -198,7 +211,7 @@ def _curve_stages(records: Sequence[dict]) -> list[tuple[str, int]]:
 
 def _relative_eval(result: dict, protocol: str, npz: Path | None) -> dict:
     out = dict(result)
-    out["policy"] = "policy.pt"
+    out["policy"] = POLICY
     out["trajectories"] = npz.name if npz is not None else None
     return out
 
@@ -214,8 +227,8 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
     """
     from racelab.config import load_config
     from racelab.provenance import git_commit
-    from racelab.report.metrics_summary import SUMMARY_FILE, chain_rows, write_summary
-    from racelab.report.training_curve import CURVE_FILE, plot_curves
+    from racelab.report.metrics_summary import chain_metrics, write_summary
+    from racelab.report.training_curve import plot_curves
     from racelab.train.evaluate import PROTOCOLS, evaluate
     from racelab.train.onnx_policy import check_parity, export_onnx
 
@@ -227,7 +240,7 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
         raise FileExistsError(f"{out} exists and is not empty: a policy folder is written whole into a new one")
     stages, store = resolve_source(source, db)
     last = stages[-1].run_dir
-    for name in ("policy.pt", "config.yaml"):
+    for name in (POLICY, CONFIG):
         if not (last / name).is_file():
             status = stages[-1].run.status if stages[-1].run is not None else "unknown"
             raise FileNotFoundError(f"{last} holds no {name} (run status {status}): only a finished run exports")
@@ -236,37 +249,35 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        for name in ("policy.pt", "config.yaml", "train.json", "reward.py"):
+        for name in (POLICY, CONFIG, TRAIN_SUMMARY, REWARD_PROGRAM):
             if (last / name).is_file():
                 shutil.copy2(last / name, tmp / name)
-        export_onnx(tmp / "policy.pt", tmp / "policy.onnx")
-        parity = check_parity(tmp / "policy.pt", tmp / "policy.onnx")
+        export_onnx(tmp / POLICY, tmp / POLICY_ONNX)
+        parity = check_parity(tmp / POLICY, tmp / POLICY_ONNX)
         log(f"policy.onnx: actions within {parity['max_scaled_diff']:.2g}·max(1, |action|) of policy.pt's on "
             f"{parity['observations']} observations")
         records = [stage_record(s) for s in stages]
-        cfg = load_config(tmp / "config.yaml")
-        rows = chain_rows([(r.get("stage") or str(r.get("run_id")), s.run_dir) for r, s in zip(records, stages,
-                                                                                               strict=True)],
-                          warn=log)
-        if rows:
-            write_summary(rows, tmp / SUMMARY_FILE)
-            curve = {int(float(r["iteration"])): r for r in rows}
-            plot_curves([(cfg.name, curve)], tmp / CURVE_FILE, recipe_stages=_curve_stages(records),
+        cfg = load_config(tmp / CONFIG)
+        metrics = chain_metrics([(r.get("stage") or str(r.get("run_id")), s.run_dir)
+                                 for r, s in zip(records, stages, strict=True)], warn=log)
+        if len(metrics):
+            write_summary(metrics, tmp / METRICS_SUMMARY)
+            plot_curves([(cfg.name, by_iteration(metrics))], tmp / TRAINING_CURVE, recipe_stages=_curve_stages(records),
                         title=f"{cfg.name}: {cfg.env.track}, {cfg.env.num_envs} envs"
                         + (f", {len(records)} stages" if len(records) > 1 else ""))
         evaluations: dict[str, dict] = {}
         for protocol in protocols:
-            npz = tmp / f"eval-{protocol}.npz" if protocol != "robust" else None
+            npz = tmp / evaluation_trajectory(protocol) if protocol != "robust" else None
             n = robust_envs if protocol == "robust" else None
-            log(f"evaluating policy.pt on the CPU: {protocol}" + (f" ({n} envs)" if n else ""))
-            result = evaluate(tmp / "policy.pt", protocol=protocol, num_envs=n, device="cpu",
+            log(f"evaluating {POLICY} on the CPU: {protocol}" + (f" ({n} envs)" if n else ""))
+            result = evaluate(tmp / POLICY, protocol=protocol, num_envs=n, device="cpu",
                               trajectory_path=npz).to_dict()
             if npz is not None and npz.stat().st_size > MAX_NPZ_BYTES:
                 log(f"{npz.name}: {npz.stat().st_size / 1024:.0f} KiB, left out (over {MAX_NPZ_BYTES // 1024} KiB)")
                 npz.unlink()
                 npz = None
             evaluations[protocol] = _relative_eval(result, protocol, npz)
-        (tmp / EVAL_FILE).write_text(json.dumps(evaluations, indent=2) + "\n")
+        (tmp / EVALUATIONS).write_text(json.dumps(evaluations, indent=2) + "\n")
         lineage = {
             "format": 1,
             "run_id": records[-1]["run_id"],
@@ -276,7 +287,7 @@ def export_policy_folder(source: str | Path, out: str | Path, *, db: str | None 
             "export": {"exported_at": dt.datetime.now(dt.timezone.utc).isoformat(), "git_commit": git_commit(),
                        "onnx_parity": parity, "protocols": list(protocols)},
         }
-        (tmp / LINEAGE_FILE).write_text(json.dumps(lineage, indent=2) + "\n")
+        (tmp / LINEAGE).write_text(json.dumps(lineage, indent=2) + "\n")
         if out.exists():
             out.rmdir()
         tmp.replace(out)

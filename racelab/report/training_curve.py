@@ -15,60 +15,60 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
 
 from racelab.config import RaceConfig  # noqa: E402
-from racelab.report.metrics_summary import read_rows as _read_rows  # noqa: E402
 from racelab.report.plots import png_bytes  # noqa: E402
+from racelab.run_layout import TRAINING_CURVE, by_iteration, read_metrics  # noqa: E402
 
-CURVE_FILE = "training-curve.png"
+CURVE_FILE = TRAINING_CURVE
 PANELS = (
     ("Episode/gates_passed", "gates passed per episode"),
     ("Episode/death_rate", "death rate of ended episodes"),
     ("mean_reward", "mean episode reward"),
 )
 
-Rows = dict[int, dict[str, str]]
-
-
-def read_rows(metrics: str | Path) -> Rows:
+def read_curve(metrics: str | Path) -> pd.DataFrame:
     """metrics.csv (plain or gzipped) by iteration (the last row of each iteration wins: a resumed run
     repeats some).
     """
-    return {int(float(row["iteration"])): row for row in _read_rows(metrics)}
+    return by_iteration(read_metrics(metrics))
 
 
-def series(rows: Rows, key: str) -> tuple[list[int], list[float]]:
-    """The iterations that logged `key`, and its values."""
-    pts = [(i, float(rows[i][key])) for i in sorted(rows) if rows[i].get(key) not in (None, "")]
-    return [p[0] for p in pts], [p[1] for p in pts]
+def series(curve: pd.DataFrame, key: str) -> tuple[list[int], list[float]]:
+    """The iterations that logged `key` (of a curve by iteration), and its values."""
+    if key not in curve.columns:
+        return [], []
+    logged = curve[["iteration", key]].dropna()
+    return [int(i) for i in logged["iteration"]], [float(v) for v in logged[key]]
 
 
-def stage_changes(curves: Sequence[tuple[str, Rows]], last: int) -> list[int]:
+def stage_changes(curves: Sequence[tuple[str, pd.DataFrame]], last: int) -> list[int]:
     """Where the first run's logged curriculum stage goes up; without that column, table III's boundaries
     in training progress over `last` iterations.
     """
-    for _, rows in curves:
-        its, stages = series(rows, "Curriculum/stage")
+    for _, curve in curves:
+        its, stages = series(curve, "Curriculum/stage")
         if its:
             return [i for i, s, before in zip(its[1:], stages[1:], stages[:-1], strict=True) if s > before]
     return [round(stage.until * last) for stage in RaceConfig().env.curriculum.stages[:-1]]
 
 
-def plot_curves(curves: Sequence[tuple[str, Rows]], out: str | Path, *,
+def plot_curves(curves: Sequence[tuple[str, pd.DataFrame]], out: str | Path, *,
                 recipe_stages: Sequence[tuple[str, int]] = (), title: str | None = None) -> Path:
-    """Plot `curves` (label, rows by iteration) on three shared axes into the PNG `out`.
+    """Plot `curves` (label, metrics by iteration) on three shared axes into the PNG `out`.
 
     `recipe_stages`: (name, first iteration) of a recipe's stages; each boundary after the first is a solid
     line and every stage's name is written at its start.
     """
-    if not curves or not any(rows for _, rows in curves):
+    if not curves or all(curve.empty for _, curve in curves):
         raise ValueError("no metrics rows to plot")
-    first = min(min(rows) for _, rows in curves if rows)
-    last = max(max(rows) for _, rows in curves if rows)
+    first = int(min(curve["iteration"].min() for _, curve in curves if not curve.empty))
+    last = int(max(curve["iteration"].max() for _, curve in curves if not curve.empty))
     fig, axes = plt.subplots(3, 1, figsize=(8, 8), sharex=True)
     for ax, (key, label) in zip(axes, PANELS, strict=True):
-        for name, rows in curves:
-            ax.plot(*series(rows, key), lw=0.8, label=name if len(curves) > 1 else None)
+        for name, curve in curves:
+            ax.plot(*series(curve, key), lw=0.8, label=name if len(curves) > 1 else None)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     changes = stage_changes(curves, last)
@@ -99,7 +99,7 @@ def main(argv: list[str]) -> int:
     curves = []
     for arg in argv[:-1]:
         path, _, label = arg.partition("=")
-        curves.append((label or Path(path).parent.name, read_rows(path)))
+        curves.append((label or Path(path).parent.name, read_curve(path)))
     plot_curves(curves, argv[-1])
     return 0
 

@@ -19,6 +19,7 @@ import traceback
 from pathlib import Path
 
 from racelab.config import RaceConfig
+from racelab.run_layout import ERROR, EVAL_TRAJECTORY, LOCK, RUN_SPEC
 from racelab.runs.executor import WORKER_PID_ENV, write_result
 from racelab.train.evaluate import evaluate
 from racelab.train.recipe import start_stage
@@ -33,7 +34,7 @@ def perform(run_dir: Path) -> dict:
     A recipe's stage (`stage` and `parent_run_dir` in run.json) first takes over its parent's last
     checkpoint (`racelab.train.recipe.start_stage`, once), then trains on from it.
     """
-    spec = json.loads((run_dir / "run.json").read_text())
+    spec = json.loads((run_dir / RUN_SPEC).read_text())
     cfg = RaceConfig.model_validate(spec["config"])
     cfg.train.seed = int(spec["seed"])
     stage = spec.get("stage")
@@ -47,7 +48,7 @@ def perform(run_dir: Path) -> dict:
         protocol=ev.get("protocol", "flying"),
         num_envs=ev.get("num_envs"),
         device=cfg.train.device,
-        trajectory_path=run_dir / "eval.npz",
+        trajectory_path=run_dir / EVAL_TRAJECTORY,
     )
     out = result.to_dict()
     out.pop("per_env_three_lap_s", None)
@@ -86,7 +87,7 @@ def _lock_run_dir(run_dir: Path, timeout_s: float = 120.0):
     a second or so, longer on a loaded machine); waiting here keeps two processes from writing the same
     checkpoints and metrics.csv.
     """
-    fd = os.open(run_dir / ".lock", os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(run_dir / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
     deadline = time.monotonic() + timeout_s
     while True:
         try:
@@ -106,7 +107,7 @@ def main(argv: list[str]) -> int:
     try:
         results = perform(run_dir)
     except Exception:  # the parent reads error.txt into the run's error field
-        (run_dir / "error.txt").write_text(traceback.format_exc())
+        (run_dir / ERROR).write_text(traceback.format_exc())
         traceback.print_exc()
         return 1
     write_result(run_dir, results)

@@ -12,9 +12,9 @@ or out-of-memory kill of a run never takes the executor down.
 
 from __future__ import annotations
 
-import csv
 import hashlib
 import json
+import math
 import os
 import signal
 import socket
@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from racelab.run_layout import ERROR, OUTCOME_FILES, OWNER_MARKER, RESULT, RUN_SPEC, WORKER_LOG, read_metrics
 from racelab.runs.store import Run, RunStore, default_workspace
 
 
@@ -64,7 +65,7 @@ def run_directory(workspace: Path, run: Run, db_url: str = "") -> Path:
     safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in run.name)[:80]
     plain = workspace / f"{run.id:06d}-{safe}"
     owner = _owner(run, db_url)
-    marker = plain / ".owner"
+    marker = plain / OWNER_MARKER
     # A folder made before the markers existed is ours if the store recorded it for this run.
     ours = marker.read_text() == owner if marker.exists() else run.run_dir == str(plain)
     if not plain.exists() or ours:
@@ -101,7 +102,7 @@ def prepare_run_dir(workspace: Path, run: Run, db_url: str, spec: dict) -> Path:
     """
     run_dir = run_directory(workspace, run, db_url)
     run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / ".owner").write_text(_owner(run, db_url))
+    (run_dir / OWNER_MARKER).write_text(_owner(run, db_url))
     write_run_spec(run_dir, spec)
     return run_dir
 
@@ -111,16 +112,16 @@ def write_run_spec(run_dir: Path, spec: dict) -> None:
     error.txt, so that only this attempt's outcome is read back.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
-    for stale in ("result.json", "error.txt"):
+    for stale in OUTCOME_FILES:
         (run_dir / stale).unlink(missing_ok=True)
-    (run_dir / "run.json").write_text(json.dumps(spec, indent=2))
+    (run_dir / RUN_SPEC).write_text(json.dumps(spec, indent=2))
 
 
 def write_result(run_dir: Path, results: dict) -> None:
     """Write a finished run's `result.json` whole (a temporary file renamed), as `read_outcome` reads it."""
-    tmp = run_dir / "result.json.tmp"
+    tmp = run_dir / (RESULT + ".tmp")
     tmp.write_text(json.dumps(results, indent=2))
-    tmp.replace(run_dir / "result.json")
+    tmp.replace(run_dir / RESULT)
 
 
 def child_command(run_dir: Path) -> list[str]:
@@ -130,7 +131,7 @@ def child_command(run_dir: Path) -> list[str]:
 
 def read_outcome(run_dir: Path, code: int | None, log_path: Path | None) -> Outcome:
     """The outcome of a child that exited with `code`: its results, its traceback, or how it died."""
-    result_path, error_path = run_dir / "result.json", run_dir / "error.txt"
+    result_path, error_path = run_dir / RESULT, run_dir / ERROR
     if code == 0 and result_path.exists():
         return Outcome("succeeded", results=json.loads(result_path.read_text()))
     if error_path.exists():
@@ -173,20 +174,18 @@ def child_environment(slots: int, base: dict[str, str] | None = None, cpus: int 
 
 
 def last_progress(run_dir: Path) -> dict | None:
-    """The last row of the run's metrics.csv (iteration and a few statistics), if any."""
-    path = run_dir / "metrics.csv"
-    if not path.exists():
-        return None
+    """The last row of the run's metrics.csv (iteration and a few statistics), if any; None also while the file
+    cannot be read whole (the trainer rewriting it).
+    """
     try:
-        with path.open() as f:
-            rows = list(csv.DictReader(f))
-    except (OSError, csv.Error):
+        metrics = read_metrics(run_dir)
+    except (OSError, ValueError):
         return None
-    if not rows:
+    if metrics.empty:
         return None
-    row = rows[-1]
+    row = metrics.iloc[-1]
     keep = ("iteration", "wall_s", "env_steps", "steps_per_s", "mean_reward", "Episode/gates_passed")
-    return {k: (float(row[k]) if row.get(k) not in (None, "") else None) for k in keep if k in row}
+    return {k: (None if math.isnan(row[k]) else float(row[k])) for k in keep if k in metrics.columns}
 
 
 class Executor:
@@ -364,7 +363,7 @@ class Worker(Executor):
         self.store.set_run_dir(run.id, str(run_dir))
         self.store.set_placement(run.id, {"executor": self.kind, "node": socket.gethostname(),
                                           "worker_pid": os.getpid()})
-        log_path = run_dir / "worker.log"
+        log_path = run_dir / WORKER_LOG
         log = log_path.open("ab")
         proc = subprocess.Popen(
             child_command(run_dir),

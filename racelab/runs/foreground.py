@@ -18,10 +18,9 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
+from racelab.run_layout import ERROR, RECIPE_RECORD
 from racelab.runs.executor import last_progress, run_spec, write_result, write_run_spec
 from racelab.runs.store import Run, RunStore
-
-RECIPE_FILE = "recipe.json"
 
 
 def stage_dir(folder: Path, run: Run, count: int) -> Path:
@@ -37,14 +36,14 @@ def write_recipe_file(folder: Path, store: RunStore, runs: list[Run]) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     record = {"db": store.url, "runs": [r.id for r in runs],
               "dirs": {str(r.id): str(stage_dir(folder, r, len(runs)).resolve()) for r in runs}}
-    tmp = folder / (RECIPE_FILE + ".tmp")
+    tmp = folder / (RECIPE_RECORD + ".tmp")
     tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(folder / RECIPE_FILE)
+    tmp.replace(folder / RECIPE_RECORD)
 
 
 def read_recipe_file(folder: Path) -> dict | None:
     """The runs of a training folder, if it is one."""
-    path = folder / RECIPE_FILE
+    path = folder / RECIPE_RECORD
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -109,7 +108,7 @@ def perform_here(store: RunStore, run: Run, run_dir: Path, *, heartbeat_s: float
     except BaseException:
         beat.stopped.set()
         error = traceback.format_exc()
-        (run_dir / "error.txt").write_text(error)
+        (run_dir / ERROR).write_text(error)
         store.finish(run.id, worker, status="failed", error=error)
         raise
     beat.stopped.set()

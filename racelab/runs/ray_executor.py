@@ -29,6 +29,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from racelab.run_layout import WORKER_LOG
 from racelab.runs.executor import (
     WORKER_PID_ENV,
     Executor,
@@ -150,7 +151,7 @@ def perform_run(run: Run, spec: dict, workspace: str, db_url: str, key: str, boa
     placement = placement_here(ray)
     run_dir = prepare_run_dir(Path(workspace), run, db_url, spec)
     board.report.remote(key, {"placement": placement, "run_dir": str(run_dir)})
-    log_path = run_dir / "worker.log"
+    log_path = run_dir / WORKER_LOG
     with log_path.open("ab") as log:
         proc = subprocess.Popen(
             child_command(run_dir),

@@ -33,6 +33,7 @@ from typing import Any
 
 from sqlalchemy import DateTime, or_, select, update
 
+from racelab.run_layout import LOCK, OWNER_MARKER, RECIPE_RECORD, checkpoint_iteration
 from racelab.runs.store import FOREGROUND, RunRow, RunStore, default_workspace, utcnow
 
 MANIFEST = "manifest.json"
@@ -40,8 +41,7 @@ FORMAT = 1
 KIND = "racelab-runs"
 CHECKPOINTS = ("last", "all", "none")
 #: Files of a run directory that stay behind: the executor's lock and ownership marker (about this machine).
-SKIPPED_FILES = (".lock", ".owner")
-_CHECKPOINT = re.compile(r"model_(\d+)\.pt")
+SKIPPED_FILES = (LOCK, OWNER_MARKER)
 _COLUMNS = [c.name for c in RunRow.__table__.columns]
 _DATETIMES = {c.name for c in RunRow.__table__.columns if isinstance(c.type, DateTime)}
 
@@ -127,9 +127,9 @@ def run_files(run_dir: Path, checkpoints: str = "last") -> list[Path]:
         rel = path.relative_to(run_dir)
         if rel.name in SKIPPED_FILES or rel.name.endswith((".tmp", ".corrupt")):
             continue
-        m = _CHECKPOINT.fullmatch(rel.name) if len(rel.parts) == 1 else None
-        if m:
-            found.append((int(m.group(1)), rel))
+        k = checkpoint_iteration(rel.name) if len(rel.parts) == 1 else None
+        if k is not None:
+            found.append((k, rel))
             continue
         files.append(rel)
     found.sort()
@@ -144,7 +144,7 @@ def _training_folder(run_dir: Path, run_id: int) -> str | None:
     """The name of the training folder (`platform train --run-dir`, with recipe.json) a stage's directory is
     in, where it is in one.
     """
-    recipe = run_dir.parent / "recipe.json"
+    recipe = run_dir.parent / RECIPE_RECORD
     try:
         record = json.loads(recipe.read_text())
     except (OSError, json.JSONDecodeError):
@@ -404,7 +404,7 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 if len(stages) == count:
                     _write_recipe(folder, store, [(rows[sid].id, targets[sid]) for sid in stages])
             for sid, target in targets.items():
-                if not by_id[sid].get("folder") and (target / "recipe.json").is_file():
+                if not by_id[sid].get("folder") and (target / RECIPE_RECORD).is_file():
                     _write_recipe(target, store, [(rows[sid].id, target)])
             s.flush()
             result = ImportSummary(imported={sid: row.id for sid, row in rows.items()}, skipped=skipped,
@@ -418,4 +418,4 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
 
 def _write_recipe(folder: Path, store: RunStore, runs: list[tuple[int, Path]]) -> None:
     record = {"db": store.url, "runs": [i for i, _ in runs], "dirs": {str(i): str(d) for i, d in runs}}
-    (folder / "recipe.json").write_text(json.dumps(record, indent=2))
+    (folder / RECIPE_RECORD).write_text(json.dumps(record, indent=2))

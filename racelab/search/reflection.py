@@ -15,11 +15,12 @@ JSON-ready (missing → None).
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
+
+from racelab.run_layout import METRICS, by_iteration, read_metrics
 
 TERM_PREFIX = "Episode_Reward/"
 GATES = "Episode/gates_passed"
@@ -30,28 +31,8 @@ def read_columns(metrics_csv: str | Path) -> dict[str, np.ndarray]:
     """metrics.csv as float columns (missing cells NaN; the last row of a repeated iteration wins, as after
     a resumed run).
     """
-    path = Path(metrics_csv)
-    if not path.is_file():
-        return {}
-    rows: dict[int, dict[str, str]] = {}
-    with path.open() as f:
-        for row in csv.DictReader(f):
-            try:
-                rows[int(float(row["iteration"]))] = row
-            except (KeyError, TypeError, ValueError):
-                continue
-    keys = {k for r in rows.values() for k in r if k is not None}
-    cols = {}
-    for k in keys:
-        cols[k] = np.array([_float(rows[it].get(k)) for it in sorted(rows)], dtype=float)
-    return cols
-
-
-def _float(v: str | None) -> float:
-    try:
-        return float(v) if v not in (None, "") else math.nan
-    except ValueError:
-        return math.nan
+    metrics = by_iteration(read_metrics(metrics_csv))
+    return {k: metrics[k].to_numpy(dtype=float) for k in metrics.columns}
 
 
 def _stat(fn, values: np.ndarray) -> float | None:
@@ -103,7 +84,7 @@ def reflect(columns: dict[str, np.ndarray]) -> dict:
 
 def reflect_run(run_dir: str | Path) -> dict:
     """The reflection of the run in `run_dir` (its metrics.csv)."""
-    return reflect(read_columns(Path(run_dir) / "metrics.csv"))
+    return reflect(read_columns(Path(run_dir) / METRICS))
 
 
 def format_reflection(reflection: dict) -> str:

@@ -10,6 +10,7 @@ import numpy as np
 import torch
 
 from racelab.config import RaceConfig
+from racelab.run_layout import BEST, POLICY_BEST, POLICY_EVAL
 from racelab.train.evaluate import evaluate
 from racelab.train.objective import objective_value
 
@@ -24,7 +25,7 @@ class CheckpointEvaluator:
 
     def __init__(self, runner, run_dir: Path, cfg: RaceConfig) -> None:
         self.runner, self.run_dir, self.cfg = runner, run_dir, cfg
-        best = run_dir / "best.json"
+        best = run_dir / BEST
         self.best = json.loads(best.read_text())["objective"] if best.exists() else float("inf")
 
     def due(self, it: int) -> bool:
@@ -35,7 +36,7 @@ class CheckpointEvaluator:
     def __call__(self, it: int) -> dict[str, float | str]:
         """Evaluate now; returns the metrics.csv columns of this evaluation."""
         t = self.cfg.train
-        candidate = self.run_dir / "policy_eval.pt"
+        candidate = self.run_dir / POLICY_EVAL
         self.runner.export_policy_to_jit(str(self.run_dir), candidate.name)
         states = (random.getstate(), np.random.get_state(), torch.get_rng_state(),
                   torch.cuda.get_rng_state_all() if torch.cuda.is_available() else None)
@@ -50,10 +51,10 @@ class CheckpointEvaluator:
         objective = objective_value([result.to_dict()])
         if objective < self.best:
             self.best = objective
-            candidate.replace(self.run_dir / "policy_best.pt")
+            candidate.replace(self.run_dir / POLICY_BEST)
             summary = {"iteration": it + 1, "objective": objective, "evaluation": result.to_dict()}
             summary["evaluation"].pop("per_env_three_lap_s", None)
-            (self.run_dir / "best.json").write_text(json.dumps(summary, indent=2))
+            (self.run_dir / BEST).write_text(json.dumps(summary, indent=2))
         else:
             candidate.unlink(missing_ok=True)
         return {

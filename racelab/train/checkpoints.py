@@ -7,6 +7,8 @@ from pathlib import Path
 
 import torch
 
+from racelab.run_layout import CHECKPOINT_GLOB, checkpoint_iteration
+
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
     """The checkpoint with the highest iteration in `run_dir`, if any."""
@@ -16,9 +18,7 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 def checkpoints(run_dir: Path) -> list[Path]:
     """The checkpoints in `run_dir`, by iteration (oldest first)."""
-    found = [
-        (int(m.group(1)), p) for p in run_dir.glob("model_*.pt") if (m := re.fullmatch(r"model_(\d+)\.pt", p.name))
-    ]
+    found = [(k, p) for p in run_dir.glob(CHECKPOINT_GLOB) if (k := checkpoint_iteration(p.name)) is not None]
     return [p for _, p in sorted(found)]
 
 

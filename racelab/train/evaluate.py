@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from racelab.config import EnvConfig, RaceConfig, RandomizationConfig, load_config
+from racelab.run_layout import CONFIG, POLICY, POLICY_ONNX
 from racelab.tasks import RacingEnv
 
 Protocol = Literal["flying", "race", "robust"]
@@ -205,12 +206,12 @@ def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
     """
     path = Path(path)
     if path.is_dir():
-        policy = path / "policy.pt"
-        if not policy.is_file() and (path / "policy.onnx").is_file():
-            policy = path / "policy.onnx"
-        config = path / "config.yaml"
+        policy = path / POLICY
+        if not policy.is_file() and (path / POLICY_ONNX).is_file():
+            policy = path / POLICY_ONNX
+        config = path / CONFIG
     else:
-        policy, config = path, path.parent / "config.yaml"
+        policy, config = path, path.parent / CONFIG
     if not policy.is_file():
         raise FileNotFoundError(f"no policy at {policy} (expected a run directory or policy folder with "
                                 "policy.pt, a .pt file or a policy .onnx file)")

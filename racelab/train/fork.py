@@ -4,7 +4,6 @@ another configuration; fork.json records where it came from.
 
 from __future__ import annotations
 
-import csv
 import json
 import shutil
 from pathlib import Path
@@ -13,6 +12,18 @@ from typing import Any
 import torch
 
 from racelab.config import ConfigError, RaceConfig, dump_config, load_config
+from racelab.run_layout import (
+    CONFIG,
+    FORK_RECORD,
+    METRICS,
+    METRICS_GZ,
+    METRICS_SUMMARY,
+    POLICY,
+    TRAIN_SUMMARY,
+    checkpoint_name,
+    last_logged,
+    read_metrics,
+)
 from racelab.train.checkpoints import checkpoints, load_latest_readable, mlp_output_dim
 
 
@@ -30,7 +41,7 @@ def _require_iterations_past(cfg: RaceConfig, trained: int, held: int, trained_w
 
 def read_fork_record(run_dir: Path) -> dict[str, Any] | None:
     """The fork.json of a run that was started from another's checkpoint, if it is one."""
-    path = Path(run_dir) / "fork.json"
+    path = Path(run_dir) / FORK_RECORD
     return json.loads(path.read_text()) if path.is_file() else None
 
 
@@ -81,7 +92,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         raise FileExistsError(f"--fork: {run_dir} is not an empty directory; a fork starts in a new one")
     if not require_empty and checkpoints(run_dir):
         raise FileExistsError(f"{run_dir} already holds checkpoints: it goes on from them, not from {source}")
-    if not checkpoints(source) and (source / "policy.pt").is_file():
+    if not checkpoints(source) and (source / POLICY).is_file():
         return _fork_actor(source, run_dir, cfg, 50 if critic_warmup is None else critic_warmup, learning_rate,
                            critic_warmup_lr, std_scale)
     checkpoint, saved = load_latest_readable(source, option="--fork")  # raises when there is none
@@ -115,12 +126,12 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
             std.mul_(float(std_scale))
         torch.save(saved, run_dir / checkpoint.name)
     del saved
-    if (source / "metrics.csv").is_file():
+    if (source / METRICS).is_file():
         # Rows after the checkpoint are dropped by the resume itself (MetricsLogger.resume_at). Without
         # the file the fork's wall_s and env_steps columns start again at 0.
-        shutil.copy2(source / "metrics.csv", run_dir / "metrics.csv")
+        shutil.copy2(source / METRICS, run_dir / METRICS)
     # config.yaml before fork.json: a fork.json marks a fork that `train(..., resume=True)` can go on with.
-    dump_config(cfg, run_dir / "config.yaml")
+    dump_config(cfg, run_dir / CONFIG)
     record = {"source": str(source.resolve()), "checkpoint": checkpoint.name, "iteration": iteration}
     if new_critic:
         record["actor_only"] = True
@@ -133,7 +144,7 @@ def fork_run(source: str | Path, run_dir: str | Path, cfg: RaceConfig, *, critic
         record["critic_warmup_until"] = iteration + 1 + held
         if critic_warmup_lr is not None:
             record["critic_warmup_lr"] = float(critic_warmup_lr)
-    (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
+    (run_dir / FORK_RECORD).write_text(json.dumps(record, indent=2))
     return record
 
 
@@ -142,21 +153,11 @@ def _last_logged(source: Path, columns: tuple[str, ...]) -> dict[str, float]:
     metrics.csv.gz or metrics-summary.csv.gz a committed policy folder keeps (the first file that has a
     column wins; each file is read once). Columns none of them has are left out.
     """
-    import gzip
-
     found: dict[str, float] = {}
-    for name, opener in (("metrics.csv", open), ("metrics.csv.gz", gzip.open), ("metrics-summary.csv.gz", gzip.open)):
-        path = source / name
-        missing = [c for c in columns if c not in found]
-        if not missing or not path.is_file():
-            continue
-        last: dict[str, float] = {}
-        with opener(path, "rt", newline="") as f:
-            for row in csv.DictReader(f):
-                for column in missing:
-                    if row.get(column):
-                        last[column] = float(row[column])
-        found.update(last)
+    for name in (METRICS, METRICS_GZ, METRICS_SUMMARY):
+        missing = tuple(c for c in columns if c not in found)
+        if missing and (source / name).is_file():
+            found.update(last_logged(read_metrics(source / name), missing))
     return found
 
 
@@ -180,16 +181,16 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         raise ConfigError("a fork of an actor alone needs the critic warm-up of ppo.update sync_free or "
                           "cuda_graph (not rsl_rl)")
     try:
-        policy = torch.jit.load(str(source / "policy.pt"), map_location="cpu")
+        policy = torch.jit.load(str(source / POLICY), map_location="cpu")
     except Exception as exc:  # noqa: BLE001 - a file that is not a TorchScript policy
         raise FileNotFoundError(f"--fork: {source}/policy.pt is not a TorchScript policy ({exc})") from exc
     actor = {k: v.clone() for k, v in policy.state_dict().items()}
     trained, saved_std = None, None
-    if (source / "train.json").is_file():
-        summary = json.loads((source / "train.json").read_text())
+    if (source / TRAIN_SUMMARY).is_file():
+        summary = json.loads((source / TRAIN_SUMMARY).read_text())
         trained, saved_std = summary.get("iterations"), summary.get("action_std")
-    if trained is None and (source / "config.yaml").is_file():
-        trained = load_config(source / "config.yaml").train.iterations
+    if trained is None and (source / CONFIG).is_file():
+        trained = load_config(source / CONFIG).train.iterations
     if not isinstance(trained, int) or trained < 1:
         raise FileNotFoundError(f"--fork: {source} says neither in train.json nor in config.yaml how many "
                                 "iterations its policy was trained for")
@@ -220,11 +221,11 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
         actor["distribution.std_param"] = actor["distribution.std_param"] * float(std_scale)
         std_from += f", times --fork-std-scale {std_scale:g}"
     run_dir.mkdir(parents=True, exist_ok=True)
-    checkpoint = run_dir / f"model_{iteration}.pt"
+    checkpoint = run_dir / checkpoint_name(iteration)
     torch.save({"actor_state_dict": actor, "iter": iteration, "infos": None}, checkpoint)
-    dump_config(cfg, run_dir / "config.yaml")
+    dump_config(cfg, run_dir / CONFIG)
     record = {
-        "source": str(source.resolve()), "checkpoint": "policy.pt", "iteration": iteration, "actor_only": True,
+        "source": str(source.resolve()), "checkpoint": POLICY, "iteration": iteration, "actor_only": True,
         "action_std": [float(v) for v in actor["distribution.std_param"]],
         "action_std_from": std_from,
         "learning_rate": lr,
@@ -233,5 +234,5 @@ def _fork_actor(source: Path, run_dir: Path, cfg: RaceConfig, critic_warmup: int
     }
     if critic_warmup_lr is not None:
         record["critic_warmup_lr"] = float(critic_warmup_lr)
-    (run_dir / "fork.json").write_text(json.dumps(record, indent=2))
+    (run_dir / FORK_RECORD).write_text(json.dumps(record, indent=2))
     return record

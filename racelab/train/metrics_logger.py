@@ -1,9 +1,14 @@
-"""The training's logger: rsl-rl's TensorBoard logger wrapped for one console line and metrics.csv per iteration."""
+"""The training's logger: rsl-rl's TensorBoard logger wrapped for one console line and a metrics.csv row per
+iteration (racelab.run_layout.MetricsFile).
+
+rsl-rl-lib 5.x's OnPolicyRunner calls its logger's `init_logging_writer`, `process_env_step`, `log`,
+`save_model`, `stop_logging_writer` and `abort_logging_writer`, and reads its `writer`, `log_dir` and
+`git_status_repos`; `MetricsLogger` answers each of them, most by handing them to rsl-rl's own logger.
+"""
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import statistics
 import time
@@ -12,6 +17,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
+
+from racelab.run_layout import METRICS, MetricsFile
 
 if TYPE_CHECKING:
     from racelab.train.checkpoint_eval import CheckpointEvaluator
@@ -29,21 +36,44 @@ class MetricsLogger:
         self.prefix = f"[{label}] " if label else ""
         self.defer_episode_sync = defer_episode_sync
         self.evaluator = evaluator
-        self.csv_path = run_dir / "metrics.csv"
+        self.metrics = MetricsFile(run_dir / METRICS)
         self.total = total_iterations
         self.started = time.time()
         self.wall_offset = 0.0  # training time of the rows kept from before a resume
         self.first_it: int | None = None
         self.env_steps = 0
-        self.fieldnames: list[str] | None = None
         self.purge_step: int | None = None  # set by resume_at
         self._ended: list[torch.Tensor] = []
-        if self.csv_path.exists():
-            with self.csv_path.open() as f:
-                self.fieldnames = next(csv.reader(f), None)
 
-    def __getattr__(self, name: str):
-        return getattr(self.inner, name)
+    # ------------------------------------------------------------------ what rsl-rl's own logger does as it is
+    @property
+    def writer(self):
+        """rsl-rl's log writer (TensorBoard); None until `init_logging_writer`."""
+        return self.inner.writer
+
+    @property
+    def log_dir(self) -> str:
+        """The run directory, where rsl-rl saves the checkpoints."""
+        return self.inner.log_dir
+
+    @property
+    def git_status_repos(self) -> list[str]:
+        """The repositories whose git diff rsl-rl stores with the run."""
+        return self.inner.git_status_repos
+
+    def save_model(self, path: str, it: int) -> None:
+        """rsl-rl's hand-over of a saved checkpoint to the log writer."""
+        self.inner.save_model(path, it)
+
+    def stop_logging_writer(self) -> None:
+        """Close the log writer after training."""
+        self.inner.stop_logging_writer()
+
+    def abort_logging_writer(self) -> None:
+        """Close the log writer after a failed iteration."""
+        self.inner.abort_logging_writer()
+
+    # ------------------------------------------------------------------ what this logger does differently
 
     def resume_at(self, iteration: int) -> None:
         """Continue metrics.csv at `iteration` (the checkpoint's next): rows the stopped run wrote after its
@@ -51,13 +81,10 @@ class MetricsLogger:
         steps go on from the last row kept, so both columns stay cumulative over the whole run.
         """
         self.purge_step = iteration
-        rows = self._read_rows()
-        kept = [r for r in rows if int(r["iteration"]) < iteration]
-        if len(kept) < len(rows):
-            self._write_rows(kept)
-        if kept:
-            self.wall_offset = float(kept[-1]["wall_s"] or 0.0)
-            self.env_steps = int(float(kept[-1]["env_steps"] or 0))
+        last = self.metrics.truncate(iteration)
+        if last is not None:
+            self.wall_offset = float(last["wall_s"] or 0.0)
+            self.env_steps = int(float(last["env_steps"] or 0))
 
     def init_logging_writer(self) -> None:
         """rsl-rl's writer; on a resume, a TensorBoard writer that purges the stopped run's events from the
@@ -134,7 +161,7 @@ class MetricsLogger:
                       learning_rate=learning_rate, action_std=action_std, **kwargs)
         if self.evaluator is not None and self.evaluator.due(it):
             row.update(self.evaluator(it))
-        self._write_row(row)
+        self.metrics.append(row)
         if self.first_it is None:
             self.first_it = it
         done = it + 1 - self.first_it
@@ -158,34 +185,3 @@ class MetricsLogger:
                   f"{100 * row['Eval/success_rate']:.1f} %, gates {row['Eval/gates_passed']:.2f}, three laps "
                   f"{'—' if lap == '' else f'{lap:.2f} s'}, objective {row['Eval/objective']:.2f} "
                   f"(best {self.evaluator.best:.2f})", flush=True)
-
-    def _write_row(self, row: dict[str, Any]) -> None:
-        new_file = self.fieldnames is None
-        if new_file:
-            self.fieldnames = list(row)
-        for k in row:
-            if k not in self.fieldnames:  # a key that appeared later (e.g. a curriculum stage's first log)
-                self.fieldnames.append(k)
-                self._rewrite_header()
-        with self.csv_path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
-            if new_file:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def _rewrite_header(self) -> None:
-        if self.csv_path.exists():
-            self._write_rows(self._read_rows())
-
-    def _read_rows(self) -> list[dict[str, str]]:
-        if not self.csv_path.exists():
-            return []
-        with self.csv_path.open() as f:
-            return list(csv.DictReader(f))
-
-    def _write_rows(self, rows: list[dict[str, str]]) -> None:
-        """Rewrite metrics.csv with the current header (self.fieldnames) and `rows`."""
-        with self.csv_path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
-            writer.writeheader()
-            writer.writerows(rows)

@@ -18,6 +18,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from racelab.config import ConfigError, RaceConfig, apply_override, format_errors
+from racelab.run_layout import CHECKPOINT_GLOB, CONFIG, METRICS
 
 #: Keys that fix the networks' shapes: a stage goes on with its parent's weights, so they cannot change.
 SHAPE_KEYS = ("ppo.actor_hidden_dims", "ppo.critic_hidden_dims", "ppo.activation", "ppo.obs_normalization",
@@ -125,9 +126,6 @@ def _check_transition(where: str, index: int, iterations: int, t: dict[str, Any]
         raise ConfigError(f"{where}: critic_warmup needs ppo.update sync_free or cuda_graph (not rsl_rl)")
 
 
-FORK_RECORD = "fork.json"
-
-
 def start_stage(parent_dir: Path, run_dir: Path, cfg: RaceConfig, transition: dict[str, Any]) -> dict[str, Any]:
     """Hand the parent run's last checkpoint over to the stage's run directory (once): afterwards
     `train(cfg, run_dir, resume=True)` trains the stage. A hand-over that a crash interrupted (no
@@ -141,9 +139,9 @@ def start_stage(parent_dir: Path, run_dir: Path, cfg: RaceConfig, transition: di
         return record
     if not parent_dir.is_dir():
         raise FileNotFoundError(f"the parent run's directory {parent_dir} is missing: the stage cannot start")
-    for stale in run_dir.glob("model_*.pt"):
+    for stale in run_dir.glob(CHECKPOINT_GLOB):
         stale.unlink()
-    for name in ("metrics.csv", "config.yaml"):
+    for name in (METRICS, CONFIG):
         (run_dir / name).unlink(missing_ok=True)
     record = fork_run(parent_dir, run_dir, cfg, critic_warmup=transition.get("critic_warmup") or None,
                       learning_rate=transition.get("learning_rate"),

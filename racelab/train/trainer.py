@@ -1,17 +1,7 @@
-"""Training with rsl-rl-lib's OnPolicyRunner: seeding, the run directory, progress, checkpoints, resume.
-
-A run directory holds:
-    config.yaml      the fully resolved configuration
-    reward.py        the reward program (env.reward.code) as a readable module, when the run has one
-    model_<k>.pt     rsl-rl checkpoints (actor, critic, optimiser, iteration k)
-    events.out.*     TensorBoard logs (rsl-rl's logger)
-    metrics.csv      one row per iteration: throughput, losses, episode statistics, curriculum
-    policy.pt        the final actor with its observation normaliser, TorchScript (36-D obs → 4 actions)
-    policy_best.pt   with train.eval_interval: the best actor of the evaluations during training,
-    best.json        its iteration and evaluation
-    train.json       summary: iterations, wall time, env steps, steps/s, device
-    fork.json        for a run forked from another (`fork_run`): the source run, its checkpoint, iteration;
-                     for a fork of an actor alone (a policy folder) also the critic warm-up and the std used
+"""Training with rsl-rl-lib's OnPolicyRunner: seeding, the run directory (its files: racelab.run_layout),
+progress, checkpoints, resume. The pieces are the runner's configuration (runner_config), its logger
+(metrics_logger), the evaluations during training (checkpoint_eval), checkpoints and forks; `train` puts
+them together, and this module names them for the code that builds on the trainer.
 """
 
 from __future__ import annotations
@@ -29,6 +19,7 @@ import numpy as np
 import torch
 
 from racelab.config import RaceConfig, dump_config
+from racelab.run_layout import CONFIG, POLICY, REWARD_PROGRAM, TRAIN_SUMMARY
 from racelab.tasks import RacingEnv
 from racelab.train.checkpoint_eval import CheckpointEvaluator
 from racelab.train.checkpoints import latest_checkpoint, load_latest_readable, mlp_output_dim
@@ -87,9 +78,9 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False, label: 
     if not resume and latest_checkpoint(run_dir) is not None:
         raise FileExistsError(f"{run_dir} already holds checkpoints; use --resume or another --run-dir")
     run_dir.mkdir(parents=True, exist_ok=True)
-    dump_config(cfg, run_dir / "config.yaml")
+    dump_config(cfg, run_dir / CONFIG)
     if cfg.env.reward.code:  # the same source, readable without digging it out of the YAML
-        (run_dir / "reward.py").write_text(cfg.env.reward.code)
+        (run_dir / REWARD_PROGRAM).write_text(cfg.env.reward.code)
     seed_everything(cfg.train.seed)
     device = cfg.train.device
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -141,7 +132,7 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False, label: 
         runner.learn(num_learning_iterations=remaining,
                      init_at_random_ep_len=checkpoint is not None or cfg.train.random_episode_clock)
     wall = time.time() - started
-    runner.export_policy_to_jit(str(run_dir), "policy.pt")
+    runner.export_policy_to_jit(str(run_dir), POLICY)
     summary = {
         "name": cfg.name,
         "iterations": cfg.train.iterations,
@@ -157,5 +148,5 @@ def train(cfg: RaceConfig, run_dir: str | Path, *, resume: bool = False, label: 
     std = runner.alg.actor.state_dict().get("distribution.std_param")
     if std is not None:  # per action; policy.pt leaves it out, and a fork of the folder needs it
         summary["action_std"] = [float(v) for v in std.flatten()]
-    (run_dir / "train.json").write_text(json.dumps(summary, indent=2))
+    (run_dir / TRAIN_SUMMARY).write_text(json.dumps(summary, indent=2))
     return summary

@@ -76,11 +76,12 @@ def test_lineage_lists_the_stages_in_order_with_their_parents(folder, trained_re
 
 
 def test_the_metrics_summary_holds_the_whole_recipe(folder):
-    from racelab.report.metrics_summary import COLUMNS, read_rows
+    from racelab.report.metrics_summary import COLUMNS
+    from racelab.run_layout import read_metrics
 
-    rows = read_rows(folder / "metrics-summary.csv.gz")
-    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3, 4] and tuple(rows[0]) == COLUMNS
-    assert float(rows[3]["learning_rate"]) == pytest.approx(5e-5)  # the polish stage's fixed rate
+    summary = read_metrics(folder / "metrics-summary.csv.gz")
+    assert summary["iteration"].tolist() == [0, 1, 2, 3, 4] and tuple(summary.columns) == COLUMNS
+    assert summary["learning_rate"][3] == pytest.approx(5e-5)  # the polish stage's fixed rate
 
 
 def test_export_by_run_id_matches_the_folders(trained_recipe, tmp_path, folder):

@@ -9,7 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from racelab.report.metrics_summary import chain_rows, read_rows, write_summary
+from racelab.report.metrics_summary import COLUMNS, chain_metrics, write_summary
+from racelab.run_layout import read_metrics
 
 
 def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
@@ -31,9 +32,11 @@ def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
     assert rows[0]["wall_s"] == "30.688" and rows[0]["steps_per_s"] == "5.1954e+05"
     assert rows[0]["Episode/gates_passed"] == "" and rows[1]["Episode/gates_passed"] == "0.083449"
     assert rows[1]["Eval/objective"] == ""  # a column the run did not log stays empty
-    assert read_rows(out) == rows  # gzipped files read as plain ones
+    summary = read_metrics(out)  # gzipped files read as plain ones
+    assert tuple(summary.columns) == COLUMNS and summary["wall_s"].tolist() == [30.688, 31.0]
+    assert summary["Episode/gates_passed"].isna().tolist() == [True, False]
     first = out.read_bytes()
-    write_summary(read_rows(metrics), out)
+    write_summary(read_metrics(metrics), out)
     assert out.read_bytes() == first  # no time stamp in the gzip header: the same rows, the same bytes
     bad = subprocess.run([sys.executable, "-m", "racelab.report.metrics_summary", str(tmp_path / "no.csv"),
                           str(out)], capture_output=True, text=True)
@@ -59,13 +62,13 @@ def test_chain_takes_each_part_up_to_the_next_parts_first_iteration(tmp_path):
     lost.mkdir()
     settle = write_metrics(tmp_path / "settle", range(9, 15), 3.0)
     warnings: list[str] = []
-    rows = chain_rows([("explore", explore), ("more", more), ("lost", lost), ("settle", settle)],
-                      warn=warnings.append)
-    assert [int(r["iteration"]) for r in rows] == list(range(15))
-    assert [float(r["mean_reward"]) for r in rows] == [2.0] * 9 + [3.0] * 6
+    curve = chain_metrics([("explore", explore), ("more", more), ("lost", lost), ("settle", settle)],
+                          warn=warnings.append)
+    assert curve["iteration"].tolist() == list(range(15))
+    assert curve["mean_reward"].tolist() == [2.0] * 9 + [3.0] * 6
     assert len(warnings) == 1 and "part lost: no metrics.csv" in warnings[0]
 
 
 def test_chain_of_one_part_is_its_own_file(tmp_path):
     run = write_metrics(tmp_path / "run", range(3), 1.0)
-    assert [r["iteration"] for r in chain_rows([("run", run)])] == ["0", "1", "2"]
+    assert chain_metrics([("run", run)])["iteration"].tolist() == [0, 1, 2]

@@ -28,7 +28,7 @@ def test_plots_several_runs_and_reads_the_last_row_of_each_iteration(tmp_path):
     a.parent.mkdir(), b.parent.mkdir()
     _write_metrics(a, [0.0, 1.0, 2.0])
     _write_metrics(b, [0.0, 3.0])
-    rows = training_curve.read_rows(b)
+    rows = training_curve.read_curve(b)
     assert training_curve.series(rows, "Episode/gates_passed") == ([0, 1], [5.0, 3.0])
     assert training_curve.series(rows, "Episode/death_rate") == ([0], [0.5])  # empty cells are skipped
     out = tmp_path / "curves.png"
@@ -49,7 +49,7 @@ def test_a_recipes_stage_boundaries_are_drawn_and_named(tmp_path, monkeypatch):
                         lambda self, x, **kw: lines.append((x, kw.get("color"))) or real_axvline(self, x, **kw))
     monkeypatch.setattr(training_curve.plt.Axes, "annotate",
                         lambda self, text, **kw: names.append(text) or real_annotate(self, text, **kw))
-    out = training_curve.plot_curves([("run", training_curve.read_rows(a))], tmp_path / "c.png",
+    out = training_curve.plot_curves([("run", training_curve.read_curve(a))], tmp_path / "c.png",
                                      recipe_stages=[("explore", 0), ("settle", 6), ("polish", 8)], title="t")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert sorted({x for x, color in lines if color == "tab:red"}) == [6, 8]  # on each of the three axes

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import csv
 import math
 import re
-from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, status
@@ -16,6 +14,7 @@ from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
 from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota, env_steps
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
 from racelab.config import ConfigError, load_config, resolve
+from racelab.run_layout import read_metrics as read_run_metrics
 from racelab.runs import STATUSES, Run
 from racelab.tasks.tracks import available_tracks
 from racelab.train.recipe import StagePlan, plan_recipe, store_stages
@@ -186,23 +185,11 @@ def read_run(run_id: RunId, store: StoreDep) -> RunPublic:
 def read_metrics(run_id: RunId, store: StoreDep) -> MetricsPublic:
     """The training curve (metrics.csv of the run directory); empty while the run is queued."""
     run = _get(store, run_id)
-    path = Path(run.run_dir) / "metrics.csv" if run.run_dir else None
-    if path is None or not path.is_file():
+    if not run.run_dir:
         return MetricsPublic(run_id=run_id, columns=[], rows=[])
-    with path.open() as f:
-        reader = csv.DictReader(f)
-        rows = []
-        for row in reader:
-            parsed = {}
-            for k, v in row.items():
-                try:
-                    x = float(v) if v not in (None, "") else None
-                except ValueError:
-                    x = None
-                parsed[k] = x if x is None or math.isfinite(x) else None
-            rows.append(parsed)
-        columns = list(reader.fieldnames or [])
-    return MetricsPublic(run_id=run_id, columns=columns, rows=rows)
+    metrics = read_run_metrics(run.run_dir)  # no file yet: no columns, no rows
+    rows = [{k: v if math.isfinite(v) else None for k, v in row.items()} for row in metrics.to_dict("records")]
+    return MetricsPublic(run_id=run_id, columns=list(metrics.columns), rows=rows)
 
 
 @router.post("/{run_id}/cancel", response_model=RunPublic, responses={**WRITE_ERRORS, **responses(404)})
