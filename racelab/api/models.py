@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
-import datetime as dt
+import dataclasses
 import math
+import typing
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, create_model, field_validator
+
+from racelab.runs.store import Run
 
 Scalar = float | int | bool | str
 #: Request models: unknown fields, NaN and ±Infinity (and 1e400, which JSON parsing makes infinite) are 422s.
@@ -63,36 +66,29 @@ class RunCreate(BaseModel):
         return value
 
 
-class RunPublic(BaseModel):
-    """A run as the API shows it."""
+#: Fields of the run record the API leaves out: the server's paths, who queued a run and where it ran, and the
+#: executor's bookkeeping.
+RUN_PRIVATE = ("evaluation", "run_dir", "attempts", "cancel_requested", "origin", "owner", "uid", "placement")
 
-    id: int
-    name: str
-    experiment: str
-    study: str | None
-    trial: int | None
-    seed: int
-    status: str
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
-    heartbeat_at: dt.datetime | None
-    worker: str | None
-    device: str
-    git_commit: str
-    host: str
-    error: str | None
-    three_lap_time_s: float | None
-    success_rate: float | None
-    gates_passed: float | None
-    results: dict[str, Any] | None
-    progress: dict[str, Any] | None
-    config: dict[str, Any]
-    parent_id: int | None = Field(None, description="The recipe stage this run goes on from.")
-    root_id: int | None = Field(None, description="The first stage of the run's recipe.")
-    stage: dict[str, Any] | None = Field(None, description="The recipe stage it performs: name, index, count, "
-                                         "iterations, transition.")
-    children: list[int] = Field(default_factory=list, description="Runs that go on from this one.")
+
+def _run_fields() -> dict[str, Any]:
+    """The run record's public fields as pydantic fields: type, default, description."""
+    hints = typing.get_type_hints(Run)
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(Run):
+        if f.name not in RUN_PRIVATE:
+            default = ... if f.default is dataclasses.MISSING else f.default
+            out[f.name] = (hints[f.name], Field(default, description=f.metadata.get("description")))
+    return out
+
+
+RunPublic = create_model(
+    "RunPublic",
+    __doc__="A run as the API shows it: the run record (racelab.runs.store.Run) without its private fields, with the "
+    "runs that go on from it.",
+    **_run_fields(),
+    children=(list[int], Field(default_factory=list, description="Runs that go on from this one.")),
+)
 
 
 class RunsPublic(BaseModel):

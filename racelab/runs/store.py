@@ -19,7 +19,7 @@ import socket
 import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -110,7 +110,7 @@ class Base(DeclarativeBase):
 
 
 class RunRow(Base):
-    """One run."""
+    """The table of the run record: one row per run, one column per field of `Run`."""
 
     @property
     def stage_name(self) -> str | None:
@@ -165,43 +165,53 @@ class RunRow(Base):
     placement: Mapped[dict | None] = mapped_column(JSON, nullable=True)
 
 
+def _doc(description: str, **kwargs: Any) -> Any:
+    """A field of the run record with what it holds (the API's schema shows it too)."""
+    return field(metadata={"description": description}, **kwargs)
+
+
 @dataclass(frozen=True)
 class Run:
-    """A read-only snapshot of a run row (safe to pass around after the session closed)."""
+    """The run record: one resolved configuration + seed, as the store, the executors and the API see it (the
+    API's RunPublic is made from these fields). A read-only snapshot of its row (`RunRow`, one column per
+    field), safe to pass around after the session closed.
+    """
 
-    id: int
-    name: str
-    experiment: str
-    study: str | None
-    trial: int | None
-    config: dict
-    evaluation: dict | None
-    seed: int
-    status: str
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
-    heartbeat_at: dt.datetime | None
-    worker: str | None
-    device: str
-    git_commit: str
-    host: str
-    run_dir: str
-    error: str | None
-    attempts: int
-    cancel_requested: bool
-    three_lap_time_s: float | None
-    success_rate: float | None
-    gates_passed: float | None
-    results: dict | None
-    progress: dict | None
-    origin: dict | None
-    parent_id: int | None = None
-    root_id: int | None = None
-    stage: dict | None = None
-    owner: str | None = None
-    uid: str | None = None
-    placement: dict | None = None
+    id: int = _doc("Run id.")
+    name: str = _doc("Run name.")
+    experiment: str = _doc("The experiment or recipe file the configuration came from.")
+    study: str | None = _doc("The study that queued it.")
+    trial: int | None = _doc("Its trial in the study (a reward-code search: the candidate's index).")
+    config: dict = _doc("The fully resolved configuration.")
+    evaluation: dict | None = _doc("The evaluation after training: protocol, num_envs (default flying, 1).")
+    seed: int = _doc("Training seed.")
+    status: str = _doc(f"One of {', '.join(STATUSES)}.")
+    created_at: dt.datetime = _doc("When it was queued (UTC).")
+    started_at: dt.datetime | None = _doc("When a worker claimed it.")
+    finished_at: dt.datetime | None = _doc("When it ended.")
+    heartbeat_at: dt.datetime | None = _doc("Its worker's last heartbeat.")
+    worker: str | None = _doc("The worker performing it (host:pid:…).")
+    device: str = _doc("The device it trains on (cpu, cuda).")
+    git_commit: str = _doc("The commit of the code it was queued with.")
+    host: str = _doc("The host that performs it.")
+    run_dir: str = _doc("Its run directory (files: racelab.run_layout).")
+    error: str | None = _doc("Why it failed or was cancelled (a traceback, a reason).")
+    attempts: int = _doc("Attempts so far (a run whose worker died is tried again).")
+    cancel_requested: bool = _doc("Cancelling was asked for; its worker stops it.")
+    three_lap_time_s: float | None = _doc("Its evaluation's three flying laps [s] (mean over the envs that made it).")
+    success_rate: float | None = _doc("Its evaluation's share of environments that flew the three laps.")
+    gates_passed: float | None = _doc("Its evaluation's mean gates passed.")
+    results: dict | None = _doc("The evaluation's results and training summary, and analyses added later.")
+    progress: dict | None = _doc("The last training iteration's statistics while it runs, or why it waits.")
+    origin: dict | None = _doc("What the search that made it recorded (a reward-code candidate's round, sample, "
+                               "parents).")
+    parent_id: int | None = _doc("The recipe stage this run goes on from.", default=None)
+    root_id: int | None = _doc("The first stage of the run's recipe.", default=None)
+    stage: dict | None = _doc("The recipe stage it performs: name, index, count, iterations, transition.",
+                              default=None)
+    owner: str | None = _doc("Who queued it (study:NAME, report:ablations, train:<uuid>).", default=None)
+    uid: str | None = _doc("Its identity across databases (platform runs export/import).", default=None)
+    placement: dict | None = _doc("Where its last attempt ran: executor, node, GPUs.", default=None)
 
     @property
     def stage_name(self) -> str | None:

@@ -44,6 +44,14 @@ def store(db_url):
     return RunStore(db_url)
 
 
+def test_the_run_record_has_one_column_per_field():
+    import dataclasses
+
+    from racelab.runs import Run
+
+    assert [c.name for c in RunRow.__table__.columns] == [f.name for f in dataclasses.fields(Run)]
+
+
 def test_state_transitions(store):
     run = store.create_run(name="a", config={"x": 1}, seed=3)
     assert run.status == "queued" and run.seed == 3
