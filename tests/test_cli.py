@@ -6,6 +6,11 @@ import json
 import subprocess
 import sys
 
+import pytest
+
+#: Every test here starts processes: the `platform` command, in a process of its own.
+pytestmark = pytest.mark.slow
+
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(

@@ -140,6 +140,7 @@ def test_eval_of_a_missing_policy_is_one_line_and_writes_nothing(tmp_path):
     assert "nope does not exist" in line and not (tmp_path / "ws").exists()
 
 
+@pytest.mark.slow
 def test_no_warp_cuda_driver_warning_on_a_cpu_run():
     import subprocess
     import sys

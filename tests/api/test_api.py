@@ -14,6 +14,9 @@ from racelab.runs import RunStore
 
 from .conftest import TINY, start_server, wait_for
 
+#: Every test here starts processes: a `platform serve` process.
+pytestmark = pytest.mark.slow
+
 
 def test_queue_run_succeeds_end_to_end(server):
     c = server.client()

@@ -301,6 +301,7 @@ def test_the_token_file_is_created_0600_atomically(tmp_path, monkeypatch):
     assert [p.name for p in tmp_path.iterdir()] == ["api-token"]
 
 
+@pytest.mark.slow
 def test_serve_without_a_token_writes_a_0600_token_file(tmp_path):
     import subprocess
     import sys

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
 from tests.api.conftest import start_server
+
+#: Every test here starts processes: a `platform serve` process.
+pytestmark = pytest.mark.slow
 
 
 def test_a_recipe_is_queued_as_one_run_per_stage_with_its_lineage(tmp_path):

@@ -15,6 +15,9 @@ import pytest
 
 from .conftest import TOKEN, start_server
 
+#: Every test here starts processes: a `platform serve` process and schemathesis.
+pytestmark = pytest.mark.slow
+
 CONFIG = Path(__file__).with_name("schemathesis.toml")
 ST = "import sys; from schemathesis.cli import schemathesis; sys.exit(schemathesis())"
 

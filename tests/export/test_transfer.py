@@ -31,7 +31,7 @@ def archive(trained_recipe, tmp_path_factory) -> Path:
     return out
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])  # a PostgreSQL server
 def target_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'laptop.db'}"

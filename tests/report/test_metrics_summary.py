@@ -9,10 +9,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from racelab.report.metrics_summary import COLUMNS, chain_metrics, write_summary
 from racelab.run_layout import read_metrics
 
 
+@pytest.mark.slow
 def test_summary_keeps_the_curve_columns_at_five_digits(tmp_path):
     metrics = tmp_path / "metrics.csv"
     with metrics.open("w", newline="") as f:

@@ -14,6 +14,9 @@ from racelab.report.build import ABLATIONS, build_ablation_report, build_study_r
 from racelab.runs import RunStore
 from racelab.search.ablations import ablation_runs
 
+#: Every test here starts processes: run processes of an embedded worker, and the reward-check process.
+pytestmark = pytest.mark.slow
+
 TINY = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2,
         "train.save_interval": 1}
 

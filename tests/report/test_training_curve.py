@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from racelab.report import training_curve
 
 
@@ -23,6 +25,7 @@ def _write_metrics(path: Path, gates: list[float]) -> None:
         w.writerow({"iteration": 0, "Episode/gates_passed": 5.0, "Episode/death_rate": 0.5, "mean_reward": 1.0})
 
 
+@pytest.mark.slow
 def test_plots_several_runs_and_reads_the_last_row_of_each_iteration(tmp_path):
     a, b = tmp_path / "a" / "metrics.csv", tmp_path / "b" / "metrics.csv.gz"
     a.parent.mkdir(), b.parent.mkdir()

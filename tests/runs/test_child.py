@@ -7,7 +7,12 @@ import os
 import subprocess
 import sys
 
+import pytest
+
 from racelab.runs.executor import WORKER_PID_ENV
+
+#: Every test here starts processes: a run process.
+pytestmark = pytest.mark.slow
 
 
 def test_a_child_whose_worker_is_already_gone_exits_before_training(tmp_path):

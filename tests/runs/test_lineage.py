@@ -9,7 +9,7 @@ import pytest
 from racelab.runs import RunStore
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])  # a PostgreSQL server
 def store(request, tmp_path):
     if request.param == "sqlite":
         return RunStore(f"sqlite:///{tmp_path / 'runs.db'}")

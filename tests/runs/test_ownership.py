@@ -15,7 +15,7 @@ from racelab.runs import RunStore, Worker
 from racelab.runs.store import INTERRUPTED
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])  # a PostgreSQL server
 def store(request, tmp_path):
     if request.param == "sqlite":
         return RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
@@ -31,6 +31,7 @@ def _run(store, name, owner=None, **kw):
     return store.create_run(name=name, config={"train": {"iterations": 10}}, seed=0, owner=owner, git_commit="x", **kw)
 
 
+@pytest.mark.slow
 def test_an_embedded_worker_performs_only_its_own_runs(tmp_path, store, sleeping_children):
     a = _run(store, "a", owner="study:a")
     b = _run(store, "b", owner="study:b")
@@ -135,6 +136,7 @@ def _tiny_study(folder):
     return path
 
 
+@pytest.mark.slow
 def test_an_interrupted_search_cancels_its_runs_and_resumes_them(tmp_path, monkeypatch, capsys, sleeping_children):
     from racelab.report.build import build_study_report
     from racelab.search import driver, runner
@@ -207,6 +209,7 @@ def test_a_trial_whose_runs_were_interrupted_stays_open_for_the_search_to_resume
     assert not hasattr(study, "told")
 
 
+@pytest.mark.slow
 def test_an_interrupted_code_search_cancels_its_candidates_and_resumes_them(tmp_path, monkeypatch, capsys,
                                                                             sleeping_children):
     from racelab.search import driver

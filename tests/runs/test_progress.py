@@ -81,6 +81,7 @@ def test_the_ablation_header_says_run_k_of_n():
     assert ablation_header(runs) == "run 2 of 3, ETA 1m30s"
 
 
+@pytest.mark.slow
 def test_an_interrupted_ablation_report_cancels_its_runs_and_goes_on_with_them(tmp_path, monkeypatch, capsys,
                                                                              sleeping_children):
     from racelab.report.build import ABLATIONS

@@ -162,6 +162,7 @@ def _processes_on(run_dir: str) -> list[int]:
 
 
 # ------------------------------------------------------------------------------ on the cluster
+@pytest.mark.slow
 def test_a_tiny_study_runs_to_the_end_across_two_ray_workers(tmp_path, ray_address):
     from racelab.search.runner import run_search
     from racelab.search.study import load_study
@@ -192,6 +193,7 @@ def test_a_tiny_study_runs_to_the_end_across_two_ray_workers(tmp_path, ray_addre
         assert Path(r.run_dir).parent == tmp_path / "ws"
 
 
+@pytest.mark.slow
 def test_a_killed_ray_worker_retries_the_run_from_its_checkpoint_then_fails_after_its_attempts(tmp_path, ray_address):
     store = _store(tmp_path)
     cfg = tiny_config(iterations=25)
@@ -226,6 +228,7 @@ def test_a_killed_ray_worker_retries_the_run_from_its_checkpoint_then_fails_afte
         ex.close()
 
 
+@pytest.mark.slow
 def test_cancelling_a_run_cancels_its_ray_task_and_its_process(tmp_path, ray_address):
     store = _store(tmp_path)
     run = store.create_run(name="long", config=tiny_config(iterations=2000), seed=0)
@@ -249,6 +252,7 @@ def test_cancelling_a_run_cancels_its_ray_task_and_its_process(tmp_path, ray_add
         ex.close()
 
 
+@pytest.mark.slow
 def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_why(tmp_path, ray_address):
     store = _store(tmp_path)
     gpu_cfg = tiny_config()
@@ -269,6 +273,7 @@ def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_w
     assert shown.exit_code == 0 and "has 1" in _said(shown) and "--gpus-per-run" in _said(shown)
 
 
+@pytest.mark.slow
 def test_runs_on_a_cuda_device_share_the_gpu_by_the_fraction_they_declare(tmp_path, ray_address):
     import torch
 
@@ -302,6 +307,7 @@ make_executor(RunStore(sys.argv[1]), executor="ray", address=sys.argv[2], worksp
 """
 
 
+@pytest.mark.slow
 def test_a_dead_driver_s_runs_are_requeued_by_the_stale_rule_and_finished_runs_stay(tmp_path, ray_address):
     store = _store(tmp_path)
     cfg = tiny_config(iterations=25)
@@ -368,6 +374,7 @@ def test_ray_options_need_the_ray_executor(tmp_path):
         make_executor(_store(tmp_path), address="127.0.0.1:1")
 
 
+@pytest.mark.slow
 def test_a_claimed_run_loses_its_waiting_note(tmp_path):
     from racelab.runs import Worker
 

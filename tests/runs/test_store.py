@@ -27,7 +27,7 @@ def tiny_config(iterations: int = 1) -> dict:
     return cfg.model_dump(mode="json")
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.slow)])  # a PostgreSQL server
 def db_url(request, tmp_path):
     if request.param == "sqlite":
         return f"sqlite:///{tmp_path / 'runs.db'}"
@@ -160,6 +160,7 @@ def _claim_all(url: str, name: str, out) -> None:
     out.put(got)
 
 
+@pytest.mark.slow
 def test_concurrent_writers_claim_each_run_once(db_url):
     url = db_url
     store = RunStore(url)
@@ -175,6 +176,7 @@ def test_concurrent_writers_claim_each_run_once(db_url):
     assert sorted(flat) == sorted(ids)  # every run once, none twice
 
 
+@pytest.mark.slow
 def test_worker_performs_a_run_and_records_results(tmp_path, store):
     run = store.create_run(name="tiny", config=tiny_config(), seed=0, evaluation={"protocol": "flying", "num_envs": 1})
     w = Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2)
@@ -186,6 +188,7 @@ def test_worker_performs_a_run_and_records_results(tmp_path, store):
     assert (tmp_path / "ws").glob("*/policy.pt")
 
 
+@pytest.mark.slow
 def test_a_killed_run_process_fails_the_run_not_the_worker(tmp_path, store):
     run = store.create_run(name="victim", config=tiny_config(iterations=400), seed=0)
     ok = store.create_run(name="next", config=tiny_config(), seed=0)
@@ -200,6 +203,7 @@ def test_a_killed_run_process_fails_the_run_not_the_worker(tmp_path, store):
     assert store.get(ok.id).status == "succeeded"
 
 
+@pytest.mark.slow
 def test_a_crashing_run_keeps_its_traceback(tmp_path, store):
     bad = tiny_config()
     bad["env"]["track"] = "no-such-track"
@@ -209,6 +213,7 @@ def test_a_crashing_run_keeps_its_traceback(tmp_path, store):
     assert failed.status == "failed" and "Traceback" in failed.error and "no-such-track" in failed.error
 
 
+@pytest.mark.slow
 def test_cancelling_a_running_run_stops_its_process(tmp_path, store):
     run = store.create_run(name="long", config=tiny_config(iterations=400), seed=0)
     w = Worker(store, workspace=tmp_path / "ws", heartbeat_s=0.2)
@@ -231,6 +236,7 @@ def test_runs_sharing_a_machine_share_its_cores():
     assert child_environment(slots=1, base={})["PYTHONUNBUFFERED"] == "1"
 
 
+@pytest.mark.slow
 def test_a_worker_with_two_slots_starts_its_runs_with_half_the_threads(tmp_path, store, monkeypatch):
     # The environment handed to each run process's Popen, not read back from /proc (a child that has not
     # exec'd yet shows an empty environ there, so that depended on the machine's load).

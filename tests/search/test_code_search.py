@@ -40,6 +40,7 @@ def search(store, tmp_path, **kwargs):
                            workspace=tmp_path / "ws", output=tmp_path / "best.yaml", poll_s=0.2, **kwargs)
 
 
+@pytest.mark.slow
 def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, capsys):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     # A search that died right after queueing round 1, its worker holding the first run.
@@ -82,6 +83,7 @@ def test_two_rounds_of_two_reflect_carry_the_best_forward_and_resume(tmp_path, c
     assert printed.count("round  2 cand  1") == 2 and "best configuration written" in printed  # line + table
 
 
+@pytest.mark.slow
 def test_an_external_proposer_its_rejections_and_failures(tmp_path):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     log = tmp_path / "proposals"
@@ -110,6 +112,7 @@ def test_an_external_proposer_its_rejections_and_failures(tmp_path):
     assert first["best"]["objective"] is None and "def reward_terms(s):" in first["best"]["code"]
 
 
+@pytest.mark.slow
 def test_proposer_output_without_a_fence_and_a_missing_command(tmp_path):
     assert call_proposer(f"{sys.executable} -c \"print('def reward_terms(s):')\"", {}, timeout_s=30) \
         == "def reward_terms(s):\n"

@@ -82,6 +82,7 @@ def test_new_forms_against_hand_worked_values():
     torch.testing.assert_close(t["speed_to_gate"], torch.zeros(8))  # no velocity toward the gate above
 
 
+@pytest.mark.slow
 def test_the_numeric_check_catches_a_division_by_hovering_speed():
     source = 'def reward_terms(s):\n    return {"inv": 1.0 / s.speed}\n'
     check_reward_code(source)  # statically fine
@@ -101,6 +102,7 @@ def test_spec_validation_names_the_problem():
     assert TermSpec(form="progress", weight=1.0).params == {"clip": 1.0, "clip_tight_pair": True}
 
 
+@pytest.mark.slow
 def test_mutations_are_valid_reproducible_and_varied():
     ops, spec = set(), SEED_SPEC
     for k in range(150):

@@ -47,6 +47,7 @@ def test_bad_study_file_names_the_key(tmp_path):
         load_study("nope")
 
 
+@pytest.mark.slow
 def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     study_file = tmp_path / "tiny.yaml"
     study_file.write_text(yaml.safe_dump({

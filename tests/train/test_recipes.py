@@ -120,6 +120,7 @@ def test_a_stage_whose_parent_checkpoint_is_missing_says_so(tmp_path):
 # ---------------------------------------------------------------------------------------------- training
 
 
+@pytest.mark.slow
 def test_a_one_stage_recipe_trains_exactly_as_the_plain_configuration(tmp_path):
     plain_cfg = load_config(recipe_file(tmp_path, [{"name": "only", "iterations": 3}]))
     (plan,) = plan_recipe(plain_cfg)
@@ -159,6 +160,7 @@ def trained_recipe(tmp_path_factory):
     return tmp, out, RunStore(db)
 
 
+@pytest.mark.slow
 def test_platform_train_performs_every_stage_as_a_run_with_its_lineage(trained_recipe):
     tmp, out, store = trained_recipe
     runs = sorted(store.list()[0], key=lambda r: r.id)
@@ -183,6 +185,7 @@ def test_platform_train_performs_every_stage_as_a_run_with_its_lineage(trained_r
     assert f"settle ({runs[0].id})" in listed
 
 
+@pytest.mark.slow
 def test_each_stage_goes_on_from_its_parent_with_its_transition(trained_recipe):
     tmp, _, store = trained_recipe
     folder = tmp / "folder"
@@ -201,6 +204,7 @@ def test_each_stage_goes_on_from_its_parent_with_its_transition(trained_recipe):
     assert len(metrics(explore)) == 2
 
 
+@pytest.mark.slow
 def test_the_curriculum_counts_over_the_whole_recipe(trained_recipe):
     tmp, _, _ = trained_recipe
     # ρ = k / 5: the first curriculum stage (1) holds while ρ < 0.4, i.e. iterations 0 and 1 (with explore's own
@@ -209,6 +213,7 @@ def test_the_curriculum_counts_over_the_whole_recipe(trained_recipe):
     assert stages == [1, 1, 2, 2, 2]
 
 
+@pytest.mark.slow
 def test_a_kill_in_the_middle_of_stage_two_resumes_where_it_stopped(tmp_path):
     path = recipe_file(tmp_path, [{"name": "first", "iterations": 2}, {"name": "second", "iterations": 40}])
     db = f"sqlite:///{tmp_path / 'runs.db'}"
@@ -242,6 +247,7 @@ def test_a_kill_in_the_middle_of_stage_two_resumes_where_it_stopped(tmp_path):
     assert [int(r["iteration"]) for r in metrics(second)] == list(range(42))
 
 
+@pytest.mark.slow
 def test_a_failed_stage_cancels_the_rest_with_the_reason_and_keeps_what_finished(tmp_path):
     path = recipe_file(tmp_path, [{"name": "first", "iterations": 1}, {"name": "second", "iterations": 1},
                                   {"name": "third", "iterations": 1}])
@@ -269,6 +275,7 @@ def test_a_failed_stage_cancels_the_rest_with_the_reason_and_keeps_what_finished
     assert (folder / "1-first" / "policy.pt").is_file()
 
 
+@pytest.mark.slow
 def test_a_worker_performs_a_queued_recipe_stage_after_stage(tmp_path):
     store = RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
     path = recipe_file(tmp_path, [{"name": "a", "iterations": 1}, {"name": "b", "iterations": 1,

@@ -105,6 +105,7 @@ def test_shipped_experiment_is_the_default_config():
     assert load_config("experiments/racing.yaml") == RaceConfig()
 
 
+@pytest.mark.slow
 def test_cli_train_and_eval_end_to_end(tmp_path):
     cfg = tmp_path / "tiny.yaml"
     cfg.write_text("env:\n  num_envs: 8\nppo:\n  num_steps_per_env: 8\n  num_mini_batches: 2\n")

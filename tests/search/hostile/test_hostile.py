@@ -49,6 +49,7 @@ def test_refused_statically_with_its_line(name, source):
         load_reward_program(source)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "source"), CONTAINED, ids=[n for n, _ in CONTAINED])
 def test_contained_by_the_numeric_check(sandbox, name, source):
     check_reward_code(source)  # the case is honest: statically it looks fine
@@ -56,17 +57,20 @@ def test_contained_by_the_numeric_check(sandbox, name, source):
         sandbox.check(source, train_envs=TRAIN_ENVS)
 
 
+@pytest.mark.slow
 def test_the_caller_goes_on_after_the_contained_cases(sandbox):
     assert sandbox.check(GOOD, train_envs=TRAIN_ENVS) == ["align", "gate"]
     assert sandbox.last["slowdown"] < sandbox.max_slowdown
 
 
+@pytest.mark.slow
 def test_the_outer_product_passes_at_a_small_env_count(sandbox):
     """What the check at the training env count adds: at 64 envs the O(N²) program looks fine."""
     source = dict(CONTAINED)["O(N²) cost: an outer product over environments"]
     assert sandbox.check(source, train_envs=64) == ["x"]
 
 
+@pytest.mark.slow
 def test_a_hang_returns_within_the_limit_and_the_next_check_works():
     limit, slack = 3.0, 3.0
     with RewardSandbox(timeout_s=limit) as sb:

@@ -16,6 +16,9 @@ from racelab.search.reward_sandbox import default_sandbox
 from racelab.search.study import Evaluation
 from tests.search.hostile.proposer import MODULES
 
+#: Every test here starts processes: run processes and the reward-check process.
+pytestmark = pytest.mark.slow
+
 PROPOSER = Path(__file__).with_name("proposer.py")
 TIMEOUT_S = 3.0
 
