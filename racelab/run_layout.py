@@ -100,7 +100,7 @@ def read_metrics(path: str | Path) -> pd.DataFrame:
     `iteration` column is a ValueError naming it. A number the trainer wrote (Python's repr of a float) reads
     back as that float.
     """
-    import pandas as pd
+    import pandas as pd  # here, not at the top: most importers only want the names (a run process, the API)
 
     path = Path(path)
     if path.is_dir():

@@ -1,8 +1,8 @@
 """The racing task: observations, reward terms, curriculum and resets, randomisation; the rsl_rl VecEnv.
 
 The names below load `racelab.tasks.racing_env` (and with it Warp) on first use, so that the light
-modules of this package (`transition`, `reward_program`) import without the simulator: the reward-code
-check process (racelab.search.reward_sandbox) needs only torch.
+modules of this package (`transition`, `reward_program`, `reward_check`) import without the simulator:
+the reward-code check process (racelab.search.reward_sandbox) needs only torch.
 """
 
 from __future__ import annotations
