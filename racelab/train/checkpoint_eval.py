@@ -17,7 +17,7 @@ from racelab.train.objective import objective_value
 
 class CheckpointEvaluator:
     """Evaluates the current policy every `train.eval_interval` iterations (and after the last one) by
-    `train.eval_protocol` on `train.eval_envs` environments, keeping the best by the search objective.
+    `train.eval_protocol` on `train.eval_envs` environments, keeping the best by `objective_value`.
 
     The evaluation runs in the training process on the training device with its own environment; the
     random generators are restored afterwards, so enabling it does not change the training's own draws.
