@@ -260,6 +260,7 @@ def train(
     checkpoints and metrics.
     """
     from racelab.config import ConfigError
+    from racelab.run_layout import CONFIG
     from racelab.runs.foreground import Cancelled
 
     options = _overrides(device, envs, iterations, seed)
@@ -286,7 +287,7 @@ def train(
         elif fork is not None:
             transition = {"critic_warmup": critic_warmup, "critic_warmup_lr": critic_warmup_lr,
                           "learning_rate": fork_lr, "action_std_scale": fork_std_scale}
-            folder, runs, store = _queue_training(fork / "config.yaml", options, sets, run_dir, db,
+            folder, runs, store = _queue_training(fork / CONFIG, options, sets, run_dir, db,
                                                   fork_of=fork, transition=transition)
         else:
             folder, runs, store = _queue_training(config, options, sets, run_dir, db)
@@ -324,7 +325,7 @@ def _train_population(file: Path | None, resume: Path | None, overrides: dict, r
         write_population_file,
     )
     from racelab.runs.store import FOREGROUND
-    from racelab.sim.track import check_track
+    from racelab.tasks.tracks import check_track
     from racelab.train.population.config import load_population
 
     try:
@@ -383,7 +384,7 @@ def _queue_training(config: Path, options: dict, sets: dict, run_dir: Path | Non
     if is_recipe(cfg) and fork_of is not None:
         raise ConfigError("--fork: the configuration to fork into cannot be a recipe")
     plans = plan_recipe(cfg, origin=str(config))
-    from racelab.sim.track import check_track
+    from racelab.tasks.tracks import check_track
 
     for plan in plans:  # a bad track is one line now, not a traceback in a run directory later
         check_track(plan.config)
@@ -487,7 +488,8 @@ def eval_policy(
     the policy's folder; the command prints where.
     """
     from racelab.config import ConfigError
-    from racelab.sim.track import TrackError
+    from racelab.run_layout import evaluation_trajectory
+    from racelab.tasks.tracks import TrackError
     from racelab.train.evaluate import PROTOCOLS, evaluate, format_table, write_result
 
     if protocol not in PROTOCOLS:
@@ -497,7 +499,7 @@ def eval_policy(
     if out is None:
         out = trajectories.parent if trajectories is not None else _eval_folder(path, protocol)
     if trajectories is None:
-        trajectories = out / f"eval-{protocol}.npz"
+        trajectories = out / evaluation_trajectory(protocol)
     try:
         out.mkdir(parents=True, exist_ok=True)
         trajectories.parent.mkdir(parents=True, exist_ok=True)
@@ -755,7 +757,7 @@ _GPUS_HELP = ("With --executor ray: GPUs each run on a CUDA device declares (def
 
 def _executor_options(executor: str, address: str | None, cpus_per_run: float | None,
                       gpus_per_run: float | None) -> dict:
-    from racelab.runs.executor import EXECUTORS
+    from racelab.runs.executors import EXECUTORS
 
     if executor not in EXECUTORS:
         raise typer.BadParameter(f"{executor!r}: choose one of {', '.join(EXECUTORS)}", param_hint="--executor")
@@ -787,7 +789,8 @@ def worker(
     Serves the whole queue (any command's runs but a foreground `platform train`'s): heartbeats,
     cancellation, stale-run recovery.
     """
-    from racelab.runs.executor import ExecutorError, make_executor
+    from racelab.runs.executor import ExecutorError
+    from racelab.runs.executors import make_executor
 
     options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
     if slots is None and executor == "local":
@@ -849,7 +852,7 @@ def search(
     from racelab.config import ConfigError
     from racelab.runs.executor import ExecutorError
     from racelab.search.study import find_study, load_study, study_kind
-    from racelab.sim.track import TrackError
+    from racelab.tasks.tracks import TrackError
 
     options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
     if not embedded and options:
@@ -916,9 +919,9 @@ def report_ablations(
     embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
     """
     from racelab.config import ConfigError
-    from racelab.report.ablations import ablation_runs
     from racelab.report.build import build_ablation_report
-    from racelab.sim.track import TrackError
+    from racelab.search.ablations import ablation_runs
+    from racelab.tasks.tracks import TrackError
 
     _check_device(device)
     store = _store(db)

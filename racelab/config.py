@@ -3,7 +3,7 @@
 `RaceConfig` is one experiment: the racing task (`env`), PPO (`ppo`) and the run (`train`). Defaults are
 the seed paper's final configuration (tables I, III, IV, V); `experiments/racing.yaml` writes it out.
 An unknown key or a bad value is an error naming the file, the key and what is allowed. The reward's
-scales have one field per term of `racelab.tasks.reward_terms`; a renamed key (the reward weights'
+scales have one field per term of `racelab.reward_terms`; a renamed key (the reward weights'
 w_prog, c_death, ...) is read as its new one with a `DeprecatedKeyWarning` that names both.
 """
 
@@ -26,7 +26,7 @@ from pydantic import (
     model_validator,
 )
 
-from racelab.tasks.reward_terms import LEGACY_KEYS, REWARD_TERMS, TERMS, RewardTerm
+from racelab.reward_terms import LEGACY_KEYS, REWARD_TERMS, TERMS, RewardTerm
 
 #: The lap-time protocols of `platform eval` (racelab.train.evaluate, docs/MODEL.md).
 EvalProtocol = Literal["flying", "race", "robust", "payload"]
@@ -60,7 +60,7 @@ def _warn_deprecated(messages: list[str]) -> None:
 
 def canonical_key(dotted: str) -> str:
     """A dotted config key with an older reward weight key replaced by the scale it names
-    (env.reward.w_prog → env.reward.scales.progress, racelab.tasks.reward_terms.LEGACY_KEYS); other keys as
+    (env.reward.w_prog → env.reward.scales.progress, racelab.reward_terms.LEGACY_KEYS); other keys as
     they are.
     """
     parts = dotted.split(".")
@@ -117,12 +117,12 @@ def _scale_field(term: RewardTerm) -> tuple[type, Any]:
     return float, Field(term.default_scale, description=description, **bounds)
 
 
-#: The scale of every reward term of `racelab.tasks.reward_terms.REWARD_TERMS`, one field each.
+#: The scale of every reward term of `racelab.reward_terms.REWARD_TERMS`, one field each.
 RewardScales = create_model(
     "RewardScales",
     __base__=_Model,
     __module__=__name__,
-    __doc__="The scale (weight) of each reward term, keyed by the term's name (racelab.tasks.reward_terms).",
+    __doc__="The scale (weight) of each reward term, keyed by the term's name (racelab.reward_terms).",
     **{term.name: _scale_field(term) for term in REWARD_TERMS},
 )
 
@@ -130,7 +130,7 @@ RewardScales = create_model(
 class RewardConfig(_Model):
     """Reward terms, their scales and parameters (seed eq. 1, table I and section II).
 
-    The step reward is the sum of scale × term over the terms of `scales` (racelab.tasks.reward_terms),
+    The step reward is the sum of scale × term over the terms of `scales` (racelab.reward_terms),
     replaced by `scales.death` on a failure step. The older weight keys (w_gate, w_prog, w_time, c_death,
     w_speed, w_smooth, w_crash, w_entry) are read as the scales they name, with a DeprecatedKeyWarning.
     """

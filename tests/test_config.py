@@ -23,7 +23,7 @@ from racelab.config import (
     resolve,
     suggest_key,
 )
-from racelab.tasks.reward_terms import LEGACY_KEYS, REWARD_TERMS
+from racelab.reward_terms import LEGACY_KEYS, REWARD_TERMS
 from racelab.train.population.config import load_population
 
 ROOT = Path(__file__).resolve().parents[1]

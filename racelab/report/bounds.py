@@ -1,6 +1,6 @@
 """The gap to physics: a three-lap time beside its ratio to the point-mass bound of the run's track.
 
-The bound is a property of the track (`point_mass_bound_s` in its YAML file, `racelab.sim.track`):
+The bound is a property of the track (`point_mass_bound_s` in its YAML file, `racelab.tasks.tracks`):
 powerloop's is 12.2 s; a track without one shows no ratio. A run names its track in its resolved config
 (`env.track`); a track that cannot be loaded here (a path from another machine) shows no ratio either.
 """
@@ -12,7 +12,7 @@ from functools import lru_cache
 
 from racelab.config import EnvConfig
 from racelab.runs import Run
-from racelab.sim.track import TrackError, load_track
+from racelab.tasks.tracks import TrackError, load_track
 
 DEFAULT_TRACK = EnvConfig.model_fields["track"].default
 

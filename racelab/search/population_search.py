@@ -43,7 +43,7 @@ from racelab.search.study import (
     suggest,
     write_best_config,
 )
-from racelab.sim.track import check_track
+from racelab.tasks.tracks import check_track
 from racelab.train.population.members import check_members
 
 _DONE = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)

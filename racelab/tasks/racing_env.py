@@ -5,7 +5,7 @@ row-major (9), the four corners of the current and of the next target gate in th
 c^b = R_bwᵀ (c^w − p) (eq. 6; 2 × 12), corners in the order of `racelab.sim.track`. The optional
 privileged group adds body angular velocity and world position (critic: 42-D).
 
-Reward (eq. 1): r = Σ scales.<name> · r_<name> over the terms of `racelab.tasks.reward_terms` (seed:
+Reward (eq. 1): r = Σ scales.<name> · r_<name> over the terms of `racelab.reward_terms` (seed:
 progress, gate and time; the paper's ablated terms at scale 0), replaced by scales.death on a failure step.
 Each term is a named function below (`TERM_FUNCTIONS`); per-episode sums are logged as
 `Episode_Reward/<name>`.
@@ -21,10 +21,10 @@ import warp as wp
 from tensordict import TensorDict
 
 from racelab.config import EnvConfig, RandomizationConfig, RewardConfig
+from racelab.reward_terms import SUMMED_TERMS, log_key
 from racelab.sim import QuadSim
 from racelab.tasks import task_kernels
 from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
-from racelab.tasks.reward_terms import SUMMED_TERMS, log_key
 from racelab.tasks.transition import StepTransition
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
@@ -81,7 +81,7 @@ def reward_entry(t: StepTransition) -> torch.Tensor:
     return t.entry.float()
 
 
-#: The torch function of each summed term of the registry (racelab.tasks.reward_terms), by name: the
+#: The torch function of each summed term of the registry (racelab.reward_terms), by name: the
 #: unweighted per-environment term of a step, shape (num_envs,), from the step and the reward config.
 TERM_FUNCTIONS: dict[str, Callable[[StepTransition, RewardConfig], torch.Tensor]] = {
     "progress": lambda t, r: reward_progress(t, clip_tight_pair=r.clip_tight_pair_progress),

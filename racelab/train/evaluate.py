@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from racelab.config import EnvConfig, EvalProtocol, RaceConfig, RandomizationConfig, RangeFactor, load_config
+from racelab.run_layout import CONFIG, POLICY, POLICY_ONNX
 from racelab.tasks import RacingEnv
 from racelab.tasks.racing_env import GATE_X
 from racelab.train.approach_margin import ApproachMargins
@@ -192,7 +193,8 @@ def checkpoint_actor(path: str | Path, cfg: RaceConfig) -> torch.jit.ScriptModul
     from rsl_rl.models import MLPModel
     from tensordict import TensorDict
 
-    from racelab.train.trainer import mlp_output_dim, runner_config
+    from racelab.train.checkpoints import mlp_output_dim
+    from racelab.train.runner_config import runner_config
 
     try:  # weights only: tensors and plain containers, no code from the file is run
         saved = torch.load(str(path), map_location="cpu", weights_only=True)
@@ -224,12 +226,12 @@ def resolve_policy(path: str | Path) -> tuple[Path, RaceConfig]:
     """
     path = Path(path)
     if path.is_dir():
-        policy = path / "policy.pt"
-        if not policy.is_file() and (path / "policy.onnx").is_file():
-            policy = path / "policy.onnx"
-        config = path / "config.yaml"
+        policy = path / POLICY
+        if not policy.is_file() and (path / POLICY_ONNX).is_file():
+            policy = path / POLICY_ONNX
+        config = path / CONFIG
     else:
-        policy, config = path, path.parent / "config.yaml"
+        policy, config = path, path.parent / CONFIG
     if not policy.is_file():
         raise FileNotFoundError(f"no policy at {policy} (expected a run directory or policy folder with "
                                 "policy.pt, a .pt file or a policy .onnx file)")

@@ -10,10 +10,13 @@ from pathlib import Path
 import pytest
 import yaml
 
-from racelab.report.ablations import ablation_runs
 from racelab.report.build import build_ablation_report, build_study_report
 from racelab.runs import RunStore
 from racelab.search.ablation_study import ablation_variants
+from racelab.search.ablations import ablation_runs
+
+#: Every test here starts processes: run processes of an embedded worker, and the reward-check process.
+pytestmark = pytest.mark.slow
 
 TINY = {"env.num_envs": 4, "ppo.num_steps_per_env": 4, "ppo.num_mini_batches": 1, "train.iterations": 2,
         "train.save_interval": 1}

@@ -23,7 +23,8 @@ from typer.testing import CliRunner
 
 from racelab.cli import app
 from racelab.runs import RunStore
-from racelab.runs.executor import ExecutorError, make_executor
+from racelab.runs.executor import ExecutorError
+from racelab.runs.executors import make_executor
 from tests.runs.test_store import tiny_config
 
 RAY_MISSING = "Ray is not installed: the Ray executor's tests need it (pip install 'racelab[ray]')"
@@ -161,6 +162,7 @@ def _processes_on(run_dir: str) -> list[int]:
 
 
 # ------------------------------------------------------------------------------ on the cluster
+@pytest.mark.slow
 def test_a_tiny_study_runs_to_the_end_across_two_ray_workers(tmp_path, ray_address):
     from racelab.search.runner import run_search
     from racelab.search.study import load_study
@@ -191,6 +193,7 @@ def test_a_tiny_study_runs_to_the_end_across_two_ray_workers(tmp_path, ray_addre
         assert Path(r.run_dir).parent == tmp_path / "ws"
 
 
+@pytest.mark.slow
 def test_a_killed_ray_worker_retries_the_run_from_its_checkpoint_then_fails_after_its_attempts(tmp_path, ray_address):
     store = _store(tmp_path)
     cfg = tiny_config(iterations=25)
@@ -225,6 +228,7 @@ def test_a_killed_ray_worker_retries_the_run_from_its_checkpoint_then_fails_afte
         ex.close()
 
 
+@pytest.mark.slow
 def test_cancelling_a_run_cancels_its_ray_task_and_its_process(tmp_path, ray_address):
     store = _store(tmp_path)
     run = store.create_run(name="long", config=tiny_config(iterations=2000), seed=0)
@@ -248,6 +252,7 @@ def test_cancelling_a_run_cancels_its_ray_task_and_its_process(tmp_path, ray_add
         ex.close()
 
 
+@pytest.mark.slow
 def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_why(tmp_path, ray_address):
     store = _store(tmp_path)
     gpu_cfg = tiny_config()
@@ -268,6 +273,7 @@ def test_a_run_that_needs_more_gpus_than_the_cluster_has_stays_queued_and_says_w
     assert shown.exit_code == 0 and "has 1" in _said(shown) and "--gpus-per-run" in _said(shown)
 
 
+@pytest.mark.slow
 def test_runs_on_a_cuda_device_share_the_gpu_by_the_fraction_they_declare(tmp_path, ray_address):
     import torch
 
@@ -295,12 +301,13 @@ def test_runs_on_a_cuda_device_share_the_gpu_by_the_fraction_they_declare(tmp_pa
 _DRIVER = """
 import sys
 from racelab.runs import RunStore
-from racelab.runs.executor import make_executor
+from racelab.runs.executors import make_executor
 make_executor(RunStore(sys.argv[1]), executor="ray", address=sys.argv[2], workspace=sys.argv[3], heartbeat_s=0.3,
               name="doomed-driver").serve()
 """
 
 
+@pytest.mark.slow
 def test_a_dead_driver_s_runs_are_requeued_by_the_stale_rule_and_finished_runs_stay(tmp_path, ray_address):
     store = _store(tmp_path)
     cfg = tiny_config(iterations=25)
@@ -367,6 +374,7 @@ def test_ray_options_need_the_ray_executor(tmp_path):
         make_executor(_store(tmp_path), address="127.0.0.1:1")
 
 
+@pytest.mark.slow
 def test_a_claimed_run_loses_its_waiting_note(tmp_path):
     from racelab.runs import Worker
 

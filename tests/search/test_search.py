@@ -9,7 +9,8 @@ import yaml
 from racelab.config import ConfigError, DeprecatedKeyWarning, load_config
 from racelab.runs import RunStore
 from racelab.search.runner import run_search
-from racelab.search.study import available_studies, load_study, objective_value, params_from_optuna
+from racelab.search.study import available_studies, load_study, params_from_optuna
+from racelab.train.objective import objective_value
 
 TINY = {
     "env.num_envs": 4,
@@ -62,6 +63,7 @@ def test_a_study_file_with_older_keys_searches_their_new_keys(tmp_path):
     assert params_from_optuna(spec, {"env.reward.w_gate": 40.0}) == {"env.reward.scales.gate": 40.0}
 
 
+@pytest.mark.slow
 def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     study_file = tmp_path / "tiny.yaml"
     study_file.write_text(yaml.safe_dump({

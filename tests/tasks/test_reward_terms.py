@@ -7,9 +7,9 @@ import dataclasses
 import torch
 
 from racelab.config import EnvConfig, RewardConfig
+from racelab.reward_terms import REWARD_TERMS, SUMMED_TERMS, TERMS
 from racelab.tasks import RacingEnv, StepTransition
 from racelab.tasks.racing_env import TERM_FUNCTIONS, weighted_terms
-from racelab.tasks.reward_terms import REWARD_TERMS, SUMMED_TERMS, TERMS
 
 STEP_FIELDS = ("passed", "progress_delta", "tight_pair", "speed", "action_delta_sq", "crash", "entry")
 

@@ -18,6 +18,9 @@ from racelab.runs.store import RunStore
 from racelab.train.population.config import load_population
 from racelab.train.population.trainer import FAILURE_FILE
 
+#: These tests start `platform` processes (and kill one).
+pytestmark = pytest.mark.slow
+
 RACING = Path(__file__).resolve().parents[3] / "experiments" / "racing.yaml"
 POPULATION = f"""name: tiny
 base: {RACING}

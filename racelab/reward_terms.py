@@ -11,7 +11,8 @@ Everything that speaks of a reward term reads it from here:
     the ablations  a term is switched on or off by one override, `env.reward.scales.<name>`
                    (`experiments/studies/ablations.yaml`)
 
-Pure data: it imports nothing heavy, so that the config loads it without torch or Warp.
+Pure data beside the config (layer 0): it imports nothing heavy, so that the config loads it without torch
+or Warp.
 """
 
 from __future__ import annotations
