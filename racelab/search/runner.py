@@ -13,6 +13,7 @@ their runs are gone.
 
 from __future__ import annotations
 
+import datetime as dt
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,8 @@ class _Pending:
     run_ids: list[int]
     params: dict[str, Any]
     reported: set[int] = field(default_factory=set)
+    #: When Optuna started the trial (UTC-naive, as Optuna stores it); None for a trial asked here.
+    started: dt.datetime | None = None
 
 
 def _num(value: float | None, fmt: str) -> str:
@@ -113,7 +116,8 @@ def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[i
     runs, _ = store.list(study=spec.name, limit=100000)
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         ids = [r.id for r in runs if r.trial == t.number]
-        out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), ids, params_from_optuna(spec, t.params))
+        out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), ids, params_from_optuna(spec, t.params),
+                                 started=t.datetime_start)
     return out
 
 
@@ -165,10 +169,20 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
     return "failed"
 
 
-def reconcile(store: RunStore, spec: StudySpec) -> None:
-    """Settle every open trial of a study from its runs (used by the API server)."""
+#: How long the API's reconciler leaves a running trial without runs alone: `queue_trial` asks Optuna for the
+#: trial first and creates its runs after, so a trial seen between the two is being queued, not lost.
+NO_RUNS_GRACE_S = 60.0
+
+
+def reconcile(store: RunStore, spec: StudySpec, *, now: dt.datetime | None = None) -> None:
+    """Settle every open trial of a study from its runs (used by the API server). A trial without runs fails
+    only once it is older than NO_RUNS_GRACE_S (a request may be queueing its runs right now).
+    """
     study = make_study(spec, store.url)
+    now = now or dt.datetime.now()  # Optuna's datetime_start is local and naive
     for number, p in open_trials(study, spec, store).items():
+        if not p.run_ids and p.started is not None and (now - p.started).total_seconds() < NO_RUNS_GRACE_S:
+            continue
         settle_trial(study, number, p, store)
 
 
