@@ -37,13 +37,12 @@ from racelab.search.study import (
     apply_preset,
     base_config,
     check_device,
-    intermediate_value,
-    objective_value,
     params_from_optuna,
     suggest,
     write_best_config,
 )
 from racelab.tasks.tracks import check_track
+from racelab.train.objective import intermediate_value, objective_value
 from racelab.train.population.members import check_members
 
 _DONE = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
