@@ -62,12 +62,12 @@ def test_the_study_table_shows_the_ratio(tmp_path, monkeypatch):
     from racelab.search.runner import optuna_storage
 
     (tmp_path / "bounded.yaml").write_text(yaml.safe_dump({
-        "name": "bounded", "space": {"env.reward.w_gate": {"low": 10.0, "high": 90.0}}, "trials": 1}))
+        "name": "bounded", "space": {"env.reward.scales.gate": {"low": 10.0, "high": 90.0}}, "trials": 1}))
     monkeypatch.setenv("RACELAB_STUDIES", str(tmp_path))
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     study = optuna.create_study(study_name="bounded", storage=optuna_storage(store.url))
     study.add_trial(optuna.trial.create_trial(
-        params={"env.reward.w_gate": 55.0}, distributions={"env.reward.w_gate": optuna.distributions.FloatDistribution(
+        params={"env.reward.scales.gate": 55.0}, distributions={"env.reward.scales.gate": optuna.distributions.FloatDistribution(
             10.0, 90.0)}, value=14.64))
     recorded(store, track="powerloop", lap=14.64, study="bounded", trial=0)
     html = build_study_report(store, "bounded", tmp_path / "study.html").read_text()
