@@ -67,8 +67,8 @@ def test_the_study_table_shows_the_ratio(tmp_path, monkeypatch):
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     study = optuna.create_study(study_name="bounded", storage=optuna_storage(store.url))
     study.add_trial(optuna.trial.create_trial(
-        params={"env.reward.scales.gate": 55.0}, distributions={"env.reward.scales.gate": optuna.distributions.FloatDistribution(
-            10.0, 90.0)}, value=14.64))
+        params={"env.reward.scales.gate": 55.0},
+        distributions={"env.reward.scales.gate": optuna.distributions.FloatDistribution(10.0, 90.0)}, value=14.64))
     recorded(store, track="powerloop", lap=14.64, study="bounded", trial=0)
     html = build_study_report(store, "bounded", tmp_path / "study.html").read_text()
     assert "<th>3 laps [s]</th><th>÷ bound</th>" in html
