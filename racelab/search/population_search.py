@@ -31,15 +31,13 @@ import optuna
 from racelab.config import ConfigError, resolve
 from racelab.runs import RunStore
 from racelab.runs.population import PRUNED, perform_population_here, write_population_file
-from racelab.search.runner import _format_row, optuna_storage, study_owner
+from racelab.search.runner import _format_row, optuna_storage, study_owner, write_best
 from racelab.search.study import (
     StudySpec,
     apply_preset,
     base_config,
     check_device,
-    params_from_optuna,
     suggest,
-    write_best_config,
 )
 from racelab.tasks.tracks import check_track
 from racelab.train.objective import intermediate_value, objective_value
@@ -150,14 +148,4 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
                 errors = [((r.error or "").strip().splitlines() or [""])[-1] for r in mine if r.status != "succeeded"]
                 print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)
 
-    complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-    if not complete:
-        print("no trial completed", flush=True)
-        return {"study": spec.name, "best": None}
-    best = study.best_trial
-    params = params_from_optuna(spec, best.params)
-    out = output or Path("experiments") / "generated" / f"{spec.name}_best.yaml"
-    write_best_config(spec, params, out)
-    print(f"best: trial {best.number}, objective {best.value:.2f}; configuration written to {out}", flush=True)
-    return {"study": spec.name, "best": {"trial": best.number, "value": best.value, "params": params,
-                                         "config": str(out)}}
+    return write_best(study, spec, output)

@@ -269,6 +269,13 @@ def run_search(
     with driver.running(what=f"run(s) of study {spec.name!r}", stopped="the search was stopped", again="resume"):
         driver.wait(settle, queue=queue, show=show)
 
+    return write_best(study, spec, output)
+
+
+def write_best(study: optuna.Study, spec: StudySpec, output: Path | None = None) -> dict[str, Any]:
+    """Write the best completed trial's configuration (default experiments/generated/<study>_best.yaml), print
+    it, and return the search's summary: {"study", "best": None or {trial, value, params, config}}.
+    """
     complete = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
     if not complete:
         print("no trial completed", flush=True)
