@@ -7,6 +7,8 @@ parameter arrays filled from each member's `EnvConfig`:
 - the reward scales, the term parameters (`reward.progress`, `sigma_d`, `entry_threshold`, read by the
   task kernels per environment; `clip_tight_pair_progress`, `speed_scale` on the torch side) and the
   death cost `scales.death`, one value per environment;
+- the reward program (`reward.code`): a member with one has its own program, called on its own slice of
+  the step (a `StepTransition` of N rows, as a lone run calls it), its terms its own;
 - the curriculum: the reset kernel reads its knobs (U, p0, mid-loop share, ϑ_max) per environment;
 - domain randomisation: each member's slice is drawn by its own CPU generator from its own ranges;
 - the Warp RNG state of each environment: member k's N states are the ones a lone `RacingEnv` of N
@@ -17,7 +19,8 @@ So slice k steps exactly as a lone `RacingEnv(member_k, seed=seed_k)` would: the
 environments (track, terminations, reset placement, the progress measure, ...) must be equal across the
 members; `racelab.train.population.members.check_members` checks that before anything is built.
 
-A term that some members switch off (weight 0) is a column of zeros in their slices. Each member's reward
+A term that some members switch off (weight 0) or do not have (another member's program's term) is a
+column of zeros in their slices. Each member's reward
 is summed over its own terms only (members with the same terms together): torch sums five or more
 columns pairwise, so a sum that included another member's zero columns would round differently from the
 lone run's. Episode statistics are summed per member and logged under each member's own term names.
@@ -25,6 +28,7 @@ lone run's. Episode statistics are summed per member and logged under each membe
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -38,6 +42,8 @@ from racelab.tasks.racing_env import (
     sample_env_params,
     weighted_terms,
 )
+from racelab.tasks.reward_check import RewardCodeError
+from racelab.tasks.reward_program import RewardProgram, check_finite, evaluate_program, load_reward_program
 from racelab.tasks.transition import StepTransition
 
 
@@ -63,6 +69,7 @@ class PopulationEnv(RacingEnv):
         num_members: K.
         envs_per_member: N; member k owns environments k·N:(k+1)·N.
         member_term_names: Per member, the names of its reward terms (as a lone run names them).
+        member_programs: Per member, its reward program (None: the built-in terms of its config).
     """
 
     def __init__(
@@ -92,10 +99,7 @@ class PopulationEnv(RacingEnv):
                          num_steps_per_env=num_steps_per_env, start_iteration=start_iteration)
         k = self.num_members
         self._death_cost = self._per_env([m.reward.scales.death for m in self.members])
-        own = [list(weighted_terms(m.reward)) or ["none"] for m in self.members]
-        if self.reward_program is not None:  # one program for all: its names are every member's
-            own = [list(self._term_names)] * k
-        self.member_term_names = own
+        own = self.member_term_names
         stats = self._stat_names
         # Per member: the columns of the statistics a lone run of it logs, in its order.
         self._member_stats = [
@@ -146,11 +150,12 @@ class PopulationEnv(RacingEnv):
                                for s in self._member_seeds])
 
     def _make_terms(self) -> dict[str, tuple[torch.Tensor, Callable[[StepTransition], torch.Tensor]]]:
-        """Every term some member uses, each weighted per environment (0 in the slices of the members
-        that switch it off), with the term parameters per environment.
+        """Every built-in term some member without a program uses, each weighted per environment (0 in the
+        slices of the members that switch it off or run a program), with the term parameters per environment.
         """
-        own = [weighted_terms(m.reward) for m in self.members]
-        names = _merged_order([list(t) or ["none"] for t in own])
+        own = [{} if m.reward.code else weighted_terms(m.reward) for m in self.members]
+        names = _merged_order([list(t) or ["none"] for t, m in zip(own, self.members, strict=True)
+                               if not m.reward.code])
         rewards = [m.reward for m in self.members]
         clip = self._per_env([r.clip_tight_pair_progress for r in rewards], dtype=torch.bool)
         scale = self._per_env([r.speed_scale for r in rewards])
@@ -166,10 +171,65 @@ class PopulationEnv(RacingEnv):
             terms[name] = (weight, fn)
         return terms
 
+    # ------------------------------------------------------------------ reward programs
+    def _load_reward_programs(self) -> None:
+        """Each member's program (one load per distinct source); the base class's single program is unused."""
+        loaded: dict[str, RewardProgram] = {}
+        self.member_programs: list[RewardProgram | None] = []
+        for k, m in enumerate(self.members):
+            code = m.reward.code
+            if code and code not in loaded:
+                try:
+                    loaded[code] = load_reward_program(code)
+                except RewardCodeError as exc:
+                    raise RewardCodeError(f"the reward program of member {k}: {exc}") from None
+            self.member_programs.append(loaded[code] if code else None)
+        self.reward_program = None
+
+    @property
+    def reads_state(self) -> bool:
+        """Whether some member runs a reward program (the transition then carries the state fields)."""
+        return any(p is not None for p in self.member_programs)
+
+    def member_transition(self, t: StepTransition, k: int) -> StepTransition:
+        """Member k's rows of a step: what a lone run of it hands its reward program."""
+        rows = self.member_slice(k)
+        return StepTransition(**{f.name: v[rows] if isinstance(v := getattr(t, f.name), torch.Tensor) else v
+                                 for f in dataclasses.fields(StepTransition)})
+
+    def _start_term_names(self) -> list[str]:
+        """Every member's term names (`member_term_names`: a program's after its numeric check on the
+        member's start states, else its built-in terms), merged into the columns of the episode sums.
+        """
+        t = self._transition() if self.reads_state else None
+        own = []
+        for k, (member, program) in enumerate(zip(self.members, self.member_programs, strict=True)):
+            if program is None:
+                own.append(list(weighted_terms(member.reward)) or ["none"])
+                continue
+            try:
+                own.append(list(check_finite(program, self.member_transition(t, k))))
+            except RewardCodeError as exc:
+                raise RewardCodeError(f"the reward program of member {k}: {exc}") from None
+        self.member_term_names = own
+        return _merged_order(own)
+
     def _reward_terms(self, t: StepTransition) -> dict[str, torch.Tensor]:
-        if self.reward_program is not None:
-            return super()._reward_terms(t)
-        return {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
+        """The built-in terms over all environments, then each program member's terms in its own rows."""
+        out = {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
+        for k, program in enumerate(self.member_programs):
+            if program is None:
+                continue
+            terms = evaluate_program(program, self.member_transition(t, k))
+            if set(terms) != set(self.member_term_names[k]):
+                raise RuntimeError(f"the reward program of member {k} changed its term names to {sorted(terms)}")
+            rows = self.member_slice(k)
+            for name, value in terms.items():
+                column = out.get(name)
+                if column is None:
+                    column = out[name] = torch.zeros(self.num_envs, device=self.device)
+                column[rows] = value
+        return out
 
     def _total_reward(self, values: torch.Tensor) -> torch.Tensor:
         """Each member's sum over its own terms (see the module docstring). Shape: (K·N, terms) → (K·N,)."""

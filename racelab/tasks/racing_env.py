@@ -329,15 +329,14 @@ class RacingEnv(RacingTaskBase, VecEnv):
         r = cfg.reward
         self.terms = self._make_terms()
         self._death_cost: float | torch.Tensor = r.scales.death  # per environment in a population
-        self.reward_program = load_reward_program(r.code) if r.code else None
+        self._load_reward_programs()
         self._bind_kernels()
         self._done.fill_(True)  # every environment starts with a reset
         self._launch_reset()
-        names = list(self.terms) or ["none"]  # "none": every built-in scale is 0 (see _reward_terms)
-        if self.reward_program is not None:  # numeric check on the start states; it also names the terms
+        if self.reads_state:  # the fields programs read, on the start states (for their numeric check)
             self._local.copy_(self._gate_frame(self.sim.pos, self.target))
             self._speed.copy_(self.sim.lin_vel.norm(dim=1))
-            names = list(check_finite(self.reward_program, self._transition()))
+        names = self._start_term_names()
         # Per-episode sums of each term and of the death cost, one column each; `episode_sums` views them.
         self._sums = buf(len(names) + 1)
         self._term_names = names
@@ -364,6 +363,24 @@ class RacingEnv(RacingTaskBase, VecEnv):
     def _make_terms(self) -> dict[str, tuple[float | torch.Tensor, Callable[[StepTransition], torch.Tensor]]]:
         """The built-in reward terms of the config: name → (scale, term function)."""
         return weighted_terms(self.cfg.reward)
+
+    def _load_reward_programs(self) -> None:
+        """Load (and statically check) the config's reward program, if it has one."""
+        code = self.cfg.reward.code
+        self.reward_program = load_reward_program(code) if code else None
+
+    @property
+    def reads_state(self) -> bool:
+        """Whether a reward program runs, so the transition carries the state fields programs read."""
+        return self.reward_program is not None
+
+    def _start_term_names(self) -> list[str]:
+        """The reward terms' names, the columns of the episode sums: the program's (after its numeric check
+        on the start states) or the built-in terms' ("none" when every built-in scale is 0, see `_reward_terms`).
+        """
+        if self.reward_program is not None:
+            return list(check_finite(self.reward_program, self._transition()))
+        return list(self.terms) or ["none"]
 
     def _term_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The task kernels' per-environment term parameters: (projection progress 0/1 int32, σ_d [m], entry
@@ -564,7 +581,7 @@ class RacingEnv(RacingTaskBase, VecEnv):
             entry=self._entry,
             dt=self.dt,
         )
-        if self.reward_program is not None:
+        if self.reads_state:
             target = self.target.long()
             t.pos, t.lin_vel, t.ang_vel, t.quat = sim.pos, sim.lin_vel, sim.ang_vel, sim.quat
             t.actions = self.prev_actions  # this step's actions (the kernel stored them for the next step)

@@ -4,7 +4,8 @@ A population is K `RaceConfig`s trained in one process on one environment of K·
 member's numbers depend on that the batched computation can hold per member may differ:
 
 - reward: every scale (`scales.<term>`, death included), the progress measure (`progress`, `sigma_d`),
-  `entry_threshold`, `clip_tight_pair_progress`, `speed_scale`;
+  `entry_threshold`, `clip_tight_pair_progress`, `speed_scale`, and the reward program (`code`, one per
+  member: the reward-code search trains a round's candidates as one population);
 - curriculum: `enabled`, its stages, the mid-loop branch's schedule (`enabled`, `start`, `full_at`,
   `fraction`, `theta_*`);
 - domain randomisation: `enabled` and every range;
@@ -31,7 +32,6 @@ SHARED_KEYS: dict[str, str] = {
     "env.privileged_critic": "the critic's observation groups (its input shape)",
     "env.termination": "constants of the task kernel",
     "env.resets": "constants of the reset kernel",
-    "env.reward.code": "one reward program for all members",
     "env.curriculum.midloop.height_base": "a constant of the reset kernel",
     "env.curriculum.midloop.height_span": "a constant of the reset kernel",
     "env.curriculum.midloop.height_noise": "a constant of the reset kernel",

@@ -18,10 +18,11 @@ from racelab.train.population import train_population
 from racelab.train.population.batched_ppo import NAN_REWARDS
 from racelab.train.trainer import train
 from tests.train.population.conftest import tiny_member
+from tests.train.population.test_members import PROGRAM_B
 
 # Same seed as "base" but other PPO hyper-parameters and reward weights; "other" differs in nearly every
 # per-member knob (curriculum, randomisation ranges, schedule, clip, initial std, death cost, progress
-# measure, and six reward terms against base's three).
+# measure, and six reward terms against base's three); "coded" computes its reward with a program of its own.
 MEMBERS = {
     "base": {},
     "tuned": {"ppo.learning_rate": 1e-3, "ppo.entropy_coef": 0.01, "ppo.gamma": 0.98, "ppo.lam": 0.9,
@@ -32,6 +33,8 @@ MEMBERS = {
               "env.reward.scales.death": -20.0, "env.reward.clip_tight_pair_progress": False,
               "env.reward.progress": "projection", "env.reward.scales.smooth": -0.01, "env.reward.scales.entry": 1.0,
               "env.reward.scales.crash": -1.0},
+    # its own reward program (the reward-code search trains a round's candidates as one population)
+    "coded": {"train.seed": 1, "env.reward.code": PROGRAM_B},
 }
 
 

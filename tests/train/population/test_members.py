@@ -14,7 +14,6 @@ from tests.train.population.conftest import tiny_member
 
 @pytest.mark.parametrize(("key", "value", "named"), [
     ("env.num_envs", 32, "env.num_envs"),
-    ("env.reward.code", "def reward_terms(s):\n    return {}\n", "env.reward.code"),
     ("env.termination.z_max", 4.0, "env.termination"),
     ("ppo.actor_hidden_dims", [64, 64], "ppo.actor_hidden_dims"),
     ("ppo.num_mini_batches", 4, "ppo.num_mini_batches"),
@@ -77,3 +76,53 @@ def test_a_population_that_cannot_fit_the_device_is_refused_with_the_estimate():
     check_fits(members, free_bytes=80 * 2**30)
     with pytest.raises(ConfigError, match=r"16 members × 4096 envs needs at least \d+\.\d GiB .* at most 3 such"):
         check_fits(members, free_bytes=int(3.5 * one))
+
+
+#: Two reward programs with other terms than the built-in ones and than each other (one shares "gate").
+PROGRAM_A = """def reward_terms(s):
+    to_gate = s.gate_pos - s.pos
+    align = (s.lin_vel * to_gate).sum(dim=1) / (to_gate.norm(dim=1) + 1e-6)
+    return {"progress": torch.clamp(s.progress_delta, -1.0, 1.0) * 15.0, "gate": s.passed.float() * 55.0,
+            "align": torch.tanh(align / 3.0) * 0.5}
+"""
+PROGRAM_B = """def reward_terms(s):
+    return {"height": -0.1 * torch.abs(s.pos[:, 2] - 1.0), "rates": -0.01 * (s.ang_vel ** 2).sum(dim=1),
+            "time": -0.08 * s.dt}
+"""
+
+
+def test_members_with_their_own_reward_programs_step_as_lone_envs():
+    """A member's program sees its own N rows, as a lone run's program does: the rewards, episode sums and
+    logs of each slice are the lone env's, beside a member with the built-in terms."""
+    members = [tiny_member("a", 0, **{"env.reward.code": PROGRAM_A}), tiny_member("b", 1),
+               tiny_member("c", 2, **{"env.reward.code": PROGRAM_B})]
+    check_members(members)  # a program is a per-member knob
+    seeds = [3, 4, 5]
+    pop = PopulationEnv([m.env for m in members], seeds=seeds, total_iterations=2, num_steps_per_env=8)
+    alone = [RacingEnv(m.env, seed=s, total_iterations=2, num_steps_per_env=8)
+             for m, s in zip(members, seeds, strict=True)]
+    assert pop.member_term_names == [env._term_names for env in alone]
+    assert pop.member_term_names[2] == ["height", "rates", "time"]
+    g = torch.Generator().manual_seed(0)
+    for step in range(16):
+        actions = [torch.rand(16, 4, generator=g) * 2 - 1 for _ in alone]
+        _, rew, done, extras = pop.step(torch.cat(actions))
+        for k, env in enumerate(alone):
+            _, r, d, e = env.step(actions[k])
+            rows = pop.member_slice(k)
+            assert torch.equal(rew[rows], r) and torch.equal(done[rows], d), (step, k)
+            for term in env._term_names:
+                assert torch.equal(pop.episode_sums[term][rows], env.episode_sums[term]), (step, k, term)
+            if (step + 1) % 8 == 0:
+                assert extras["log"][k].keys() == e["log"].keys()
+                for name, value in e["log"].items():
+                    assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
+
+
+def test_a_members_broken_program_is_refused_naming_the_member():
+    from racelab.tasks.reward_check import RewardCodeError
+
+    broken = "def reward_terms(s):\n    return {'x': s.pos.sum(dim=1) / 0.0}\n"
+    members = [tiny_member("a", 0), tiny_member("b", 1, **{"env.reward.code": broken})]
+    with pytest.raises(RewardCodeError, match=r"reward program of member 1: term 'x' is not finite"):
+        PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
