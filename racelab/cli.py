@@ -839,8 +839,9 @@ def search(
     cpus_per_run: float = typer.Option(None, min=0, help=_CPUS_HELP),
     gpus_per_run: float = typer.Option(None, min=0.0001, help=_GPUS_HELP),
     population: int = typer.Option(
-        None, min=1, help="Optuna studies: train K trials at a time as one population in this process, pruned "
-        "by successive halving (racelab/search/population_search.py)."
+        None, min=0, help="Train K trials (reward code: K candidates of a round) at a time as one population in "
+        "this process; Optuna trials are pruned by successive halving (racelab/search/population_search.py). "
+        "Default: 16 (at most the trials or the round) for a preset named full on cuda, else 0 (one run at a time)."
     ),
 ) -> None:
     """Run or resume a study (Optuna, or a reward-code search).
@@ -849,9 +850,9 @@ def search(
     reward_code`); writes the best configuration as YAML. Its embedded worker performs only the study's own
     runs; Ctrl-C cancels those that have not finished, and the same command resumes.
     """
-    from racelab.config import ConfigError
+    from racelab.config import ConfigError, resolve
     from racelab.runs.executor import ExecutorError
-    from racelab.search.study import find_study, load_study, study_kind
+    from racelab.search.study import apply_preset, base_config, default_population, find_study, load_study, study_kind
     from racelab.tasks.tracks import TrackError
 
     options = _executor_options(executor, address, cpus_per_run, gpus_per_run)
@@ -861,8 +862,9 @@ def search(
         _check_device(device)
     try:
         kind = study_kind(find_study(study))
-        if kind == "reward_code" and population is not None:
-            raise typer.BadParameter("Optuna studies only", param_hint="--population")
+        if population and (not embedded or options or slots != 1):
+            raise typer.BadParameter("a population trains here, in one process (no --no-worker, --executor or "
+                                     "--slots)", param_hint="--population")
         if kind == "reward_code":
             from racelab.search.code_search import load_code_study, run_code_search
 
@@ -871,7 +873,7 @@ def search(
             spec, _ = load_code_study(study)
             run_code_search(spec, store=_store(db), preset=preset, rounds=rounds, samples=samples, proposer=proposer,
                             proposer_timeout_s=proposer_timeout, device=device, slots=slots,
-                            embedded_worker=embedded, output=output, executor=options)
+                            embedded_worker=embedded, output=output, executor=options, population=population)
             return
         for name, value in (("--rounds", rounds), ("--samples", samples), ("--proposer", proposer),
                             ("--proposer-timeout", proposer_timeout)):
@@ -880,10 +882,11 @@ def search(
         from racelab.search.runner import run_search
 
         spec, _ = load_study(study)
-        if population is not None:
-            if not embedded or options or slots != 1:
-                raise typer.BadParameter("a population trains here, in one process (no --no-worker, --executor "
-                                         "or --slots)", param_hint="--population")
+        if population is None and embedded and not options and slots == 1:
+            budget, overrides = apply_preset(spec, preset)
+            population = default_population(preset, device or resolve(overrides, base_config(spec)).train.device,
+                                            trials or budget.trials)
+        if population:
             from racelab.search.population_search import run_population_search
 
             run_population_search(spec, store=_store(db), population=population, preset=preset, trials=trials,

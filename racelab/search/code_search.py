@@ -18,10 +18,17 @@ When a run finishes, its reward reflection (racelab.search.reflection) and objec
 (racelab.train.objective.objective_value) are added to its results. The best program over all rounds so far
 is carried forward.
 
+With `population=K` (`platform search --study reward_code --population K`) a round's candidates that pass
+the checks train K at a time as one population in this process (racelab.train.population: one environment
+of K·N envs, member k with its own reward program), each still its own run of the store (a population is a
+group), evaluated and reflected on as above; a cuda preset named `full` trains each round (up to 16 candidates)
+as one population by default.
+
 Resumable: the candidates are found again in the run store by (round, sample); rerunning the command
 continues with the missing ones and never trains a finished candidate twice. The candidates' runs are owned
 by the study (`owner` "study:NAME": the embedded worker performs only them); interrupted (Ctrl-C), the
-search cancels those that had not finished, and the next run of the command queues them again.
+search cancels those that had not finished, and the next run of the command queues them again. A round's
+population interrupted by Ctrl-C or `kill -9` goes on from every member's last checkpoint.
 """
 
 from __future__ import annotations
@@ -38,7 +45,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore
+from racelab.runs.population import perform_population_here, resume_population, write_population_file
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
+from racelab.runs.store import INTERRUPTED
 from racelab.search.driver import RunDriver
 from racelab.search.reflection import format_reflection, reflect_run
 from racelab.search.reward_code import ProgramSpec, check_program, code_rng, make_candidate, render_program
@@ -48,6 +57,7 @@ from racelab.search.study import (
     apply_preset,
     base_config,
     check_device,
+    default_population,
     find_study,
     study_kind,
     validate_study_file,
@@ -207,6 +217,16 @@ def proposer_payload(study: str, round_: int, sample: int, best: Candidate | Non
     }
 
 
+@dataclass(frozen=True)
+class _Pending:
+    """A candidate made and checked, not yet in the run store."""
+
+    cfg: RaceConfig
+    origin: dict[str, Any]
+    spec: ProgramSpec | None
+    error: str | None
+
+
 # ---------------------------------------------------------------------------------------------- the search
 def _fmt(v: float | None, spec: str) -> str:
     return "—" if v is None else format(v, spec)
@@ -232,7 +252,7 @@ class CodeSearch:
                  samples: int | None = None, proposer: str | None = None, proposer_timeout_s: float | None = None,
                  device: str | None = None, slots: int = 1,
                  workspace: Path | None = None, embedded_worker: bool = True, output: Path | None = None,
-                 poll_s: float = 2.0, executor: dict[str, Any] | None = None) -> None:
+                 poll_s: float = 2.0, executor: dict[str, Any] | None = None, population: int | None = None) -> None:
         self.spec, self.overrides = apply_preset(spec, preset)
         self.preset = preset
         if rounds is not None:
@@ -251,16 +271,28 @@ class CodeSearch:
             check_device(self.base.train.device, "train.device")
         self.output = output or Path("experiments") / "generated" / f"{self.spec.name}_best.yaml"
         self.slots = slots
+        # Candidates per population (0: one run at a time); by default a whole round for a cuda `full` preset.
+        if population is None:  # the default only where the runs would otherwise train here, one at a time
+            population = (default_population(preset, self.base.train.device, self.spec.samples)
+                          if embedded_worker and not executor and slots == 1 else 0)
+        if population < 0:
+            raise ConfigError(f"--population must be at least 1 (got {population})")
+        self.population = population
+        if self.population and (not embedded_worker or executor or slots != 1):
+            raise ConfigError("a population trains here, in one process (no --no-worker, --executor or --slots)")
+        self.workspace = workspace or Path("runs") / "populations"
         self.owner = f"study:{self.spec.name}"[:200]
         # `executor`: the embedded executor's options (racelab.runs.executors.make_executor), e.g. {"executor": "ray"}.
         self.driver = RunDriver(store, owner=self.owner, name=f"search:{self.spec.name}",
                                 title=f"study {self.spec.name}", slots=slots, workspace=workspace,
-                                embedded_worker=embedded_worker, executor=executor, poll_s=poll_s)
+                                embedded_worker=embedded_worker and not self.population, executor=executor,
+                                poll_s=poll_s)
         self.reported: set[int] = set()
 
     # -------------------------------------------------------------------------- making candidates
     def _create(self, *, round_: int, sample: int, code: str | None, spec: ProgramSpec | None, how: str,
-                source: str, parents: list[Candidate], error: str | None = None) -> Candidate:
+                source: str, parents: list[Candidate], error: str | None = None) -> _Pending:
+        """A candidate checked and ready to record (`_record`; a population records a round's together)."""
         if error is None:
             try:  # in a separate process with time and memory limits, at the training env count
                 check_program(code, train_envs=self.base.env.num_envs)
@@ -276,15 +308,37 @@ class CodeSearch:
             origin["proposer"] = self.proposer
         if error is not None and code:
             origin["code"] = code[:20_000]
+        return _Pending(cfg, origin, spec, error)
+
+    def _record(self, c: _Pending) -> Candidate:
+        """One candidate as a run of its own (queued, or failed with the reason)."""
         trial = self.store.list(study=self.spec.name, limit=1)[1]
-        run = self.store.create_run(name=cfg.name, config=cfg.model_dump(mode="json"), seed=self.spec.train_seed,
+        run = self.store.create_run(name=c.cfg.name, config=c.cfg.model_dump(mode="json"), seed=self.spec.train_seed,
                                     experiment=self.spec.base, study=self.spec.name, trial=trial,
-                                    device=cfg.train.device, evaluation=self.spec.evaluation.model_dump(),
-                                    origin=origin, failed=error, owner=self.owner)
+                                    device=c.cfg.train.device, evaluation=self.spec.evaluation.model_dump(),
+                                    origin=c.origin, failed=c.error, owner=self.owner)
         return Candidate(run)
 
+    def _record_population(self, round_: int, pending: list[_Pending]) -> list[Candidate]:
+        """Candidates that passed the checks as one population (one group; its training folder written)."""
+        trial = self.store.list(study=self.spec.name, limit=1)[1]
+        runs = self.store.create_population(
+            members=[{"name": c.cfg.name, "config": c.cfg.model_dump(mode="json"), "seed": self.spec.train_seed,
+                      "trial": trial + j, "origin": c.origin} for j, c in enumerate(pending)],
+            experiment=self.spec.base, study=self.spec.name, device=self.base.train.device,
+            evaluation=self.spec.evaluation.model_dump(), owner=self.owner)
+        folder = self.workspace / f"{self.spec.name}-r{round_}-g{runs[0].group_id}"
+        write_population_file(folder, self.store, folder.name, runs)
+        return [Candidate(r) for r in runs]
+
+    def _population_folder(self, runs: list[Run]) -> Path:
+        """The training folder of a population of candidates (where its members write, once started)."""
+        if runs[0].run_dir:
+            return Path(runs[0].run_dir).parent
+        return self.workspace / f"{self.spec.name}-r{int(runs[0].origin['round'])}-g{runs[0].group_id}"
+
     def _from_templates(self, round_: int, sample: int, parents: list[tuple[ProgramSpec, Candidate | None]],
-                        tried: set[str]) -> Candidate:
+                        tried: set[str]) -> _Pending:
         spec, how = make_candidate([p for p, _ in parents], code_rng(self.spec.seed, round_, sample), tried=tried,
                                    recombine_p=self.spec.recombine_p)
         used = [c for _, c in (parents[:2] if how.startswith("recombine") else parents[:1]) if c is not None]
@@ -293,7 +347,7 @@ class CodeSearch:
         return self._create(round_=round_, sample=sample, code=render_program(spec, origin=how), spec=spec, how=how,
                             source="template", parents=used)
 
-    def _from_proposer(self, round_: int, sample: int, best: Candidate | None, previous: list[Candidate]) -> Candidate:
+    def _from_proposer(self, round_: int, sample: int, best: Candidate | None, previous: list[Candidate]) -> _Pending:
         payload = proposer_payload(self.spec.name, round_, sample, best, render_program(self.spec.initial), previous)
         parents = [best] if best else []
         how = f"proposer, from run {best.run.id}" if best else "proposer"
@@ -311,6 +365,7 @@ class CodeSearch:
         best_first = ranked(earlier)
         templated = [c for c in best_first if c.spec is not None]  # mutation needs a spec (not proposer code)
         previous = [c for (r, _), c in sorted(have.items()) if r == round_ - 1]
+        together: list[tuple[int, _Pending]] = []  # candidates to train as populations, by sample
         for k in range(self.spec.samples):
             if (round_, k) in have:
                 continue
@@ -322,10 +377,18 @@ class CodeSearch:
                 c = self._from_proposer(round_, k, best_first[0] if best_first else have.get((1, 0)), previous)
             else:
                 tried = {c.spec.key() for (r, j), c in sorted(have.items()) if c.spec and (r, j) < (round_, k)}
+                tried |= {p.spec.key() for _, p in together if p.spec}
                 c = self._from_templates(round_, k, self._template_parents(templated, have), tried)
-            have[(round_, k)] = c
-            if c.run.status == "failed":
-                self._report(c)
+            if self.population and c.error is None:
+                together.append((k, c))
+                continue
+            have[(round_, k)] = self._record(c)
+            if have[(round_, k)].run.status == "failed":
+                self._report(have[(round_, k)])
+        for at in range(0, len(together), self.population or 1):
+            chunk = together[at:at + self.population]
+            for (k, _), c in zip(chunk, self._record_population(round_, [p for _, p in chunk]), strict=True):
+                have[(round_, k)] = c
 
     def _template_parents(self, templated: list[Candidate],
                           have: dict[tuple[int, int], Candidate]) -> list[tuple[ProgramSpec, Candidate | None]]:
@@ -352,8 +415,24 @@ class CodeSearch:
             c = Candidate(self.store.add_results(run.id, {"reflection": reflection, "objective": c.objective}))
         return c
 
+    def _train_populations(self, keys: list[tuple[int, int]], have: dict[tuple[int, int], Candidate]) -> None:
+        """Train the round's populations that have members left to train, here; each goes on from its
+        members' last checkpoints (after Ctrl-C or a kill -9 of an earlier search).
+        """
+        groups = sorted({have[k].run.group_id for k in keys if have[k].run.group_id is not None})
+        for group in groups:
+            runs = self.store.group_of(group)
+            if all(r.status in FINAL and not (r.error or "").startswith(INTERRUPTED) for r in runs):
+                continue
+            folder = self._population_folder(runs)
+            resume_population(self.store, folder)
+            print(f"population {folder.name}: {len(runs)} candidates (runs {runs[0].id}–{runs[-1].id})", flush=True)
+            perform_population_here(self.store, folder, log=lambda line: print(line, flush=True))
+
     def _wait(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
         keys = [k for k in sorted(have) if k[0] == round_]
+        if self.population:
+            self._train_populations(keys, have)
 
         def settle() -> bool:
             for k in keys:

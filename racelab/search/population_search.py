@@ -16,8 +16,9 @@ counter (the curriculum's ρ), so a trial started mid-round would train fewer it
 curriculum stage; a new round starts every trial from iteration 0 instead. A study with `pruner: none`
 prunes nothing.
 
-An interrupted round hands its runs back to the queue; the trials it had asked stay RUNNING in Optuna
-and are not resumed by the next search (which asks new ones).
+Resumable: a round stopped by Ctrl-C or `kill -9` leaves its trials RUNNING in Optuna and its runs in the
+store; the same command run again trains that population on from every member's last checkpoint, tells
+its trials, and then asks new ones.
 """
 
 from __future__ import annotations
@@ -30,13 +31,20 @@ import optuna
 
 from racelab.config import ConfigError, resolve
 from racelab.runs import RunStore
-from racelab.runs.population import PRUNED, perform_population_here, write_population_file
+from racelab.runs.population import (
+    PRUNED,
+    perform_population_here,
+    read_population_file,
+    resume_population,
+    write_population_file,
+)
 from racelab.search.runner import _format_row, optuna_storage, study_owner, write_best
 from racelab.search.study import (
     StudySpec,
     apply_preset,
     base_config,
     check_device,
+    params_from_optuna,
     suggest,
 )
 from racelab.tasks.tracks import check_track
@@ -87,6 +95,12 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
     def finished() -> int:
         return len(study.get_trials(deepcopy=False, states=_DONE))
 
+    for folder, asked in _interrupted_rounds(study, spec, store, workspace):
+        print(f"population {folder.name}: going on with trials {', '.join(str(t.number) for t, _ in asked)}",
+              flush=True)
+        resume_population(store, folder)
+        _train_and_tell(study, store, folder, asked, iterations)
+
     while finished() < spec.trials:
         asked = []
         for _ in range(min(population, spec.trials - finished())):
@@ -114,38 +128,74 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
         write_population_file(folder, store, folder.name, runs)
         print(f"population {folder.name}: trials {', '.join(str(t.number) for t, _ in asked)} "
               f"(runs {runs[0].id}–{runs[-1].id})", flush=True)
-        pruned: set[int] = set()
-
-        def on_iteration(it: int, rows: list[dict], asked=asked, owners=owners, pruned=pruned) -> list[int]:
-            """Report each live trial's gates per episode at this iteration; prune by successive halving."""
-            stop = []
-            for trial, _ in asked:
-                if trial.number in pruned:
-                    continue
-                mine = [j for j, t in enumerate(owners) if t is trial]
-                gates = [rows[j]["Episode/gates_passed"] for j in mine if rows[j].get("Episode/gates_passed")
-                         not in (None, "")]
-                if len(gates) < len(mine):
-                    continue  # a member without ended episodes this iteration (or failed): nothing to report
-                trial.report(intermediate_value(statistics.mean(gates)), it)
-                if it + 1 < iterations and trial.should_prune():  # after the last iteration: evaluate instead
-                    pruned.add(trial.number)
-                    stop.extend(mine)
-            return stop
-
-        done = perform_population_here(store, folder, log=lambda _line: None, on_iteration=on_iteration)
-        for trial, params in asked:
-            mine = [r for r in done if r.trial == trial.number]
-            if trial.number in pruned or any((r.error or "").startswith(PRUNED) for r in mine):
-                study.tell(trial, state=optuna.trial.TrialState.PRUNED)
-                print(_format_row(trial.number, "pruned", None, mine, params), flush=True)
-            elif all(r.status == "succeeded" and r.results for r in mine):
-                value = objective_value([r.results for r in mine])
-                study.tell(trial, values=value)
-                print(_format_row(trial.number, "complete", value, mine, params), flush=True)
-            else:
-                study.tell(trial, state=optuna.trial.TrialState.FAIL)
-                errors = [((r.error or "").strip().splitlines() or [""])[-1] for r in mine if r.status != "succeeded"]
-                print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)
+        _train_and_tell(study, store, folder, asked, iterations)
 
     return write_best(study, spec, output)
+
+
+def _interrupted_rounds(study: optuna.Study, spec: StudySpec, store: RunStore,
+                        workspace: Path) -> list[tuple[Path, list[tuple[optuna.trial.Trial, dict[str, Any]]]]]:
+    """The populations of this study whose trials are still RUNNING in Optuna (a round stopped by Ctrl-C or a
+    kill -9), each with its trials as (trial, params), oldest first.
+    """
+    running = {t.number: t for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,))}
+    if not running:
+        return []
+    runs, _ = store.list(study=spec.name, limit=1_000_000)
+    for number in sorted(set(running) - {r.trial for r in runs}):  # asked, but stopped before its runs were queued
+        study.tell(number, state=optuna.trial.TrialState.FAIL)
+    groups = sorted({r.group_id for r in runs if r.group_id is not None and r.trial in running})
+    out = []
+    for group in groups:
+        members = store.group_of(group)
+        folder = Path(members[0].run_dir).parent if members[0].run_dir else workspace / f"{spec.name}-g{group}"
+        numbers = sorted({r.trial for r in members if r.trial in running})
+        asked = [(optuna.trial.Trial(study, running[n]._trial_id), params_from_optuna(spec, running[n].params))
+                 for n in numbers]
+        out.append((folder, asked))
+    return out
+
+
+def _train_and_tell(study: optuna.Study, store: RunStore, folder: Path,
+                    asked: list[tuple[optuna.trial.Trial, dict[str, Any]]], iterations: int) -> None:
+    """Train the population in `folder` (its trials `asked`), pruning by successive halving; tell each trial."""
+    pruned: set[int] = set()
+    record = read_population_file(folder)
+    if record is None:
+        numbers = ", ".join(str(t.number) for t, _ in asked)
+        raise FileNotFoundError(f"{folder} holds no population (the training folder of trials {numbers})")
+    trained = [r for r in (store.get(i) for i in record["runs"]) if r is not None and r.status == "queued"]
+
+    def on_iteration(it: int, rows: list[dict]) -> list[int]:
+        """Report each live trial's gates per episode at this iteration; prune by successive halving.
+        `rows`: the members trained here (the queued ones), in member order.
+        """
+        stop = []
+        for trial, _ in asked:
+            if trial.number in pruned:
+                continue
+            mine = [j for j, r in enumerate(trained) if r.trial == trial.number]
+            gates = [rows[j]["Episode/gates_passed"] for j in mine if rows[j].get("Episode/gates_passed")
+                     not in (None, "")]
+            if not mine or len(gates) < len(mine):
+                continue  # a member without ended episodes this iteration (or failed): nothing to report
+            trial.report(intermediate_value(statistics.mean(gates)), it)
+            if it + 1 < iterations and trial.should_prune():  # after the last iteration: evaluate instead
+                pruned.add(trial.number)
+                stop.extend(mine)
+        return stop
+
+    done = perform_population_here(store, folder, log=lambda _line: None, on_iteration=on_iteration)
+    for trial, params in asked:
+        mine = [r for r in done if r.trial == trial.number]
+        if trial.number in pruned or any((r.error or "").startswith(PRUNED) for r in mine):
+            study.tell(trial, state=optuna.trial.TrialState.PRUNED)
+            print(_format_row(trial.number, "pruned", None, mine, params), flush=True)
+        elif all(r.status == "succeeded" and r.results for r in mine):
+            value = objective_value([r.results for r in mine])
+            study.tell(trial, values=value)
+            print(_format_row(trial.number, "complete", value, mine, params), flush=True)
+        else:
+            study.tell(trial, state=optuna.trial.TrialState.FAIL)
+            errors = [((r.error or "").strip().splitlines() or [""])[-1] for r in mine if r.status != "succeeded"]
+            print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)

@@ -218,6 +218,18 @@ def base_config(spec: StudySpec) -> RaceConfig:
     return load_config(path)
 
 
+#: Largest population a `full` preset trains by default on cuda (16 members × 4096 envs fit one 80 GB card).
+DEFAULT_POPULATION = 16
+
+
+def default_population(preset: str | None, device: str, batch: int) -> int:
+    """Members per population when the command does not say: `batch` (a round, or the trials; at most
+    DEFAULT_POPULATION) for a preset named `full` on cuda, where one full-budget run leaves most of the card idle;
+    0 (one run at a time) otherwise.
+    """
+    return min(batch, DEFAULT_POPULATION) if preset == "full" and device.startswith("cuda") else 0
+
+
 def check_device(device: str, key: str = "--device") -> None:
     """Refuse up front a device this machine cannot run (a ConfigError naming `key`): cuda without a CUDA
     device visible to torch, or a name that is neither cpu nor cuda[:N].

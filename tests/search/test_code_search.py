@@ -127,3 +127,59 @@ def test_code_study_file_errors_name_the_key(tmp_path):
         load_code_study(str(f))
     with pytest.raises(ConfigError, match="not a reward_code study"):
         load_code_study("reward_weights")
+
+
+def test_rounds_as_populations_resume_after_an_interruption(tmp_path, monkeypatch, capsys):
+    """--population 3: each round's three candidates train as one population (one group, each its own run,
+    reflected on as a lone run), and a round stopped by Ctrl-C goes on from its members' checkpoints."""
+    import racelab.search.code_search as code_search
+
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    perform = code_search.perform_population_here
+    lines: list[str] = []
+
+    def interrupted_once(store_, folder, log):
+        def stop_after_two(line):
+            lines.append(line)
+            if len(lines) == 2:
+                raise KeyboardInterrupt
+        return perform(store_, folder, log=stop_after_two if not lines else log)
+
+    monkeypatch.setattr(code_search, "perform_population_here", interrupted_once)
+    with pytest.raises(KeyboardInterrupt):
+        search(store, tmp_path, rounds=2, samples=3, population=3)
+    stopped = load_candidates(store, "reward_code")
+    assert sorted(stopped) == [(1, 0), (1, 1), (1, 2)]
+    assert all(c.run.status == "cancelled" and c.run.error.startswith("interrupted") for c in stopped.values())
+    assert all((Path(c.run.run_dir) / "model_1.pt").is_file() for c in stopped.values())
+    capsys.readouterr()
+    out = search(store, tmp_path, rounds=2, samples=3, population=3)
+    cands = load_candidates(store, "reward_code")
+    assert sorted(cands) == [(r, k) for r in (1, 2) for k in range(3)]
+    assert {k: c.run.id for k, c in stopped.items()} == {k: cands[k].run.id for k in stopped}  # not made again
+    for r in (1, 2):
+        group = {cands[(r, k)].run.group_id for k in range(3)}
+        assert group == {cands[(r, 0)].run.id}  # one population per round
+    for c in cands.values():
+        assert c.run.status == "succeeded", c.run.error
+        assert (Path(c.run.run_dir) / "reward.py").read_text() == c.code
+        assert c.run.results["reflection"]["iterations"] == 4
+    resumed = capsys.readouterr().out
+    assert "population reward_code-r1-g" in resumed and "population reward_code-r2-g" in resumed
+    # The resumed round went on from its checkpoints, not from the start.
+    assert "resuming" in resumed and "from model_" in resumed
+    for c in cands.values():
+        metrics = (Path(c.run.run_dir) / "metrics.csv").read_text().splitlines()
+        assert [row.split(",")[0] for row in metrics[1:]] == ["0", "1", "2", "3"]
+    assert out["best"]["run_id"] == ranked(list(cands.values()))[0].run.id
+
+
+def test_populations_by_default_only_for_a_full_preset_on_cuda(tmp_path):
+    from racelab.search.study import default_population
+
+    assert default_population("full", "cuda", 5) == 5 and default_population("full", "cuda:1", 40) == 16
+    assert default_population("quick", "cuda", 5) == 0 and default_population("full", "cpu", 5) == 0
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    assert CodeSearch(tiny_study(), store=store, preset="tiny", workspace=tmp_path).population == 0
+    with pytest.raises(ConfigError, match="a population trains here, in one process"):
+        CodeSearch(tiny_study(), store=store, preset="tiny", population=3, slots=2)

@@ -3,9 +3,11 @@ population of the store, pruned by successive halving on the intermediate value,
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import optuna
+import pytest
 
 from racelab.runs.store import RunStore
 from racelab.search.population_search import run_population_search
@@ -66,3 +68,45 @@ def test_a_population_search_asks_trains_prunes_and_tells_three_trials_at_once(t
             assert run.config["env"]["reward"]["scales"]["gate"] == t.params["env.reward.scales.gate"]
     assert best["best"]["trial"] in [t.number for t in study.trials] and (tmp_path / "best.yaml").is_file()
     assert "population tiny_population-g" in capsys.readouterr().out
+
+
+def test_an_interrupted_round_goes_on_from_its_checkpoints(tmp_path, one_thread, monkeypatch, capsys):
+    """Ctrl-C in the middle of a round: the trials stay RUNNING; the same search run again trains that
+    population on from its members' checkpoints and tells its trials, asking no new ones."""
+    import racelab.search.population_search as population_search
+
+    (tmp_path / "base.yaml").write_text(BASE)
+    path = tmp_path / "tiny_population.yaml"
+    path.write_text(STUDY.format(base=tmp_path / "base.yaml").replace("pruner: median", "pruner: none"))
+    spec, _ = load_study(str(path))
+    store = RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
+    perform = population_search.perform_population_here
+
+    def stopped_after_two_iterations(store_, folder, *, log, on_iteration):
+        def hook(it, rows):
+            if it == 1:
+                raise KeyboardInterrupt
+            return on_iteration(it, rows)
+        return perform(store_, folder, log=log, on_iteration=hook)
+
+    monkeypatch.setattr(population_search, "perform_population_here", stopped_after_two_iterations)
+    with pytest.raises(KeyboardInterrupt):
+        run_population_search(spec, store=store, population=3, workspace=tmp_path / "ws", output=tmp_path / "b.yaml")
+    study = optuna.load_study(study_name="tiny_population", storage=store.url)
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.RUNNING] * 3
+    runs, _ = store.list(study="tiny_population")
+    assert {r.status for r in runs} == {"queued"}  # handed back
+    monkeypatch.setattr(population_search, "perform_population_here", perform)
+    capsys.readouterr()
+    run_population_search(spec, store=store, population=3, workspace=tmp_path / "ws", output=tmp_path / "b.yaml")
+    assert "going on with trials 0, 1, 2" in capsys.readouterr().out
+    study = optuna.load_study(study_name="tiny_population", storage=store.url)
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 3  # no new trial asked
+    after, total = store.list(study="tiny_population")
+    assert total == 3 and {r.id for r in after} == {r.id for r in runs}
+    for run in after:
+        assert run.status == "succeeded", run.error
+        rows = (Path(run.run_dir) / "metrics.csv").read_text().splitlines()[1:]
+        assert [row.split(",")[0] for row in rows] == ["0", "1", "2", "3"]
+        # trained on from the checkpoint of iteration 0 (save_interval 2), not from the start
+        assert json.loads((Path(run.run_dir) / "train.json").read_text())["start_iteration"] == 1
