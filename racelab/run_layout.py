@@ -23,7 +23,10 @@ A run directory holds (who writes each):
     eval.npz         the flights of the evaluation after training (racelab.train.evaluate)
     result.json      the results of a run that succeeded: evaluation and training summary (racelab.runs.child)
     error.txt        the traceback of a run that failed
-A recipe trained in the foreground keeps its stages' run directories in one folder with recipe.json.
+    failure.json     a population member that failed alone (NaN): its iteration and the reason
+    pruned.json      a population member stopped by its search's pruner: the iteration
+A recipe trained in the foreground keeps its stages' run directories in one folder with recipe.json; a
+population (racelab.runs.population) its members' run directories in one folder with population.json.
 
 A policy folder (`platform export`, racelab.report.policy_folder) holds policy.pt, policy.onnx, config.yaml,
 train.json, reward.py, lineage.json, eval.json, eval-<protocol>.npz, metrics-summary.csv.gz and
@@ -33,6 +36,7 @@ training-curve.png (older committed folders: metrics.csv.gz).
 from __future__ import annotations
 
 import csv
+import json
 import re
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -61,6 +65,11 @@ ERROR = "error.txt"
 OUTCOME_FILES = (RESULT, ERROR)
 #: The folder of a recipe trained in the foreground: its stages' run directories and this record.
 RECIPE_RECORD = "recipe.json"
+#: The folder of a population: its members' run directories and this record.
+POPULATION_RECORD = "population.json"
+#: A population member that failed alone (NaN) or was pruned: {"iteration", "error"} / {"iteration"}.
+MEMBER_FAILURE = "failure.json"
+MEMBER_PRUNED = "pruned.json"
 CHECKPOINT_GLOB = "model_*.pt"
 _CHECKPOINT = re.compile(r"model_(\d+)\.pt")
 
@@ -91,6 +100,22 @@ def evaluation_trajectory(protocol: str) -> str:
 
 
 # ---------------------------------------------------------------------------------------------- metrics.csv
+def write_folder_record(folder: Path, name: str, record: dict[str, Any]) -> None:
+    """Write a training folder's record (`RECIPE_RECORD`, `POPULATION_RECORD`: the database, the runs and their
+    directories) at once, so a crash leaves the old record or the new one, never half of one.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / (name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=2))
+    tmp.replace(folder / name)
+
+
+def read_folder_record(folder: Path, name: str) -> dict[str, Any] | None:
+    """A training folder's record `name`, if the folder holds one."""
+    path = Path(folder) / name
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
 def read_metrics(path: str | Path) -> pd.DataFrame:
     """A metrics file as numbers: one row per line of the file, in file order, one float column per header column,
     in header order; empty (and non-numeric) cells are NaN.

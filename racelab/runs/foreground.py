@@ -9,7 +9,6 @@ folder itself; a recipe's stages train in `FOLDER/<k>-<stage>`.
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import threading
@@ -18,7 +17,7 @@ import uuid
 from collections.abc import Callable
 from pathlib import Path
 
-from racelab.run_layout import ERROR, RECIPE_RECORD
+from racelab.run_layout import ERROR, RECIPE_RECORD, read_folder_record, write_folder_record
 from racelab.runs.executor import last_progress, run_spec, write_result, write_run_spec
 from racelab.runs.store import Run, RunStore
 
@@ -33,18 +32,14 @@ def stage_dir(folder: Path, run: Run, count: int) -> Path:
 
 def write_recipe_file(folder: Path, store: RunStore, runs: list[Run]) -> None:
     """Record which runs a training folder holds (written before anything trains)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    record = {"db": store.url, "runs": [r.id for r in runs],
-              "dirs": {str(r.id): str(stage_dir(folder, r, len(runs)).resolve()) for r in runs}}
-    tmp = folder / (RECIPE_RECORD + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(folder / RECIPE_RECORD)
+    write_folder_record(folder, RECIPE_RECORD, {
+        "db": store.url, "runs": [r.id for r in runs],
+        "dirs": {str(r.id): str(stage_dir(folder, r, len(runs)).resolve()) for r in runs}})
 
 
 def read_recipe_file(folder: Path) -> dict | None:
     """The runs of a training folder, if it is one."""
-    path = folder / RECIPE_RECORD
-    return json.loads(path.read_text()) if path.is_file() else None
+    return read_folder_record(folder, RECIPE_RECORD)
 
 
 class _Heartbeat(threading.Thread):

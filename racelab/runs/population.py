@@ -14,7 +14,6 @@ cancelled, the others are handed back to the queue for a `--resume`.
 
 from __future__ import annotations
 
-import json
 import os
 import socket
 import threading
@@ -24,11 +23,18 @@ from collections.abc import Callable
 from pathlib import Path
 
 from racelab.config import RaceConfig
+from racelab.run_layout import (
+    EVAL_TRAJECTORY,
+    MEMBER_FAILURE,
+    MEMBER_PRUNED,
+    POPULATION_RECORD,
+    read_folder_record,
+    write_folder_record,
+)
 from racelab.runs.executor import last_progress, run_spec, write_result, write_run_spec
 from racelab.runs.foreground import Cancelled
 from racelab.runs.store import Run, RunStore
 
-POPULATION_FILE = "population.json"
 PRUNED = "cancelled: its trial was pruned"  # the error of a pruned member's run, as a search's pruned runs
 
 
@@ -39,18 +45,14 @@ def member_dir(folder: Path, index: int, run: Run) -> Path:
 
 def write_population_file(folder: Path, store: RunStore, name: str, runs: list[Run]) -> None:
     """Record which runs a population folder holds (written before anything trains)."""
-    folder.mkdir(parents=True, exist_ok=True)
-    record = {"db": store.url, "name": name, "group_id": runs[0].group_id, "runs": [r.id for r in runs],
-              "dirs": {str(r.id): str(member_dir(folder, k, r).resolve()) for k, r in enumerate(runs)}}
-    tmp = folder / (POPULATION_FILE + ".tmp")
-    tmp.write_text(json.dumps(record, indent=2))
-    tmp.replace(folder / POPULATION_FILE)
+    write_folder_record(folder, POPULATION_RECORD, {
+        "db": store.url, "name": name, "group_id": runs[0].group_id, "runs": [r.id for r in runs],
+        "dirs": {str(r.id): str(member_dir(folder, k, r).resolve()) for k, r in enumerate(runs)}})
 
 
 def read_population_file(folder: Path) -> dict | None:
     """The population of a training folder, if it holds one."""
-    path = folder / POPULATION_FILE
-    return json.loads(path.read_text()) if path.is_file() else None
+    return read_folder_record(folder, POPULATION_RECORD)
 
 
 class _Heartbeats(threading.Thread):
@@ -89,12 +91,11 @@ def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float
     """
     from racelab.train.evaluate import evaluate
     from racelab.train.population import train_population
-    from racelab.train.population.trainer import FAILURE_FILE, PRUNED_FILE
     from racelab.train.trainer import latest_checkpoint
 
     record = read_population_file(folder)
     if record is None:
-        raise FileNotFoundError(f"{folder} holds no {POPULATION_FILE}")
+        raise FileNotFoundError(f"{folder} holds no {POPULATION_RECORD}")
     runs = [store.get(i) for i in record["runs"]]
     dirs = [Path(record["dirs"][str(r.id)]) for r in runs]
     todo = [k for k, r in enumerate(runs) if r.status == "queued"]
@@ -116,7 +117,7 @@ def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float
         cfg.train.seed = int(runs[k].seed)
         members.append(cfg)
     member_dirs = [dirs[k] for k in todo]
-    resume = any(latest_checkpoint(d) is not None or (d / FAILURE_FILE).is_file() or (d / PRUNED_FILE).is_file()
+    resume = any(latest_checkpoint(d) is not None or (d / MEMBER_FAILURE).is_file() or (d / MEMBER_PRUNED).is_file()
                  for d in member_dirs)
     beat = _Heartbeats(store, {runs[k].id: dirs[k] for k in todo}, worker, heartbeat_s)
 
@@ -143,7 +144,7 @@ def perform_population_here(store: RunStore, folder: Path, *, heartbeat_s: float
                 continue
             ev = run.evaluation or {"protocol": "flying", "num_envs": 1}
             result = evaluate(dirs[todo[j]], protocol=ev.get("protocol", "flying"), num_envs=ev.get("num_envs"),
-                              device=members[j].train.device, trajectory_path=dirs[todo[j]] / "eval.npz")
+                              device=members[j].train.device, trajectory_path=dirs[todo[j]] / EVAL_TRAJECTORY)
             out = result.to_dict()
             out.pop("per_env_three_lap_s", None)
             out["train"] = summary
@@ -178,18 +179,16 @@ def resume_population(store: RunStore, folder: Path) -> list[Run]:
     """Queue again the members of `folder` that stopped without finishing (killed while running, handed
     back, cancelled, or failed other than by their own NaN); returns the member runs.
     """
-    from racelab.train.population.trainer import FAILURE_FILE, PRUNED_FILE
-
     record = read_population_file(folder)
     if record is None:
-        raise FileNotFoundError(f"--resume: {folder} holds no {POPULATION_FILE}")
+        raise FileNotFoundError(f"--resume: {folder} holds no {POPULATION_RECORD}")
     runs = []
     for run_id in record["runs"]:
         run = store.get(run_id)
         if run is None:
             raise FileNotFoundError(f"--resume: run {run_id} of {folder} is not in {store.url}")
         d = Path(record["dirs"][str(run_id)])
-        own_failure, pruned = (d / FAILURE_FILE).is_file(), (d / PRUNED_FILE).is_file()
+        own_failure, pruned = (d / MEMBER_FAILURE).is_file(), (d / MEMBER_PRUNED).is_file()
         if (run.status == "running" or (run.status == "cancelled" and not pruned)
                 or (run.status == "failed" and not own_failure)):
             store.retry(run_id)

@@ -24,6 +24,30 @@ if TYPE_CHECKING:
     from racelab.train.checkpoint_eval import CheckpointEvaluator
 
 
+def iteration_row(it: int, *, wall_s: float, env_steps: int, steps: int, collect_s: float, learn_s: float,
+                  returns, lengths, learning_rate: float, action_std: float, losses: dict[str, float],
+                  episode: dict[str, float]) -> dict[str, Any]:
+    """One iteration's metrics.csv row (a lone run's and a population member's): timing and throughput, the
+    mean return and length of the last 100 episodes (`returns`, `lengths`: "" before any ended), the learning
+    rate, the mean action std, `Loss/<name>` per loss and the episode log's keys as they are.
+    """
+    row: dict[str, Any] = {
+        "iteration": it,
+        "wall_s": round(wall_s, 3),
+        "env_steps": env_steps,
+        "steps_per_s": round(steps / max(collect_s + learn_s, 1e-9), 1),
+        "collect_s": round(collect_s, 4),
+        "learn_s": round(learn_s, 4),
+        "mean_reward": statistics.mean(returns) if returns else "",
+        "mean_episode_length": statistics.mean(lengths) if lengths else "",
+        "learning_rate": learning_rate,
+        "action_std": action_std,
+    }
+    row.update({f"Loss/{k}": v for k, v in losses.items()})
+    row.update(episode)
+    return row
+
+
 class MetricsLogger:
     """Wraps rsl-rl's logger: keeps its TensorBoard scalars, replaces its per-iteration console block with one
     line, and appends a row to metrics.csv.
@@ -142,20 +166,11 @@ class MetricsLogger:
                 extras.setdefault(k, []).append(float(v.float().mean()) if isinstance(v, torch.Tensor) else float(v))
         steps = inner.cfg["num_steps_per_env"] * inner.num_envs
         self.env_steps += steps
-        row: dict[str, Any] = {
-            "iteration": it,
-            "wall_s": round(self.wall_offset + time.time() - self.started, 3),
-            "env_steps": self.env_steps,
-            "steps_per_s": round(steps / max(collect_time + learn_time, 1e-9), 1),
-            "collect_s": round(collect_time, 4),
-            "learn_s": round(learn_time, 4),
-            "mean_reward": statistics.mean(inner.rewbuffer) if inner.rewbuffer else "",
-            "mean_episode_length": statistics.mean(inner.lenbuffer) if inner.lenbuffer else "",
-            "learning_rate": learning_rate,
-            "action_std": float(action_std.detach().mean()),
-        }
-        row.update({f"Loss/{k}": float(v) for k, v in loss_dict.items()})
-        row.update({k: sum(v) / len(v) for k, v in extras.items()})
+        row = iteration_row(
+            it, wall_s=self.wall_offset + time.time() - self.started, env_steps=self.env_steps, steps=steps,
+            collect_s=collect_time, learn_s=learn_time, returns=inner.rewbuffer, lengths=inner.lenbuffer,
+            learning_rate=learning_rate, action_std=float(action_std.detach().mean()),
+            losses={k: float(v) for k, v in loss_dict.items()}, episode={k: sum(v) / len(v) for k, v in extras.items()})
         with contextlib.redirect_stdout(io.StringIO()):  # keep the scalars, drop the 40-line block
             inner.log(it=it, collect_time=collect_time, learn_time=learn_time, loss_dict=loss_dict,
                       learning_rate=learning_rate, action_std=action_std, **kwargs)

@@ -17,7 +17,6 @@ trainers log them in metrics.csv.
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import shutil
 import statistics
@@ -29,17 +28,17 @@ from typing import Any
 import torch
 
 from racelab.config import RaceConfig, resolve
+from racelab.run_layout import read_metrics
 from racelab.train.population.trainer import train_population
 from racelab.train.trainer import train
 
 
 def _timings(run_dir: Path, warmup: int) -> dict[str, float]:
     """Mean collect and learn seconds per iteration after the warm-up, from a run's metrics.csv."""
-    rows = list(csv.DictReader((run_dir / "metrics.csv").open()))[warmup:]
-    if not rows:
+    rows = read_metrics(run_dir).iloc[warmup:]
+    if rows.empty:
         raise ValueError(f"{run_dir}: no iterations after the {warmup} warm-up iterations")
-    collect = statistics.mean(float(r["collect_s"]) for r in rows)
-    learn = statistics.mean(float(r["learn_s"]) for r in rows)
+    collect, learn = float(rows["collect_s"].mean()), float(rows["learn_s"].mean())
     return {"collect_s": collect, "learn_s": learn, "iteration_s": collect + learn}
 
 

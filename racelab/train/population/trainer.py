@@ -33,10 +33,8 @@ does (seed again, environment seed `train.seed + start iteration`, random episod
 from __future__ import annotations
 
 import contextlib
-import csv
 import io
 import json
-import statistics
 import sys
 import time
 from collections import deque
@@ -51,15 +49,23 @@ from rsl_rl.utils import resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
 from racelab.config import RaceConfig, dump_config
+from racelab.run_layout import (
+    CONFIG,
+    MEMBER_FAILURE,
+    MEMBER_PRUNED,
+    METRICS,
+    POLICY,
+    REWARD_PROGRAM,
+    TRAIN_SUMMARY,
+    MetricsFile,
+)
 from racelab.tasks.population_env import PopulationEnv
+from racelab.train.metrics_logger import iteration_row
 from racelab.train.population.batched_policy import BatchedMLPModels
 from racelab.train.population.batched_ppo import BatchedPPO, MemberUpdate
 from racelab.train.population.members import check_members
 from racelab.train.population.memory import check_fits
 from racelab.train.trainer import latest_checkpoint, runner_config
-
-FAILURE_FILE = "failure.json"
-PRUNED_FILE = "pruned.json"
 
 
 def member_models(cfg: RaceConfig, obs: TensorDict, device: str | torch.device):
@@ -83,54 +89,6 @@ def member_models(cfg: RaceConfig, obs: TensorDict, device: str | torch.device):
     else:
         generator.manual_seed(cfg.train.seed)
     return actor, critic, generator
-
-
-class MetricsFile:
-    """A member's metrics.csv: one row per iteration, the columns of a lone run's (new columns extend the
-    header), truncated to the resume iteration on a resume.
-    """
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.fieldnames: list[str] | None = None
-        if path.exists():
-            with path.open() as f:
-                self.fieldnames = next(csv.reader(f), None)
-
-    def rows(self) -> list[dict[str, str]]:
-        """The rows written so far."""
-        if not self.path.exists():
-            return []
-        with self.path.open() as f:
-            return list(csv.DictReader(f))
-
-    def keep_before(self, iteration: int) -> dict[str, str] | None:
-        """Drop the rows of `iteration` and later (trained again); returns the last row kept."""
-        rows = self.rows()
-        kept = [r for r in rows if int(r["iteration"]) < iteration]
-        if len(kept) < len(rows):
-            self._rewrite(kept)
-        return kept[-1] if kept else None
-
-    def append(self, row: dict[str, Any]) -> None:
-        """Write one row (a new key extends the header, the file is rewritten once for it)."""
-        if self.fieldnames is None:
-            self.fieldnames = list(row)
-            with self.path.open("w", newline="") as f:
-                csv.DictWriter(f, fieldnames=self.fieldnames).writeheader()
-        new = [k for k in row if k not in self.fieldnames]
-        if new:
-            rows = self.rows()
-            self.fieldnames.extend(new)
-            self._rewrite(rows)
-        with self.path.open("a", newline="") as f:
-            csv.DictWriter(f, fieldnames=self.fieldnames, restval="").writerow(row)
-
-    def _rewrite(self, rows: list[dict[str, str]]) -> None:
-        with self.path.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=self.fieldnames, restval="")
-            writer.writeheader()
-            writer.writerows(rows)
 
 
 @dataclass
@@ -198,7 +156,7 @@ def _start_iteration(run_dirs: Sequence[Path], resume: bool) -> tuple[int, dict[
                 raise FileExistsError(f"{d} already holds checkpoints; resume the population or use other "
                                       "run directories")
         return 0, {}, set()
-    failed = {k for k, d in enumerate(run_dirs) if (d / FAILURE_FILE).is_file() or (d / PRUNED_FILE).is_file()}
+    failed = {k for k, d in enumerate(run_dirs) if (d / MEMBER_FAILURE).is_file() or (d / MEMBER_PRUNED).is_file()}
     found: dict[int, Path] = {}
     for k, d in enumerate(run_dirs):
         if k in failed:
@@ -281,15 +239,15 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
     state = []
     for k, (cfg, d) in enumerate(zip(members, run_dirs, strict=True)):
         d.mkdir(parents=True, exist_ok=True)
-        dump_config(cfg, d / "config.yaml")
+        dump_config(cfg, d / CONFIG)
         if cfg.env.reward.code:
-            (d / "reward.py").write_text(cfg.env.reward.code)
-        state.append(_Member(k, cfg, d, MetricsFile(d / "metrics.csv")))
+            (d / REWARD_PROGRAM).write_text(cfg.env.reward.code)
+        state.append(_Member(k, cfg, d, MetricsFile(d / METRICS)))
     for k in failed_before:
-        if (run_dirs[k] / PRUNED_FILE).is_file():
-            state[k].pruned_at = int(json.loads((run_dirs[k] / PRUNED_FILE).read_text())["iteration"])
+        if (run_dirs[k] / MEMBER_PRUNED).is_file():
+            state[k].pruned_at = int(json.loads((run_dirs[k] / MEMBER_PRUNED).read_text())["iteration"])
         else:
-            state[k].error = json.loads((run_dirs[k] / FAILURE_FILE).read_text()).get("error", "failed")
+            state[k].error = json.loads((run_dirs[k] / MEMBER_FAILURE).read_text()).get("error", "failed")
 
     t, n = first.ppo.num_steps_per_env, first.env.num_envs
     env = PopulationEnv([m.env for m in members], seeds=[m.train.seed + start_iteration for m in members],
@@ -306,7 +264,7 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         actors[k].load_state_dict(saved["actor_state_dict"])
         critics[k].load_state_dict(saved["critic_state_dict"])
         ppo.load_member_optimizer_state(k, saved["optimizer_state_dict"])
-        last = state[k].metrics.keep_before(start_iteration)
+        last = state[k].metrics.truncate(start_iteration)
         if last:
             state[k].wall_offset = float(last["wall_s"] or 0.0)
             state[k].env_steps = int(float(last["env_steps"] or 0))
@@ -375,7 +333,7 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         actor = actors[m.index]
         if remaining > 0:
             _save(m.run_dir / f"model_{total - 1}.pt", actor, critics[m.index], ppo, m.index, total - 1)
-        _export(actor, m.run_dir / "policy.pt")
+        _export(actor, m.run_dir / POLICY)
         summary = {
             "name": m.cfg.name,
             "iterations": total,
@@ -391,7 +349,7 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
             "population": {"members": k_members, "member": m.index,
                            "env_steps_per_s": remaining * t * n * k_members / max(wall, 1e-9)},
         }
-        (m.run_dir / "train.json").write_text(json.dumps(summary, indent=2))
+        (m.run_dir / TRAIN_SUMMARY).write_text(json.dumps(summary, indent=2))
         summaries.append(summary)
     return summaries
 
@@ -399,7 +357,7 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
 def _fail(m: _Member, it: int, error: str, ppo: BatchedPPO, log: Callable[[str], None], prefix: str) -> None:
     m.error, m.failed_at = error, it
     ppo.stop(m.index)
-    (m.run_dir / FAILURE_FILE).write_text(json.dumps({"iteration": it, "error": error}, indent=2))
+    (m.run_dir / MEMBER_FAILURE).write_text(json.dumps({"iteration": it, "error": error}, indent=2))
     log(f"{prefix}{m.cfg.name} failed at iteration {it + 1}: {error}")
     print(f"{prefix}{m.cfg.name}: {error}", file=sys.stderr, flush=True)
 
@@ -407,29 +365,18 @@ def _fail(m: _Member, it: int, error: str, ppo: BatchedPPO, log: Callable[[str],
 def _prune(m: _Member, it: int, ppo: BatchedPPO, log: Callable[[str], None], prefix: str) -> None:
     m.pruned_at = it
     ppo.stop(m.index)
-    (m.run_dir / PRUNED_FILE).write_text(json.dumps({"iteration": it}, indent=2))
+    (m.run_dir / MEMBER_PRUNED).write_text(json.dumps({"iteration": it}, indent=2))
     log(f"{prefix}{m.cfg.name} pruned after iteration {it + 1}")
 
 
 def _row(m: _Member, it: int, result: MemberUpdate, episode_log: dict, collect: float, learn: float,
          steps: int) -> dict[str, Any]:
-    """A metrics.csv row with a lone run's columns (racelab.train.trainer's logger)."""
+    """A metrics.csv row with a lone run's columns (racelab.train.metrics_logger.iteration_row)."""
     m.env_steps += steps
-    row: dict[str, Any] = {
-        "iteration": it,
-        "wall_s": round(m.wall_offset + time.time() - m.started, 3),
-        "env_steps": m.env_steps,
-        "steps_per_s": round(steps / max(collect + learn, 1e-9), 1),
-        "collect_s": round(collect, 4),
-        "learn_s": round(learn, 4),
-        "mean_reward": statistics.mean(m.rewards) if m.rewards else "",
-        "mean_episode_length": statistics.mean(m.lengths) if m.lengths else "",
-        "learning_rate": result.learning_rate,
-        "action_std": result.action_std,
-    }
-    row.update({f"Loss/{k}": v for k, v in result.losses.items()})
-    row.update({k: float(v) for k, v in episode_log.items()})
-    return row
+    return iteration_row(it, wall_s=m.wall_offset + time.time() - m.started, env_steps=m.env_steps, steps=steps,
+                         collect_s=collect, learn_s=learn, returns=m.rewards, lengths=m.lengths,
+                         learning_rate=result.learning_rate, action_std=result.action_std, losses=result.losses,
+                         episode={k: float(v) for k, v in episode_log.items()})
 
 
 def _progress_line(prefix: str, it: int, total: int, state: Sequence[_Member], seconds: float, steps: int,

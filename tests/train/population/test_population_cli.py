@@ -14,9 +14,9 @@ from pathlib import Path
 import pytest
 
 from racelab.config import ConfigError
+from racelab.run_layout import MEMBER_FAILURE
 from racelab.runs.store import RunStore
 from racelab.train.population.config import load_population
-from racelab.train.population.trainer import FAILURE_FILE
 
 #: These tests start `platform` processes (and kill one).
 pytestmark = pytest.mark.slow
@@ -90,5 +90,5 @@ def test_a_population_killed_by_sigkill_resumes_from_every_members_last_checkpoi
         assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3, 4]  # no iteration twice, none lost
         assert "three_lap_time_s" in run.results and run.results["train"]["iterations"] == 5
         assert (d / "model_4.pt").is_file() and (d / "policy.pt").is_file()
-    assert (folder / "3-broken" / FAILURE_FILE).is_file() and not list((folder / "3-broken").glob("model_*.pt"))
+    assert (folder / "3-broken" / MEMBER_FAILURE).is_file() and not list((folder / "3-broken").glob("model_*.pt"))
     assert "done: population of 3" in out.stdout
