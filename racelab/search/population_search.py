@@ -38,16 +38,13 @@ from racelab.runs.population import (
     resume_population,
     write_population_file,
 )
-from racelab.search.runner import _format_row, optuna_storage, study_owner, write_best
+from racelab.search.runner import _format_row, make_study, study_budget, study_owner, write_best
 from racelab.search.study import (
     StudySpec,
-    apply_preset,
-    base_config,
     check_device,
     params_from_optuna,
     suggest,
 )
-from racelab.tasks.tracks import check_track
 from racelab.train.objective import intermediate_value, objective_value
 from racelab.train.population.members import check_members
 
@@ -58,13 +55,10 @@ def make_population_study(spec: StudySpec, url: str, iterations: int) -> optuna.
     """The study of `spec` with the successive-halving pruner of a population search (the sampler as
     `platform search` makes it).
     """
-    sampler = (optuna.samplers.TPESampler(seed=spec.sampler_seed, n_startup_trials=max(2, spec.trials // 4))
-               if spec.sampler == "tpe" else optuna.samplers.RandomSampler(seed=spec.sampler_seed))
     pruner = (optuna.pruners.SuccessiveHalvingPruner(min_resource=max(1, int(spec.pruner_warmup * iterations)),
                                                      reduction_factor=2)
               if spec.pruner != "none" else optuna.pruners.NopPruner())
-    return optuna.create_study(study_name=spec.name, storage=optuna_storage(url), direction="minimize",
-                               sampler=sampler, pruner=pruner, load_if_exists=True)
+    return make_study(spec, url, iterations, pruner=pruner)
 
 
 def run_population_search(spec: StudySpec, *, store: RunStore, population: int, preset: str | None = None,
@@ -76,14 +70,7 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
     """
     if population < 1:
         raise ConfigError(f"--population must be at least 1 (got {population})")
-    spec, preset_overrides = apply_preset(spec, preset)
-    if trials is not None:
-        spec.trials = trials
-    if device is not None:
-        preset_overrides["train.device"] = device
-    base = base_config(spec)
-    resolved = resolve(preset_overrides, base)
-    check_track(resolved)
+    spec, preset_overrides, base, resolved = study_budget(spec, preset, trials, device)
     check_device(resolved.train.device, "train.device")
     iterations = resolved.train.iterations
     study = make_population_study(spec, store.url, iterations)

@@ -20,7 +20,7 @@ from typing import Any
 
 import optuna
 
-from racelab.config import resolve
+from racelab.config import RaceConfig, resolve
 from racelab.runs import FINAL, RunStore
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
@@ -48,17 +48,35 @@ def optuna_storage(url: str) -> optuna.storages.RDBStorage:
     return optuna.storages.RDBStorage(url, engine_kwargs=kwargs)
 
 
-def make_study(spec: StudySpec, url: str, iterations: int | None = None) -> optuna.Study:
+def make_study(spec: StudySpec, url: str, iterations: int | None = None,
+               pruner: optuna.pruners.BasePruner | None = None) -> optuna.Study:
     """Create or load the Optuna study of `spec` (`iterations`: the runs' training length, for the pruner's
-    warm-up).
+    warm-up; `pruner`: instead of the study's median pruner).
     """
     sampler = (optuna.samplers.TPESampler(seed=spec.sampler_seed, n_startup_trials=max(2, spec.trials // 4))
                if spec.sampler == "tpe" else optuna.samplers.RandomSampler(seed=spec.sampler_seed))
     warmup = int(spec.pruner_warmup * iterations) if iterations else 0
-    pruner = (optuna.pruners.MedianPruner(n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=warmup)
-              if spec.pruner == "median" else optuna.pruners.NopPruner())
+    if pruner is None:
+        pruner = (optuna.pruners.MedianPruner(n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=warmup)
+                  if spec.pruner == "median" else optuna.pruners.NopPruner())
     return optuna.create_study(study_name=spec.name, storage=optuna_storage(url), direction="minimize",
                                sampler=sampler, pruner=pruner, load_if_exists=True)
+
+
+def study_budget(spec: StudySpec, preset: str | None, trials: int | None,
+                 device: str | None) -> tuple[StudySpec, dict[str, Any], RaceConfig, RaceConfig]:
+    """The study with its preset and the command's trials: (study, the runs' config overrides, the base
+    experiment, the base with the overrides); the track is checked.
+    """
+    spec, overrides = apply_preset(spec, preset)
+    if trials is not None:
+        spec.trials = trials
+    if device is not None:
+        overrides["train.device"] = device
+    base = base_config(spec)
+    resolved = resolve(overrides, base)
+    check_track(resolved)
+    return spec, overrides, base, resolved
 
 
 @dataclass
@@ -221,14 +239,7 @@ def run_search(
     `executor`: the embedded executor's options (`racelab.runs.executors.make_executor`: {"executor": "ray",
     "address": …}).
     """
-    spec, preset_overrides = apply_preset(spec, preset)
-    if trials is not None:
-        spec.trials = trials
-    if device is not None:
-        preset_overrides["train.device"] = device
-    base = base_config(spec)
-    resolved = resolve(preset_overrides, base)
-    check_track(resolved)
+    spec, preset_overrides, base, resolved = study_budget(spec, preset, trials, device)
     if embedded_worker:
         check_device(resolved.train.device, "train.device")
     study = make_study(spec, store.url, resolved.train.iterations)
