@@ -1,4 +1,4 @@
-# Eureka-style search over reward code (Ma et al., 2023; issue 6): rounds of candidate reward programs
+# Eureka-style search over reward code (Ma et al., 2023): rounds of candidate reward programs
 # rendered from templates (racelab/search/templates), each trained and evaluated as a run, with per-term
 # reward reflection recorded; the best program is the parent of the next round. `--proposer CMD` swaps
 # the templates for a user command (an LLM client, for instance) that reads the reflection as JSON.

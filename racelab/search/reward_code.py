@@ -1,4 +1,4 @@
-"""Reward programs from templates (issue 6): the term library, program specs, rendering and mutation.
+"""Reward programs from templates: the term library, program specs, rendering and mutation.
 
 A `ProgramSpec` lists terms; each `TermSpec` names a form of the library (`TERM_LIBRARY`), its weight
 and its parameters. `render_program` writes the spec as a Python reward module (jinja2 templates in

@@ -1,4 +1,4 @@
-"""Static check of reward code before it is loaded (generated or supplied; issue 6's safety layer).
+"""Static check of reward code before it is loaded (generated or supplied): the reward sandbox's first layer.
 
 A reward module defines one function `reward_terms(s)` returning a dict of named per-environment tensors;
 `s` is the environment's step state. The module is parsed and compiled (never executed) and rejected
