@@ -582,8 +582,9 @@ def _merge(base: dict, over: dict) -> dict:
 
 def apply_override(raw: dict, dotted: str, value: Any) -> None:
     """Set raw["a"]["b"] = value for dotted = "a.b" (creating mappings on the way); a numeric part indexes a
-    list ("env.curriculum.stages.0.until"), which must then exist in `raw`. A deprecated key is set as its new
-    one (`canonical_key`), with a DeprecatedKeyWarning.
+    list ("env.curriculum.stages.0.until"), which must then exist in `raw`. Under a recipe stage's `overrides`
+    the rest of the path is one dotted key ("train.stages.1.overrides.ppo.desired_kl" sets the stage's
+    "ppo.desired_kl"). A deprecated key is set as its new one (`canonical_key`), with a DeprecatedKeyWarning.
     """
     new = canonical_key(dotted)
     if new != dotted:
@@ -601,6 +602,10 @@ def apply_override(raw: dict, dotted: str, value: Any) -> None:
             else:
                 node = node[int(k)]
         elif isinstance(node, dict):
+            if k == "overrides" and not last and keys[:2] == ["train", "stages"]:
+                # A stage's overrides are keyed by dotted keys themselves: the rest of the path is one key.
+                node.setdefault(k, {})[canonical_key(".".join(keys[i + 1:]))] = value
+                return
             if last:
                 node[k] = value
             else:

@@ -667,7 +667,11 @@ class RunStore:
             again = []
             for row in rows:
                 if row.status == "cancelled" and (row.error or "").startswith(INTERRUPTED):
-                    row.status, row.worker, row.started_at, row.finished_at = "queued", None, None, None
+                    # A recipe's later stage waits again for its parent, unless the parent has succeeded.
+                    parent = s.get(RunRow, row.parent_id) if row.parent_id is not None else None
+                    ready = parent is None or parent.status == "succeeded"
+                    row.status, row.worker, row.started_at, row.finished_at = (
+                        "queued" if ready else "waiting", None, None, None)
                     row.cancel_requested, row.error = 0, None
                     again.append(row.id)
                 if owner is not None and row.owner is None and row.status in PENDING:

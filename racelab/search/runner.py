@@ -20,7 +20,7 @@ from typing import Any
 
 import optuna
 
-from racelab.config import RaceConfig, resolve
+from racelab.config import ConfigError, RaceConfig, resolve
 from racelab.runs import FINAL, RunStore
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
@@ -36,6 +36,7 @@ from racelab.search.study import (
 )
 from racelab.tasks.tracks import check_track
 from racelab.train.objective import intermediate_value, objective_value
+from racelab.train.recipe import is_recipe, plan_recipe, store_stages
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -82,11 +83,14 @@ def study_budget(spec: StudySpec, preset: str | None, trials: int | None,
 @dataclass
 class _Pending:
     trial: optuna.trial.Trial
+    #: Every run of the trial: one per seed, or each seed's recipe stages.
     run_ids: list[int]
     params: dict[str, Any]
     reported: set[int] = field(default_factory=set)
     #: When Optuna started the trial (UTC-naive, as Optuna stores it); None for a trial asked here.
     started: dt.datetime | None = None
+    #: The runs whose results are the trial's (each seed's last stage); None: all of `run_ids`.
+    result_ids: list[int] | None = None
 
 
 def _num(value: float | None, fmt: str) -> str:
@@ -116,16 +120,30 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
     """Ask Optuna for a trial and queue its runs (one per seed), owned by `owner` (default the study's)."""
     trial = study.ask()
     params = suggest(trial, spec)
-    cfg = resolve({**params, **overrides}, base)
+    try:
+        cfg = resolve({**params, **overrides}, base)
+        stages = store_stages(plan_recipe(cfg, origin=f"study {spec.name}, trial {trial.number}"))
+    except ConfigError:
+        study.tell(trial, state=optuna.trial.TrialState.FAIL)
+        raise
     cfg.name = f"{spec.name}-t{trial.number}"
-    ids = []
+    ids, last = [], []
     for k in range(spec.seeds_per_trial):
-        run = store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), seed=k,
-                               experiment=spec.base, study=spec.name, trial=trial.number,
-                               device=cfg.train.device, evaluation=spec.evaluation.model_dump(),
-                               owner=owner or study_owner(spec.name))
-        ids.append(run.id)
-    return _Pending(trial, ids, params)
+        common = {"seed": k, "experiment": spec.base, "study": spec.name, "trial": trial.number,
+                  "device": cfg.train.device, "evaluation": spec.evaluation.model_dump(),
+                  "owner": owner or study_owner(spec.name)}
+        if is_recipe(cfg):  # each seed's stages, one run each; the last stage's results are the seed's
+            runs = store.create_recipe(name=f"{cfg.name}-s{k}", stages=stages, **common)
+        else:
+            runs = [store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), **common)]
+        ids.extend(r.id for r in runs)
+        last.append(runs[-1].id)
+    return _Pending(trial, ids, params, result_ids=last)
+
+
+def _result_ids(runs: list) -> list[int]:
+    """The runs whose results are a trial's: each seed's last recipe stage (a plain run is its own)."""
+    return [r.id for r in runs if r.stage is None or int(r.stage.get("index", 0)) == int(r.stage.get("count", 1)) - 1]
 
 
 def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[int, _Pending]:
@@ -133,9 +151,10 @@ def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[i
     out = {}
     runs, _ = store.list(study=spec.name, limit=100000)
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
-        ids = [r.id for r in runs if r.trial == t.number]
-        out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), ids, params_from_optuna(spec, t.params),
-                                 started=t.datetime_start)
+        mine = [r for r in runs if r.trial == t.number]
+        out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), [r.id for r in mine],
+                                 params_from_optuna(spec, t.params), started=t.datetime_start,
+                                 result_ids=_result_ids(mine))
     return out
 
 
@@ -175,8 +194,9 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
             return "pruned"
     if not all(r.status in FINAL for r in runs) or any(_interrupted(r) for r in runs):
         return None  # an interrupted run waits for the search to resume (not a failed trial)
-    ok = [r for r in runs if r.status == "succeeded" and r.results]
-    if len(ok) == len(runs):
+    final = [r for r in runs if p.result_ids is None or r.id in p.result_ids]
+    ok = [r for r in final if r.status == "succeeded" and r.results]
+    if len(ok) == len(final) and all(r.status == "succeeded" for r in runs):
         value = objective_value([r.results for r in ok])
         if _tell(study, p.trial, values=value):
             print(_format_row(number, "complete", value, runs, p.params), flush=True)

@@ -92,3 +92,17 @@ def test_foreground_runs_are_claimed_by_no_worker(store):
     shared = store.create_run(name="shared", config={}, seed=0, git_commit="t")
     assert store.claim_next("w").id == shared.id
     assert store.claim_next("w") is None
+
+
+def test_an_interrupted_recipe_is_queued_again_with_its_later_stages_waiting(store):
+    """A search or report stopped by Ctrl-C cancels its pending runs; queued again, a recipe's first stage
+    is queued and its later stages wait for their parent again (not queued beside it)."""
+    from racelab.runs.store import INTERRUPTED
+
+    runs = recipe(store)
+    claimed = store.claim_next("w")
+    assert store.finish(claimed.id, "w", status="succeeded", results={})
+    assert store.cancel_pending(run_ids=[r.id for r in runs], reason=f"{INTERRUPTED} the search was stopped") \
+        == [runs[1].id, runs[2].id]
+    assert store.requeue_interrupted([r.id for r in runs]) == [runs[1].id, runs[2].id]
+    assert [store.get(r.id).status for r in runs] == ["succeeded", "queued", "waiting"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import optuna
 import pytest
 import yaml
@@ -95,3 +97,41 @@ def test_tiny_search_completes_resumes_and_is_readable_by_optuna(tmp_path):
     best = load_config(best_yaml)
     assert best.env.reward.scales.gate == pytest.approx(study.best_trial.params["env.reward.scales.gate"])
     assert best.train.iterations == 1500 and best.env.num_envs == 4096
+
+
+@pytest.mark.slow
+def test_a_study_over_a_recipe_trains_each_trial_as_its_stages(tmp_path):
+    """A study whose base is a recipe searches its stage lengths and a stage's overrides: each trial is the
+    recipe's stages as runs (lineage in the store), told the objective of its last stage."""
+    recipe = tmp_path / "recipe.yaml"
+    recipe.write_text(yaml.safe_dump({
+        "base": str(Path("experiments/racing.yaml").resolve()),
+        "env": {"num_envs": 4}, "ppo": {"num_steps_per_env": 4, "num_mini_batches": 1},
+        "train": {"save_interval": 1, "stages": [
+            {"name": "explore", "iterations": 2, "overrides": {"ppo.desired_kl": 0.03}},
+            {"name": "settle", "iterations": 1, "overrides": {"ppo.desired_kl": 0.01, "env.num_envs": 8}}]}}))
+    study_file = tmp_path / "recipe_study.yaml"
+    study_file.write_text(yaml.safe_dump({
+        "name": "recipe_study", "base": str(recipe), "sampler": "random", "trials": 2,
+        "space": {"train.stages.0.iterations": {"low": 1, "high": 3, "integer": True},
+                  "train.stages.1.overrides.ppo.desired_kl": {"low": 0.005, "high": 0.02}},
+        "evaluation": {"protocol": "flying", "num_envs": 2}}))
+    url = f"sqlite:///{tmp_path / 'db.sqlite'}"
+    store = RunStore(url)
+    spec, _ = load_study(str(study_file))
+    run_search(spec, store=store, workspace=tmp_path / "ws", output=tmp_path / "best.yaml", poll_s=0.2)
+    study = optuna.load_study(study_name="recipe_study", storage=url)
+    assert [t.state for t in study.trials] == [optuna.trial.TrialState.COMPLETE] * 2
+    runs, total = store.list(study="recipe_study")
+    assert total == 4 and all(r.status == "succeeded" for r in runs)
+    for t in study.trials:
+        explore, settle = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.id)
+        assert settle.parent_id == explore.id and settle.root_id == explore.id
+        assert explore.config["train"]["iterations"] == t.params["train.stages.0.iterations"]
+        assert settle.config["train"]["iterations"] == t.params["train.stages.0.iterations"] + 1
+        assert settle.config["ppo"]["desired_kl"] == pytest.approx(t.params["train.stages.1.overrides.ppo.desired_kl"])
+        assert settle.config["env"]["num_envs"] == 8 and explore.config["ppo"]["desired_kl"] == 0.03
+        assert t.value == pytest.approx(objective_value([settle.results]))
+    best = load_config(tmp_path / "best.yaml")  # the recipe with the best trial's stages
+    assert [s.name for s in best.train.stages] == ["explore", "settle"]
+    assert best.train.stages[0].iterations == study.best_trial.params["train.stages.0.iterations"]
