@@ -97,12 +97,33 @@ def _num(value: float | None, fmt: str) -> str:
     return "—" if value is None else format(value, fmt)
 
 
-def _format_row(number: int, state: str, value: float | None, runs: list, params: dict[str, Any]) -> str:
-    gates = [r.gates_passed for r in runs if r.gates_passed is not None]
-    times = [r.three_lap_time_s for r in runs if r.three_lap_time_s is not None]
-    shown = ", ".join(
-        f"{k.split('.')[-1]}={v:.4g}" if isinstance(v, float) else f"{k.split('.')[-1]}={v}" for k, v in params.items()
-    )
+def short_keys(keys: list[str]) -> dict[str, str]:
+    """Each dotted key by its shortest ending that no other key of `keys` shares ("iterations" of one stage,
+    "stages.0.iterations" beside another stage's).
+    """
+    out = {}
+    for key in keys:
+        parts = key.split(".")
+        for n in range(1, len(parts) + 1):
+            tail = ".".join(parts[-n:])
+            if parts[-n].isdigit() and n < len(parts):
+                continue  # a list index names nothing alone: "stages.0.iterations", not "0.iterations"
+            if not any(other != key and (other == tail or other.endswith("." + tail)) for other in keys):
+                break
+        out[key] = tail
+    return out
+
+
+def _format_row(number: int, state: str, value: float | None, runs: list, params: dict[str, Any],
+                scored: list | None = None) -> str:
+    """One line of a trial: state, objective, gates and three laps of its `scored` runs (default all of `runs`:
+    a recipe's last stages score it), its runs and its parameters.
+    """
+    scored = runs if scored is None else scored
+    gates = [r.gates_passed for r in scored if r.gates_passed is not None]
+    times = [r.three_lap_time_s for r in scored if r.three_lap_time_s is not None]
+    names = short_keys(list(params))
+    shown = ", ".join(f"{names[k]}={v:.4g}" if isinstance(v, float) else f"{names[k]}={v}" for k, v in params.items())
     mean_gates = sum(gates) / len(gates) if gates else None
     return (
         f"trial {number:3d} | {state:9s} | objective {_num(value, '.2f'):>8} | gates {_num(mean_gates, '.2f'):>5} | "
@@ -199,11 +220,11 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
     if len(ok) == len(final) and all(r.status == "succeeded" for r in runs):
         value = objective_value([r.results for r in ok])
         if _tell(study, p.trial, values=value):
-            print(_format_row(number, "complete", value, runs, p.params), flush=True)
+            print(_format_row(number, "complete", value, runs, p.params, final), flush=True)
         return "complete"
     errs = [(r.error or "").strip().splitlines()[-1:] for r in runs if r.status != "succeeded"]
     if _tell(study, p.trial, state=optuna.trial.TrialState.FAIL):
-        print(_format_row(number, "failed", None, runs, p.params) + f" | {errs}", flush=True)
+        print(_format_row(number, "failed", None, runs, p.params, final) + f" | {errs}", flush=True)
     return "failed"
 
 

@@ -24,10 +24,22 @@ TINY = {
 
 
 def test_shipped_studies_load_and_their_presets_resolve():
-    assert {"reward_weights", "curriculum", "reward_terms"} <= set(available_studies())
-    for name in ("reward_weights", "curriculum", "reward_terms"):
+    from racelab.config import resolve
+    from racelab.search.study import apply_preset, base_config
+    from racelab.train.recipe import plan_recipe
+
+    assert {"reward_weights", "curriculum", "reward_terms", "fast_policy"} <= set(available_studies())
+    for name in ("reward_weights", "curriculum", "reward_terms", "fast_policy"):
         spec, _ = load_study(name)
         assert "quick" in spec.presets and "full" in spec.presets
+        for preset in ("quick", "full"):
+            budget, overrides = apply_preset(spec, preset)
+            plan_recipe(resolve(overrides, base_config(budget)))
+    # fast_policy's trials are its base recipe's three stages, the explore and settle lengths searched
+    spec, _ = load_study("fast_policy")
+    stages = plan_recipe(resolve(apply_preset(spec, "full")[1], base_config(spec)))
+    assert [(p.name, p.end_iteration) for p in stages] == [("explore", 1500), ("settle", 1650), ("finetune", 1750)]
+    assert {"train.stages.0.iterations", "train.stages.1.iterations"} <= set(spec.space)
 
 
 def test_objective_ranks_any_completed_laps_above_partial_progress():
@@ -135,3 +147,12 @@ def test_a_study_over_a_recipe_trains_each_trial_as_its_stages(tmp_path):
     best = load_config(tmp_path / "best.yaml")  # the recipe with the best trial's stages
     assert [s.name for s in best.train.stages] == ["explore", "settle"]
     assert best.train.stages[0].iterations == study.best_trial.params["train.stages.0.iterations"]
+
+
+def test_trial_lines_name_each_parameter_by_its_shortest_own_ending():
+    from racelab.search.runner import short_keys
+
+    assert short_keys(["train.stages.0.iterations", "train.stages.1.iterations", "ppo.gamma",
+                       "train.stages.0.overrides.ppo.desired_kl"]) == {
+        "train.stages.0.iterations": "stages.0.iterations", "train.stages.1.iterations": "stages.1.iterations",
+        "ppo.gamma": "gamma", "train.stages.0.overrides.ppo.desired_kl": "desired_kl"}
