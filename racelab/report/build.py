@@ -18,9 +18,11 @@ import jinja2
 from racelab import __version__
 from racelab.provenance import git_commit
 from racelab.report import plots, tables
+from racelab.report.bootstrap import difference_ci, format_difference
 from racelab.report.bounds import bounds_note, ratio, runs_bound
 from racelab.run_layout import EVAL_TRAJECTORY
-from racelab.runs import Run, RunStore
+from racelab.runs import FINAL, Run, RunStore
+from racelab.runs.progress import format_duration
 from racelab.search.ablation_study import ablation_variants
 
 _ENV = jinja2.Environment(
@@ -195,13 +197,71 @@ def _compare(variant: dict[str, Any], base: dict[str, Any]) -> str | None:
     return f"{variant['name']}: the paper says {variant['claim']}. Measured: {measured} — {verdict}."
 
 
+def _differences(succeeded: dict[str, list[Run]]) -> list[dict[str, Any]]:
+    """Each variant against the first (the baseline): the difference of the means over seeds of the
+    three-lap time, the success rate and the gates passed, each with its 95 % stratified bootstrap interval
+    (`racelab.report.bootstrap`); a run without three laps has no time and counts in success and gates only.
+    """
+    names = list(succeeded)
+    base = succeeded[names[0]]
+    rows = []
+    for name in names[1:]:
+        mine = succeeded[name]
+        time = difference_ci([r.three_lap_time_s for r in mine], [r.three_lap_time_s for r in base])
+        success = difference_ci([r.success_rate for r in mine], [r.success_rate for r in base])
+        gates = difference_ci([r.gates_passed for r in mine], [r.gates_passed for r in base])
+        rows.append({
+            "name": name,
+            "baseline": names[0],
+            "seeds": f"{len(mine)} vs {len(base)}",
+            "time": format_difference(time),
+            "time_seeds": f"{time.n_variant} vs {time.n_baseline}",
+            "has_time": time.estimate is not None,
+            "success": format_difference(success, "+.0f", scale=100.0),
+            "gates": format_difference(gates),
+        })
+    return rows
+
+
+def _training(runs: list[Run], metrics: dict[int, Any]) -> str:
+    """How the report's runs were trained, in words: as a population or one by one, on which card, and the
+    wall time by the store's times (`tables.wall_time_s`).
+    """
+    finished = [r for r in runs if r.finished_at is not None]
+    if not finished:
+        return "no run has finished."
+    groups: dict[int, int] = {}
+    for r in finished:
+        if r.group_id is not None:
+            groups[r.group_id] = groups.get(r.group_id, 0) + 1
+    alone = sum(r.group_id is None for r in finished)
+    how = []
+    if groups:
+        how.append(("as one population" if len(groups) == 1 else f"as {len(groups)} populations") + " ("
+                   + ", ".join(f"group {g}: {n} member(s) in one process" for g, n in sorted(groups.items())) + ")")
+    if alone:
+        how.append(f"{alone} one by one, each in its own process" if groups else "one by one, each in its own process")
+    named = {((r.results or {}).get("train") or {}).get("device_name") for r in finished} - {None}
+    cards = sorted(named) or sorted({r.device for r in finished})  # a run that failed names no card
+    wall, before = tables.wall_time_s(finished, metrics)
+    resumed = (f"; {format_duration(before)} of it trained before a resume from checkpoints, by the runs' "
+               "metrics.csv" if before > 0 else "")
+    return (f"{len(finished)} run(s) trained {' and '.join(how)} on {', '.join(cards)}; wall time "
+            f"{format_duration(wall)} (training and evaluation, from the runs' start and end in the run store"
+            f"{resumed}).")
+
+
 def build_ablation_report(
     store: RunStore, runs_by_variant: dict[str, list[Run]], *, budget: str, out: Path, evaluation: dict[str, Any]
 ) -> Path:
-    """`reports/ablations.html` from finished runs of each variant (experiments/studies/ablations.yaml)."""
+    """`reports/ablations.html` from finished runs of each variant (experiments/studies/ablations.yaml): the
+    variants' numbers, each variant against the baseline with 95 % intervals over seeds, how the runs were
+    trained and their wall time.
+    """
     variants = ablation_variants()
     by_variant = {spec.name: runs_by_variant.get(spec.name, []) for spec in variants}
-    metrics = tables.run_metrics(r for runs in by_variant.values() for r in runs if r.status == "succeeded")
+    every = [r for runs in by_variant.values() for r in runs]
+    metrics = tables.run_metrics(r for r in every if r.status in FINAL)
     runs, table = tables.per_variant(by_variant, metrics)
     rows, curves_gates, tracks = [], {}, {}
     for spec in variants:
@@ -242,12 +302,17 @@ def build_ablation_report(
             f"Run {best_run.id} ({best_run.name}, seed {best_run.seed}, {best_run.device}, commit "
             f"{best_run.git_commit or 'unknown'}): the first recorded race starts of its evaluation."
         )
+    differences = _differences({spec.name: [r for r in by_variant[spec.name] if r.status == "succeeded"]
+                                for spec in variants})
     html = _ENV.get_template("ablations.html.j2").render(
         **_common("Reward ablations of the seed paper", store),
         budget=budget,
         seeds=max((len(v) for v in runs_by_variant.values()), default=0),
         evaluation=evaluation,
         variants=rows,
+        differences=differences,
+        show_gates=any(not d["has_time"] for d in differences),
+        training=_training(every, metrics),
         gates_png=plots.training_curves(curves_gates, "Episode/gates_passed", "gates per episode"),
         reward_png=plots.training_curves(curves_gates, "mean_reward", "mean episode reward"),
         flight_png=flight_png,

@@ -83,3 +83,46 @@ def best_run(runs: pd.DataFrame) -> int | None:
     ranked = runs.assign(s=-runs["success_rate"].fillna(0.0), g=-runs["gates_passed"].fillna(0.0),
                          t=runs["three_lap_time_s"].fillna(1e9))
     return int(ranked.sort_values(["s", "g", "t"], kind="stable").iloc[0]["id"])
+
+
+def wall_time_s(runs: Iterable[Run], metrics: Mapping[int, pd.DataFrame]) -> tuple[float | None, float]:
+    """How long the runs took (training and evaluation) by the run store's times, and the part of it from
+    before a resume: (seconds, seconds before a resume); None without a finished run.
+
+    The store's span of a run is its last attempt (claimed → finished); the spans are united, so runs
+    trained side by side (a population's members, `--slots`) count once. A run that went on from a
+    checkpoint (`results["train"]["start_iteration"]` > 0) adds the training its metrics.csv (`metrics`, by
+    run id) records before that iteration: the cumulative `wall_s` of the last row kept, once per run
+    trained alone and once per population (its members trained together, in one process), unless one of
+    the population's members finished in the earlier attempt: its span holds that training already.
+    """
+    runs = list(runs)
+    spans = sorted((r.started_at, r.finished_at) for r in runs if r.started_at is not None and r.finished_at)
+    if not spans:
+        return None, 0.0
+    total = 0.0
+    start, end = spans[0]
+    for s, e in spans[1:]:
+        if s > end:
+            total += (end - start).total_seconds()
+            start, end = s, e
+        else:
+            end = max(end, e)
+    total += (end - start).total_seconds()
+    before: dict[tuple[str, int], float] = {}
+    covered = set()  # populations with a member that trained from iteration 0 in its last attempt
+    for r in runs:
+        first = int(((r.results or {}).get("train") or {}).get("start_iteration") or 0)
+        key = ("group", r.group_id) if r.group_id is not None else ("run", r.id)
+        frame = metrics.get(r.id, pd.DataFrame())
+        if first <= 0:
+            if r.results and r.results.get("train"):
+                covered.add(key)
+            continue
+        if r.finished_at is None or "wall_s" not in frame.columns:
+            continue
+        kept = frame.loc[frame["iteration"] < first, "wall_s"].dropna()
+        if not kept.empty:
+            before[key] = max(before.get(key, 0.0), float(kept.iloc[-1]))
+    earlier = sum(v for k, v in before.items() if k not in covered)
+    return total + earlier, earlier

@@ -53,3 +53,34 @@ def test_the_best_run_succeeds_most_then_passes_most_gates_then_flies_fastest():
     assert tables.best_run(frame) == 4  # the first of equals
     assert tables.best_run(tables.runs_frame([])) is None
     assert tables.best_run(tables.runs_frame([run(7), run(8, gates=1.0)])) == 8
+
+
+def timed(run_id: int, start_s: float, end_s: float, *, group: int | None = None, start_iteration: int = 0) -> Run:
+    """A run whose last attempt ran from `start_s` to `end_s` after NOW, trained from `start_iteration`."""
+    return dataclasses.replace(run(run_id), started_at=NOW + dt.timedelta(seconds=start_s),
+                               finished_at=NOW + dt.timedelta(seconds=end_s), group_id=group,
+                               results={"train": {"start_iteration": start_iteration}})
+
+
+def trained(*wall_s: float) -> pd.DataFrame:
+    """metrics.csv by iteration with these cumulative wall times."""
+    return pd.DataFrame({"iteration": [float(i) for i in range(len(wall_s))], "wall_s": list(wall_s)})
+
+
+def test_the_wall_time_unites_the_runs_spans():
+    one_by_one = [timed(1, 0, 100), timed(2, 100, 250), timed(3, 400, 450)]  # a pause between 250 and 400
+    assert tables.wall_time_s(one_by_one, {}) == (300.0, 0.0)
+    side_by_side = [timed(1, 0, 100, group=1), timed(2, 0, 120, group=1), timed(3, 10, 90, group=1)]
+    assert tables.wall_time_s(side_by_side, {}) == (120.0, 0.0)
+    assert tables.wall_time_s([run(1)], {}) == (None, 0.0)  # nothing finished
+
+
+def test_the_wall_time_counts_the_training_before_a_resume_once_per_population():
+    metrics = {1: trained(10, 20, 30, 40), 2: trained(11, 21, 31, 41), 3: trained(5, 9)}
+    # Members 1 and 2 went on from iteration 3 (their training before it: 31 s at most); run 3 alone from 1.
+    runs = [timed(1, 1000, 1050, group=1, start_iteration=3), timed(2, 1000, 1060, group=1, start_iteration=3),
+            timed(3, 2000, 2010, start_iteration=1)]
+    assert tables.wall_time_s(runs, metrics) == (60.0 + 10.0 + 31.0 + 5.0, 36.0)
+    # A member that finished before the interruption holds the earlier training in its own span.
+    finished_first = timed(4, 0, 500, group=1)
+    assert tables.wall_time_s([*runs[:2], finished_first], metrics) == (560.0, 0.0)
