@@ -910,24 +910,32 @@ def report_ablations(
     seeds: int = typer.Option(1, min=1, help="Seeds per variant."),
     db: str = typer.Option(None, help="Database URL."),
     device: str = typer.Option(None, help="Override train.device (cpu, cuda[:N])."),
-    slots: int = typer.Option(1, min=1, help="Runs at a time."),
+    slots: int = typer.Option(1, min=1, help="Runs at a time (one by one; a population trains all at once)."),
+    population: bool = typer.Option(
+        None, "--population/--no-population", help="Train the runs as one population in this process, on one "
+        "device (default: on for train.device cuda with the full preset, off otherwise)."),
     out: Path = typer.Option(Path("reports/ablations.html"), help="Output file."),
 ) -> None:
     """Run the ablations and render reports/ablations.html.
 
-    Runs (or reuses the finished runs of) the baseline and the paper's ablations, seeds × variants, with an
-    embedded worker that performs only these runs; Ctrl-C cancels those that have not finished.
+    Runs (or reuses the finished runs of) the baseline and the paper's ablations, seeds × variants: one by
+    one with an embedded worker that performs only these runs (Ctrl-C cancels those that have not
+    finished), or as one population in this process. Run again after an interruption, it goes on with the
+    runs from their checkpoints. The report shows each variant against the baseline with 95 % intervals
+    over seeds, and the wall time of the training.
     """
     from racelab.config import ConfigError
     from racelab.report.build import build_ablation_report
+    from racelab.runs.foreground import Cancelled
     from racelab.search.ablations import ablation_runs
     from racelab.tasks.tracks import TrackError
 
     _check_device(device)
     store = _store(db)
     try:
-        runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots)
-    except (ConfigError, TrackError) as exc:
+        runs, evaluation = ablation_runs(store, preset=preset, seeds=seeds, device=device, slots=slots,
+                                         population=population)
+    except (ConfigError, TrackError, Cancelled, FileNotFoundError, RuntimeError, ValueError) as exc:
         _fail(str(exc))
     except KeyboardInterrupt:
         raise typer.Exit(130) from None
