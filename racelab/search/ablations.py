@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from racelab.config import RaceConfig, resolve
+from racelab.run_layout import MEMBER_FAILURE
 from racelab.runs import FINAL, Run, RunStore, default_workspace
 from racelab.runs.foreground import Cancelled
 from racelab.runs.population import (
@@ -187,11 +188,9 @@ def _resumable(run: Run, record: dict) -> bool:
     """Whether `resume_population` queues this member again: it stopped without finishing (not succeeded,
     and not failed by its own NaN, which stays failed).
     """
-    from racelab.train.population.trainer import FAILURE_FILE
-
     if run.status == "succeeded":
         return False
-    return run.status != "failed" or not (Path(record["dirs"][str(run.id)]) / FAILURE_FILE).is_file()
+    return run.status != "failed" or not (Path(record["dirs"][str(run.id)]) / MEMBER_FAILURE).is_file()
 
 
 def _earlier_populations(root: Path, planned: list[Planned], todo: list[int],
