@@ -495,8 +495,10 @@ class RunStore:
             q = q.where(RunRow.device.like("cuda%") if gpu else ~RunRow.device.like("cuda%"))
         if run_id is not None:
             q = q.where(RunRow.id == run_id)
-        else:  # a foreground training's runs are its own (`platform train --resume` goes on with them)
+        else:  # a foreground training's runs are its own (`platform train --resume` goes on with them), and a
+            # population's members are trained together by the process that performs the population
             q = q.where((RunRow.owner.is_(None)) | (RunRow.owner.not_like(FOREGROUND + "%")))
+            q = q.where(RunRow.group_id.is_(None))
         q = q.order_by(RunRow.id).limit(1)
         claimed = {"status": "running", "worker": worker, "started_at": now, "heartbeat_at": now,
                    "host": socket.gethostname(), "attempts": RunRow.attempts + 1, "cancel_requested": 0}

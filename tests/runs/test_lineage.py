@@ -87,11 +87,15 @@ def test_a_retry_refuses_a_run_another_process_is_performing(store):
     assert store.retry(run.id, fresh_s=-1).status == "queued"
 
 
-def test_foreground_runs_are_claimed_by_no_worker(store):
+def test_foreground_runs_and_population_members_are_claimed_by_no_worker(store):
     store.create_run(name="fg", config={}, seed=0, git_commit="t", owner="foreground:/tmp/x")
+    members = store.create_population(members=[{"name": f"m{k}", "config": {}, "seed": k} for k in range(2)],
+                                      git_commit="t", owner="study:s")
     shared = store.create_run(name="shared", config={}, seed=0, git_commit="t")
     assert store.claim_next("w").id == shared.id
-    assert store.claim_next("w") is None
+    assert store.claim_next("w") is None and store.claim_next("w", owner="study:s") is None
+    # a population's members only by the process that trains them (it claims each by its id)
+    assert store.claim_next("pop", run_id=members[1].id).id == members[1].id
 
 
 def test_an_interrupted_recipe_is_queued_again_with_its_later_stages_waiting(store):
