@@ -40,7 +40,7 @@ from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.ablation_study import ablation_variants
 from racelab.search.driver import RunDriver
-from racelab.search.study import apply_preset, base_config, check_device, load_study
+from racelab.search.study import apply_preset, base_config, check_device, load_study, populations_by_default
 from racelab.tasks.tracks import check_track
 from racelab.train.population.members import check_members
 
@@ -48,8 +48,6 @@ from racelab.train.population.members import check_members
 BUDGET_STUDY = "reward_weights"
 #: The owner of the ablation runs in the run store.
 OWNER = "report:ablations"
-#: The preset whose runs train as one population by default on CUDA.
-POPULATION_PRESET = "full"
 #: Seconds between two progress lines of a population's training.
 PROGRESS_S = 30.0
 
@@ -91,9 +89,6 @@ def plan_runs(*, preset: str | None, seeds: int, device: str | None = None,
     return planned, spec.evaluation.model_dump(), spec.base
 
 
-def population_default(preset: str | None, device: str) -> bool:
-    """Whether the runs train as one population unless told: on CUDA with the `full` preset."""
-    return device.startswith("cuda") and preset == POPULATION_PRESET
 
 
 def ablation_runs(
@@ -113,14 +108,14 @@ def ablation_runs(
     variant (in seed order) with the evaluation used. The variants are those of
     experiments/studies/ablations.yaml (`ablation_variants`).
 
-    `population`: train them as one population in this process (None: `population_default`); otherwise
+    `population`: train them as one population in this process (None: `populations_by_default`); otherwise
     one by one with an embedded worker, `slots` at a time. `log` prints a population's progress (default:
     stdout, a line every `PROGRESS_S` s).
     """
     planned, evaluation, experiment = plan_runs(preset=preset, seeds=seeds, device=device, overrides=overrides)
     train_device = planned[0].config["train"]["device"]
     if population is None:
-        population = population_default(preset, train_device)
+        population = populations_by_default(preset, train_device)
     if population and slots != 1:
         raise ValueError("--slots: a population trains all its runs in one process; pass --no-population to "
                          "train them --slots at a time")

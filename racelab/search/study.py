@@ -222,12 +222,18 @@ def base_config(spec: StudySpec) -> RaceConfig:
 DEFAULT_POPULATION = 16
 
 
+def populations_by_default(preset: str | None, device: str) -> bool:
+    """Whether a command trains its runs as populations unless told: for a preset named `full` on cuda, where
+    one full-budget run leaves most of the card idle.
+    """
+    return preset == "full" and device.startswith("cuda")
+
+
 def default_population(preset: str | None, device: str, batch: int) -> int:
     """Members per population when the command does not say: `batch` (a round, or the trials; at most
-    DEFAULT_POPULATION) for a preset named `full` on cuda, where one full-budget run leaves most of the card idle;
-    0 (one run at a time) otherwise.
+    DEFAULT_POPULATION) where `populations_by_default`, else 0 (one run at a time).
     """
-    return min(batch, DEFAULT_POPULATION) if preset == "full" and device.startswith("cuda") else 0
+    return min(batch, DEFAULT_POPULATION) if populations_by_default(preset, device) else 0
 
 
 def check_device(device: str, key: str = "--device") -> None:

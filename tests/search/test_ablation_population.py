@@ -22,7 +22,8 @@ from racelab.report.build import build_ablation_report
 from racelab.runs import RunStore
 from racelab.runs.store import INTERRUPTED
 from racelab.search.ablation_study import ablation_variants
-from racelab.search.ablations import OWNER, ablation_runs, population_default, population_folder
+from racelab.search.ablations import OWNER, ablation_runs, population_folder
+from racelab.search.study import populations_by_default as population_default
 
 # 8 envs, 8-step rollouts, a checkpoint every iteration; deaths from 0.1 s on end episodes within the
 # first rollouts.
