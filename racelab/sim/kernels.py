@@ -1,17 +1,32 @@
 """Warp kernels of the batched Crazyflie simulator.
 
-One launch of `step_policy` advances every environment by one policy step: `decimation` physics substeps
-of rate PID → mixer → motor lag → rotor forces and drag → rigid-body integration → collisions. All
-per-environment state lives in arrays that torch tensors share (see `quadsim.py`).
+One launch advances every environment by one policy step: `decimation` physics substeps of rate PID →
+mixer → motor lag → rotor forces and drag → rigid-body integration → collisions. All per-environment
+inputs and state live in arrays that torch tensors share (see `quadsim.py`), grouped in the `EnvInputs`
+and `EnvState` structs.
 
-Quaternions are stored (w, x, y, z) in memory and converted to Warp's (x, y, z, w) on load.
+The physics is written once (`lanes_policy_step`), over *lanes*: each scalar of the model is a
+`wp.types.vector` of width W that holds W environments side by side (`LaneCommands`, `LaneBody`). Two
+kernels run it:
+
+- `step_policy`, W = 1: one environment per thread, for CUDA (and for the CPU where tests ask for it);
+- `step_policy_lanes`, W = 8: eight environments per thread, for the CPU. Warp's CPU backend runs threads
+  one after another and does not vectorise across them; eight drones side by side let the compiler use
+  SIMD for the same arithmetic.
+
+Both kernels do the same arithmetic on each lane. Branchy parts (collisions with gate frames) are per-lane
+scalar code; ground contact is branch-free.
+
+Quaternions are stored (w, x, y, z) in memory.
 """
 
-from __future__ import annotations
+# No `from __future__ import annotations` here: Warp reads the annotations of structs when they are
+# declared, and `lane_structs` annotates its fields with the lane type it is given.
 
 import hashlib
 import platform
 from pathlib import Path
+from typing import Any
 
 import warp as wp
 
@@ -33,6 +48,9 @@ def host_cpu_flags() -> str:
 
 # Forward-only kernels (no adjoints to compile); fast-math lets the compiler fuse and reorder float ops.
 wp.set_module_options({"enable_backward": False, "fast_math": True, "cpu_compiler_flags": host_cpu_flags()})
+
+#: Environments per thread of the CPU kernel (`step_policy_lanes`): one AVX register of float32.
+CPU_LANES = 8
 
 
 @wp.struct
@@ -72,10 +90,34 @@ class Frames:
     count: int
 
 
-@wp.func
-def load_quat(q: wp.array2d(dtype=float), tid: int) -> wp.quat:
-    """Read a (w, x, y, z) row into a Warp quaternion (x, y, z, w)."""
-    return wp.quat(q[tid, 1], q[tid, 2], q[tid, 3], q[tid, 0])
+@wp.struct
+class EnvInputs:
+    """Per-environment inputs of a policy step. Row e of every array belongs to environment e; N = number
+    of environments.
+    """
+
+    actions: wp.array(dtype=wp.vec4)  # a ∈ [−1, 1]⁴ (clamped): collective thrust, roll, pitch, yaw rate. (N,)
+    thrust_to_weight: wp.array(dtype=float)  # scale of the collective command (T/W). (N,)
+    inv_mass: wp.array(dtype=float)  # 1/kg, per environment (payload). (N,)
+    drag_coef: wp.array(dtype=wp.vec3)  # body-frame drag K, N·s/(m·rad). (N,)
+    kp: wp.array(dtype=wp.vec3)  # rate PID proportional gains (roll, pitch, yaw). (N,)
+    ki: wp.array(dtype=wp.vec3)  # rate PID integral gains. (N,)
+    kd: wp.array(dtype=wp.vec3)  # rate PID derivative gains, on the measured rate. (N,)
+
+
+@wp.struct
+class EnvState:
+    """Per-environment state, read and written in place by a policy step. N = number of environments."""
+
+    pos: wp.array(dtype=wp.vec3)  # m, world position. (N,)
+    quat: wp.array2d(dtype=float)  # attitude, body → world, (w, x, y, z). (N, 4)
+    lin_vel: wp.array(dtype=wp.vec3)  # m/s, world frame. (N,)
+    ang_vel: wp.array(dtype=wp.vec3)  # rad/s, body frame. (N,)
+    motor_speeds: wp.array(dtype=wp.vec4)  # rad/s. (N,)
+    rate_integral: wp.array(dtype=wp.vec3)  # rad, rate PID ∫e (clamped). (N,)
+    prev_rate: wp.array(dtype=wp.vec3)  # rad/s, measured body rate of the last substep (PID derivative). (N,)
+    contact: wp.array(dtype=wp.int32)  # 1 where a substep of the last policy step touched anything. (N,)
+    contact_count: wp.array(dtype=wp.int32)  # policy steps with contact since the last reset. (N,)
 
 
 @wp.func
@@ -88,7 +130,7 @@ def world_extent(rot: wp.mat33, half: wp.vec3) -> wp.vec3:
     )
 
 
-@wp.func
+@wp.func(inline=True)
 def rotor_speed_command(speed_sq: float, motor_max: float) -> float:
     """ω_des = sign(f)·√(|f|/k_eta) clamped to [0, motor_max], from speed_sq = f/k_eta; a negative force
     clamps to 0 either way, so this is √(max(f/k_eta, 0)) capped at motor_max.
@@ -177,312 +219,247 @@ def collide_frames(
     return p, v, hit
 
 
-@wp.kernel
-def step_policy(
-    veh: Vehicle,
-    frames: Frames,
-    actions: wp.array(dtype=wp.vec4),
-    thrust_to_weight: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),  # 1/kg, per environment (payload)
-    drag_coef: wp.array(dtype=wp.vec3),
-    kp: wp.array(dtype=wp.vec3),
-    ki: wp.array(dtype=wp.vec3),
-    kd: wp.array(dtype=wp.vec3),
-    pos: wp.array(dtype=wp.vec3),
-    quat: wp.array2d(dtype=float),
-    lin_vel: wp.array(dtype=wp.vec3),
-    ang_vel: wp.array(dtype=wp.vec3),
-    motor_speeds: wp.array(dtype=wp.vec4),
-    rate_integral: wp.array(dtype=wp.vec3),
-    prev_rate: wp.array(dtype=wp.vec3),
-    contact: wp.array(dtype=wp.int32),
-    contact_count: wp.array(dtype=wp.int32),
-):
-    """Advance one environment by one policy step (`veh.decimation` physics substeps)."""
-    tid = wp.tid()
-
-    # Action a ∈ [−1, 1]⁴ (REFERENCE §2): collective thrust and body-rate targets, held for the step.
-    a = actions[tid]
-    a0 = wp.clamp(a[0], -1.0, 1.0)
-    rate_des = wp.cw_mul(
-        wp.vec3(wp.clamp(a[1], -1.0, 1.0), wp.clamp(a[2], -1.0, 1.0), wp.clamp(a[3], -1.0, 1.0)), veh.max_rate
-    )
-    thrust_cmd = (a0 + 1.0) * 0.5 * veh.mass * veh.gravity * thrust_to_weight[tid]
-
-    p = pos[tid]
-    q = load_quat(quat, tid)
-    v = lin_vel[tid]
-    w = ang_vel[tid]
-    rotor = motor_speeds[tid]
-    integ = rate_integral[tid]
-    w_prev = prev_rate[tid]
-    k_drag = drag_coef[tid]
-    inv_m = inv_mass[tid]
-    gains_p = kp[tid]
-    gains_i = ki[tid]
-    gains_d = kd[tid]
-    dt = veh.sim_dt
-    inv_dt = 1.0 / dt
-    gravity = wp.vec3(0.0, 0.0, -veh.gravity)
-    half = veh.half_extents
-
-    near_mask = near_frames(veh, frames, p, v)
-
-    touched = int(0)
-    rot = wp.quat_to_matrix(q)  # body → world, kept in step with q
-    for _sub in range(veh.decimation):
-        # Rate PID at the physics rate: α = Kp·e + Ki·∫e − Kd·dω/dt (derivative of the measured rate).
-        err = rate_des - w
-        integ = wp.vec3(
-            wp.clamp(integ[0] + err[0] * dt, -veh.integral_limit[0], veh.integral_limit[0]),
-            wp.clamp(integ[1] + err[1] * dt, -veh.integral_limit[1], veh.integral_limit[1]),
-            wp.clamp(integ[2] + err[2] * dt, -veh.integral_limit[2], veh.integral_limit[2]),
-        )
-        d_rate = (w - w_prev) * inv_dt
-        w_prev = w
-        alpha = wp.cw_mul(gains_p, err) + wp.cw_mul(gains_i, integ) - wp.cw_mul(gains_d, d_rate)
-        moment = wp.cw_mul(veh.inertia, alpha)
-
-        # Mixer: desired wrench → rotor forces f = A⁻¹·[T, M] → rotor speed commands (1/k_eta folded in).
-        speed_sq = veh.speed_sq_mixer * wp.vec4(thrust_cmd, moment[0], moment[1], moment[2])
-        w_cmd = wp.vec4(
-            rotor_speed_command(speed_sq[0], veh.motor_max),
-            rotor_speed_command(speed_sq[1], veh.motor_max),
-            rotor_speed_command(speed_sq[2], veh.motor_max),
-            rotor_speed_command(speed_sq[3], veh.motor_max),
-        )
-        # First-order motor lag: ω += (ω_des − ω)/τ_m · dt.
-        rotor = rotor + (w_cmd - rotor) * veh.dt_over_tau
-
-        # Forces of the actual (lagged) rotors: f_i = k_eta·ω_i²; torques through the rows of A.
-        f_rot = veh.k_eta * wp.cw_mul(rotor, rotor)
-        thrust = f_rot[0] + f_rot[1] + f_rot[2] + f_rot[3]
-        torque = wp.vec3(wp.dot(veh.torque_x, f_rot), wp.dot(veh.torque_y, f_rot), wp.dot(veh.torque_z, f_rot))
-
-        # Body-frame drag F = −(Σω_i)·K⊙v_body.
-        v_body = wp.transpose(rot) * v
-        rotor_sum = rotor[0] + rotor[1] + rotor[2] + rotor[3]
-        f_body = wp.vec3(0.0, 0.0, thrust) - rotor_sum * wp.cw_mul(k_drag, v_body)
-        acc = rot * f_body * inv_m + gravity
-
-        # Semi-implicit Euler: velocities first, then positions and attitude with the new velocities.
-        # Euler's equation with the gyroscopic term: J·ω̇ = τ − ω × (J·ω).
-        w_dot = wp.cw_mul(veh.inv_inertia, torque - wp.cross(w, wp.cw_mul(veh.inertia, w)))
-        p_start = p
-        v = v + acc * dt
-        p = p + v * dt
-        w = w + w_dot * dt
-        # Attitude: q ← normalise(q + dt/2 · q ⊗ (0, ω)), ω in the body frame. The error against the
-        # exact exponential map is O((|ω|·dt)³) per substep, below float32 resolution at these rates.
-        q = q + (0.5 * dt) * (q * wp.quat(w[0], w[1], w[2], 0.0))
-        q = q * (1.0 / wp.length(q))
-        rot = wp.quat_to_matrix(q)
-
-        if near_mask != 0:
-            p, v, hit = collide_frames(veh, frames, near_mask, p_start, p, v, rot)
-            touched = touched | hit
-
-        # Ground plane z = 0: the lowest point of the box stays at or above it.
-        ext_z = wp.abs(rot[2, 0]) * half[0] + wp.abs(rot[2, 1]) * half[1] + wp.abs(rot[2, 2]) * half[2]
-        if p[2] < ext_z:
-            p = wp.vec3(p[0], p[1], ext_z)
-            v = resolve_contact(wp.vec3(0.0, 0.0, 1.0), veh.friction, v)
-            touched = 1
-
-    pos[tid] = p
-    quat[tid, 0] = q[3]
-    quat[tid, 1] = q[0]
-    quat[tid, 2] = q[1]
-    quat[tid, 3] = q[2]
-    lin_vel[tid] = v
-    ang_vel[tid] = w
-    motor_speeds[tid] = rotor
-    rate_integral[tid] = integ
-    prev_rate[tid] = w_prev
-    contact[tid] = touched
-    contact_count[tid] = contact_count[tid] + touched
-
-
 # ---------------------------------------------------------------------------------------------------------
-# CPU variant: eight environments per thread, each scalar of the model held in an 8-lane vector.
-#
-# Warp's CPU backend runs threads one after another and does not vectorise across them; one drone's
-# substep is ~500 scalar instructions. Holding eight drones side by side in `Lanes` vectors lets the
-# compiler use SIMD for the same arithmetic. Branchy parts (collisions) fall back to per-lane scalar code,
-# shared with the kernel above. The math is the same as `step_policy`, operation for operation; the tests
-# compare both kernels and the eager-torch twin.
+# Lanes: the physics over W environments at once, each scalar of the model a W-wide vector.
 # ---------------------------------------------------------------------------------------------------------
 
-Lanes = wp.types.vector(length=8, dtype=wp.float32)
-LaneInts = wp.types.vector(length=8, dtype=wp.int32)
+Lanes1 = wp.types.vector(length=1, dtype=wp.float32)
+LaneInts1 = wp.types.vector(length=1, dtype=wp.int32)
+Lanes8 = wp.types.vector(length=CPU_LANES, dtype=wp.float32)
+LaneInts8 = wp.types.vector(length=CPU_LANES, dtype=wp.int32)
+
+
+def lane_structs(lanes: type, lane_ints: type) -> tuple[type, type]:
+    """The working set of one thread for W environments: `LaneCommands`, held for the policy step, and
+    `LaneBody`, advanced by the substeps. `lanes` and `lane_ints` are W-wide float32 and int32 vectors;
+    lane i of every field belongs to the same environment. Every field has shape (W,).
+    """
+
+    @wp.struct
+    class LaneCommands:
+        """Per-lane inputs of the policy step (held for all substeps)."""
+
+        rate_x: lanes  # rad/s, body-rate target (roll)
+        rate_y: lanes  # rad/s (pitch)
+        rate_z: lanes  # rad/s (yaw)
+        thrust: lanes  # N, collective thrust command
+        inv_mass: lanes  # 1/kg
+        drag_x: lanes  # N·s/(m·rad), body-frame drag K
+        drag_y: lanes
+        drag_z: lanes
+        kp_x: lanes  # rate PID gains (roll, pitch, yaw)
+        kp_y: lanes
+        kp_z: lanes
+        ki_x: lanes
+        ki_y: lanes
+        ki_z: lanes
+        kd_x: lanes
+        kd_y: lanes
+        kd_z: lanes
+        near: lane_ints  # broad phase: bit mask of the gate frames within reach during the step
+
+    @wp.struct
+    class LaneBody:
+        """Per-lane state that the substeps advance."""
+
+        px: lanes  # m, world position
+        py: lanes
+        pz: lanes
+        qw: lanes  # attitude, body → world, unit quaternion
+        qx: lanes
+        qy: lanes
+        qz: lanes
+        vx: lanes  # m/s, world-frame velocity
+        vy: lanes
+        vz: lanes
+        wx: lanes  # rad/s, body-frame angular velocity
+        wy: lanes
+        wz: lanes
+        m0: lanes  # rad/s, rotor speeds
+        m1: lanes
+        m2: lanes
+        m3: lanes
+        ix: lanes  # rad, rate PID ∫e
+        iy: lanes
+        iz: lanes
+        ox: lanes  # rad/s, measured rate of the previous substep
+        oy: lanes
+        oz: lanes
+        touched: lane_ints  # 1 once a substep of the policy step touched the ground or a gate frame
+
+    return LaneCommands, LaneBody
+
+
+LaneCommands1, LaneBody1 = lane_structs(Lanes1, LaneInts1)
+LaneCommands8, LaneBody8 = lane_structs(Lanes8, LaneInts8)
 
 
 @wp.func(inline=True)
-def lanes_sqrt(a: Lanes) -> Lanes:
+def lanes_sqrt(a: Any):
     """Lane-wise √."""
-    r = Lanes()
-    for i in range(8):
+    r = type(a)()
+    for i in range(len(a)):
         r[i] = wp.sqrt(a[i])
     return r
 
 
 @wp.func(inline=True)
-def lanes_clamp(a: Lanes, lo: float, hi: float) -> Lanes:
+def lanes_clamp(a: Any, lo: float, hi: float):
     """Lane-wise clamp to [lo, hi]."""
-    r = Lanes()
-    for i in range(8):
+    r = type(a)()
+    for i in range(len(a)):
         r[i] = wp.clamp(a[i], lo, hi)
     return r
 
 
 @wp.func(inline=True)
-def lanes_rotor_command(speed_sq: Lanes, motor_max: float) -> Lanes:
+def lanes_rotor_command(speed_sq: Any, motor_max: float):
     """Lane-wise `rotor_speed_command`."""
-    r = Lanes()
-    for i in range(8):
-        r[i] = wp.min(wp.sqrt(wp.max(speed_sq[i], 0.0)), motor_max)
+    r = type(speed_sq)()
+    for i in range(len(speed_sq)):
+        r[i] = rotor_speed_command(speed_sq[i], motor_max)
     return r
 
 
 @wp.func(inline=True)
-def lanes_abs(a: Lanes) -> Lanes:
+def lanes_abs(a: Any):
     """Lane-wise |a|."""
-    r = Lanes()
-    for i in range(8):
+    r = type(a)()
+    for i in range(len(a)):
         r[i] = wp.abs(a[i])
     return r
 
 
-@wp.kernel
-def step_policy_lanes(
-    veh: Vehicle,
-    frames: Frames,
-    num_envs: int,
-    actions: wp.array(dtype=wp.vec4),
-    thrust_to_weight: wp.array(dtype=float),
-    inv_mass: wp.array(dtype=float),  # 1/kg, per environment (payload)
-    drag_coef: wp.array(dtype=wp.vec3),
-    kp: wp.array(dtype=wp.vec3),
-    ki: wp.array(dtype=wp.vec3),
-    kd: wp.array(dtype=wp.vec3),
-    pos: wp.array(dtype=wp.vec3),
-    quat: wp.array2d(dtype=float),
-    lin_vel: wp.array(dtype=wp.vec3),
-    ang_vel: wp.array(dtype=wp.vec3),
-    motor_speeds: wp.array(dtype=wp.vec4),
-    rate_integral: wp.array(dtype=wp.vec3),
-    prev_rate: wp.array(dtype=wp.vec3),
-    contact: wp.array(dtype=wp.int32),
-    contact_count: wp.array(dtype=wp.int32),
-):
-    """Advance environments 8·tid … 8·tid+7 by one policy step; lanes past `num_envs` repeat the last
-    environment and are not stored.
-    """
-    tid = wp.tid()
-    base = tid * 8
+@wp.func(inline=True)
+def load_lane(veh: Vehicle, frames: Frames, inputs: EnvInputs, state: EnvState, e: int, i: int, cmd: Any, body: Any):
+    """Environment `e` into lane `i` of `cmd` (a `LaneCommands`) and `body` (a `LaneBody`); returns both."""
+    p = state.pos[e]
+    body.px[i] = p[0]
+    body.py[i] = p[1]
+    body.pz[i] = p[2]
+    body.qw[i] = state.quat[e, 0]
+    body.qx[i] = state.quat[e, 1]
+    body.qy[i] = state.quat[e, 2]
+    body.qz[i] = state.quat[e, 3]
+    v = state.lin_vel[e]
+    body.vx[i] = v[0]
+    body.vy[i] = v[1]
+    body.vz[i] = v[2]
+    w = state.ang_vel[e]
+    body.wx[i] = w[0]
+    body.wy[i] = w[1]
+    body.wz[i] = w[2]
+    m = state.motor_speeds[e]
+    body.m0[i] = m[0]
+    body.m1[i] = m[1]
+    body.m2[i] = m[2]
+    body.m3[i] = m[3]
+    g = state.rate_integral[e]
+    body.ix[i] = g[0]
+    body.iy[i] = g[1]
+    body.iz[i] = g[2]
+    o = state.prev_rate[e]
+    body.ox[i] = o[0]
+    body.oy[i] = o[1]
+    body.oz[i] = o[2]
+    body.touched[i] = 0
 
-    # Gather: structure of arrays over the eight lanes.
-    px = Lanes()
-    py = Lanes()
-    pz = Lanes()
-    qw = Lanes()
-    qx = Lanes()
-    qy = Lanes()
-    qz = Lanes()
-    vx = Lanes()
-    vy = Lanes()
-    vz = Lanes()
-    wx = Lanes()
-    wy = Lanes()
-    wz = Lanes()
-    m0 = Lanes()
-    m1 = Lanes()
-    m2 = Lanes()
-    m3 = Lanes()
-    ix = Lanes()
-    iy = Lanes()
-    iz = Lanes()
-    ox = Lanes()  # previous measured rate
-    oy = Lanes()
-    oz = Lanes()
-    rdx = Lanes()  # rate targets
-    rdy = Lanes()
-    rdz = Lanes()
-    thrust_cmd = Lanes()
-    inv_m = Lanes()
-    kdx = Lanes()  # drag coefficients
-    kdy = Lanes()
-    kdz = Lanes()
-    kpx = Lanes()
-    kpy = Lanes()
-    kpz = Lanes()
-    kix = Lanes()
-    kiy = Lanes()
-    kiz = Lanes()
-    gdx = Lanes()  # derivative gains
-    gdy = Lanes()
-    gdz = Lanes()
-    near = LaneInts()
-    touched = LaneInts()
-    for i in range(8):
-        e = wp.min(base + i, num_envs - 1)
-        p = pos[e]
-        px[i] = p[0]
-        py[i] = p[1]
-        pz[i] = p[2]
-        qw[i] = quat[e, 0]
-        qx[i] = quat[e, 1]
-        qy[i] = quat[e, 2]
-        qz[i] = quat[e, 3]
-        v = lin_vel[e]
-        vx[i] = v[0]
-        vy[i] = v[1]
-        vz[i] = v[2]
-        w = ang_vel[e]
-        wx[i] = w[0]
-        wy[i] = w[1]
-        wz[i] = w[2]
-        m = motor_speeds[e]
-        m0[i] = m[0]
-        m1[i] = m[1]
-        m2[i] = m[2]
-        m3[i] = m[3]
-        g = rate_integral[e]
-        ix[i] = g[0]
-        iy[i] = g[1]
-        iz[i] = g[2]
-        o = prev_rate[e]
-        ox[i] = o[0]
-        oy[i] = o[1]
-        oz[i] = o[2]
-        # Action a ∈ [−1, 1]⁴ (REFERENCE §2).
-        a = actions[e]
-        rdx[i] = wp.clamp(a[1], -1.0, 1.0) * veh.max_rate[0]
-        rdy[i] = wp.clamp(a[2], -1.0, 1.0) * veh.max_rate[1]
-        rdz[i] = wp.clamp(a[3], -1.0, 1.0) * veh.max_rate[2]
-        thrust_cmd[i] = (wp.clamp(a[0], -1.0, 1.0) + 1.0) * 0.5 * veh.mass * veh.gravity * thrust_to_weight[e]
-        inv_m[i] = inv_mass[e]
-        c = drag_coef[e]
-        kdx[i] = c[0]
-        kdy[i] = c[1]
-        kdz[i] = c[2]
-        c = kp[e]
-        kpx[i] = c[0]
-        kpy[i] = c[1]
-        kpz[i] = c[2]
-        c = ki[e]
-        kix[i] = c[0]
-        kiy[i] = c[1]
-        kiz[i] = c[2]
-        c = kd[e]
-        gdx[i] = c[0]
-        gdy[i] = c[1]
-        gdz[i] = c[2]
-        near[i] = near_frames(veh, frames, p, v)
-        touched[i] = 0
+    # Action a ∈ [−1, 1]⁴ (REFERENCE §2): collective thrust and body-rate targets, held for the step.
+    a = inputs.actions[e]
+    cmd.rate_x[i] = wp.clamp(a[1], -1.0, 1.0) * veh.max_rate[0]
+    cmd.rate_y[i] = wp.clamp(a[2], -1.0, 1.0) * veh.max_rate[1]
+    cmd.rate_z[i] = wp.clamp(a[3], -1.0, 1.0) * veh.max_rate[2]
+    cmd.thrust[i] = (wp.clamp(a[0], -1.0, 1.0) + 1.0) * 0.5 * veh.mass * veh.gravity * inputs.thrust_to_weight[e]
+    cmd.inv_mass[i] = inputs.inv_mass[e]
+    c = inputs.drag_coef[e]
+    cmd.drag_x[i] = c[0]
+    cmd.drag_y[i] = c[1]
+    cmd.drag_z[i] = c[2]
+    c = inputs.kp[e]
+    cmd.kp_x[i] = c[0]
+    cmd.kp_y[i] = c[1]
+    cmd.kp_z[i] = c[2]
+    c = inputs.ki[e]
+    cmd.ki_x[i] = c[0]
+    cmd.ki_y[i] = c[1]
+    cmd.ki_z[i] = c[2]
+    c = inputs.kd[e]
+    cmd.kd_x[i] = c[0]
+    cmd.kd_y[i] = c[1]
+    cmd.kd_z[i] = c[2]
+    cmd.near[i] = near_frames(veh, frames, p, v)
+    return cmd, body
+
+
+@wp.func(inline=True)
+def store_lane(state: EnvState, e: int, i: int, body: Any):
+    """Lane `i` of `body` (a `LaneBody`) into environment `e` of `state`; counts the step's contact."""
+    state.pos[e] = wp.vec3(body.px[i], body.py[i], body.pz[i])
+    state.quat[e, 0] = body.qw[i]
+    state.quat[e, 1] = body.qx[i]
+    state.quat[e, 2] = body.qy[i]
+    state.quat[e, 3] = body.qz[i]
+    state.lin_vel[e] = wp.vec3(body.vx[i], body.vy[i], body.vz[i])
+    state.ang_vel[e] = wp.vec3(body.wx[i], body.wy[i], body.wz[i])
+    state.motor_speeds[e] = wp.vec4(body.m0[i], body.m1[i], body.m2[i], body.m3[i])
+    state.rate_integral[e] = wp.vec3(body.ix[i], body.iy[i], body.iz[i])
+    state.prev_rate[e] = wp.vec3(body.ox[i], body.oy[i], body.oz[i])
+    state.contact[e] = body.touched[i]
+    state.contact_count[e] = state.contact_count[e] + body.touched[i]
+
+
+@wp.func(inline=True)
+def lanes_rotation(qw: Any, qx: Any, qy: Any, qz: Any):
+    """R(q), body → world, of every lane: returns its entries r00, r01, r02, r10, …, r22."""
+    one = type(qw)(1.0)
+    r00 = one - 2.0 * (wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz))
+    r01 = 2.0 * (wp.cw_mul(qx, qy) - wp.cw_mul(qw, qz))
+    r02 = 2.0 * (wp.cw_mul(qx, qz) + wp.cw_mul(qw, qy))
+    r10 = 2.0 * (wp.cw_mul(qx, qy) + wp.cw_mul(qw, qz))
+    r11 = one - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qz, qz))
+    r12 = 2.0 * (wp.cw_mul(qy, qz) - wp.cw_mul(qw, qx))
+    r20 = 2.0 * (wp.cw_mul(qx, qz) - wp.cw_mul(qw, qy))
+    r21 = 2.0 * (wp.cw_mul(qy, qz) + wp.cw_mul(qw, qx))
+    r22 = one - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy))
+    return r00, r01, r02, r10, r11, r12, r20, r21, r22
+
+
+@wp.func(inline=True)
+def lanes_policy_step(veh: Vehicle, frames: Frames, c: Any, b: Any):
+    """`veh.decimation` physics substeps of every lane under the commands `c` (a `LaneCommands`); returns
+    the advanced `b` (a `LaneBody`).
+    """
     any_near = int(0)
-    for i in range(8):
-        any_near = any_near | near[i]
+    for i in range(len(c.near)):
+        any_near = any_near | c.near[i]
+
+    # The substep loop carries the state in plain local lanes, not in `b`: a struct carried through the
+    # loop, or passed through a function each substep, compiles to 12–25 % slower code for the CPU (the
+    # 8-lane kernel, measured).
+    px = b.px
+    py = b.py
+    pz = b.pz
+    qw = b.qw
+    qx = b.qx
+    qy = b.qy
+    qz = b.qz
+    vx = b.vx
+    vy = b.vy
+    vz = b.vz
+    wx = b.wx
+    wy = b.wy
+    wz = b.wz
+    m0 = b.m0
+    m1 = b.m1
+    m2 = b.m2
+    m3 = b.m3
+    ix = b.ix
+    iy = b.iy
+    iz = b.iz
+    ox = b.ox
+    oy = b.oy
+    oz = b.oz
+    touched = b.touched
 
     dt = veh.sim_dt
     inv_dt = 1.0 / dt
@@ -495,52 +472,36 @@ def step_policy_lanes(
     tqy = veh.torque_y
     tqz = veh.torque_z
     half = veh.half_extents
+    gravity = type(px)(veh.gravity)
 
-    # Rotation matrix of q (body → world), kept in step with q.
-    r00 = Lanes(1.0) - 2.0 * (wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz))
-    r01 = 2.0 * (wp.cw_mul(qx, qy) - wp.cw_mul(qw, qz))
-    r02 = 2.0 * (wp.cw_mul(qx, qz) + wp.cw_mul(qw, qy))
-    r10 = 2.0 * (wp.cw_mul(qx, qy) + wp.cw_mul(qw, qz))
-    r11 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qz, qz))
-    r12 = 2.0 * (wp.cw_mul(qy, qz) - wp.cw_mul(qw, qx))
-    r20 = 2.0 * (wp.cw_mul(qx, qz) - wp.cw_mul(qw, qy))
-    r21 = 2.0 * (wp.cw_mul(qy, qz) + wp.cw_mul(qw, qx))
-    r22 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy))
-
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = lanes_rotation(qw, qx, qy, qz)  # kept in step with q
     for _sub in range(veh.decimation):
-        # Rate PID: α = Kp·e + Ki·∫e − Kd·dω/dt.
-        ex = rdx - wx
-        ey = rdy - wy
-        ez = rdz - wz
+        # Rate PID at the physics rate: α = Kp·e + Ki·∫e − Kd·dω/dt (derivative of the measured rate); M = J·α.
+        ex = c.rate_x - wx
+        ey = c.rate_y - wy
+        ez = c.rate_z - wz
         ix = lanes_clamp(ix + ex * dt, -lim[0], lim[0])
         iy = lanes_clamp(iy + ey * dt, -lim[1], lim[1])
         iz = lanes_clamp(iz + ez * dt, -lim[2], lim[2])
-        mx = jx * (wp.cw_mul(kpx, ex) + wp.cw_mul(kix, ix) - wp.cw_mul(gdx, (wx - ox) * inv_dt))
-        my = jy * (wp.cw_mul(kpy, ey) + wp.cw_mul(kiy, iy) - wp.cw_mul(gdy, (wy - oy) * inv_dt))
-        mz = jz * (wp.cw_mul(kpz, ez) + wp.cw_mul(kiz, iz) - wp.cw_mul(gdz, (wz - oz) * inv_dt))
+        mx = jx * (wp.cw_mul(c.kp_x, ex) + wp.cw_mul(c.ki_x, ix) - wp.cw_mul(c.kd_x, (wx - ox) * inv_dt))
+        my = jy * (wp.cw_mul(c.kp_y, ey) + wp.cw_mul(c.ki_y, iy) - wp.cw_mul(c.kd_y, (wy - oy) * inv_dt))
+        mz = jz * (wp.cw_mul(c.kp_z, ez) + wp.cw_mul(c.ki_z, iz) - wp.cw_mul(c.kd_z, (wz - oz) * inv_dt))
         ox = wx
         oy = wy
         oz = wz
 
-        # Mixer (A⁻¹/k_eta) → rotor speed commands → first-order motor lag.
-        c0 = lanes_rotor_command(
-            mix[0, 0] * thrust_cmd + mix[0, 1] * mx + mix[0, 2] * my + mix[0, 3] * mz, veh.motor_max
-        )
-        c1 = lanes_rotor_command(
-            mix[1, 0] * thrust_cmd + mix[1, 1] * mx + mix[1, 2] * my + mix[1, 3] * mz, veh.motor_max
-        )
-        c2 = lanes_rotor_command(
-            mix[2, 0] * thrust_cmd + mix[2, 1] * mx + mix[2, 2] * my + mix[2, 3] * mz, veh.motor_max
-        )
-        c3 = lanes_rotor_command(
-            mix[3, 0] * thrust_cmd + mix[3, 1] * mx + mix[3, 2] * my + mix[3, 3] * mz, veh.motor_max
-        )
+        # Mixer: desired wrench → rotor forces f = A⁻¹·[T, M] → rotor speed commands (1/k_eta folded in).
+        c0 = lanes_rotor_command(mix[0, 0] * c.thrust + mix[0, 1] * mx + mix[0, 2] * my + mix[0, 3] * mz, veh.motor_max)
+        c1 = lanes_rotor_command(mix[1, 0] * c.thrust + mix[1, 1] * mx + mix[1, 2] * my + mix[1, 3] * mz, veh.motor_max)
+        c2 = lanes_rotor_command(mix[2, 0] * c.thrust + mix[2, 1] * mx + mix[2, 2] * my + mix[2, 3] * mz, veh.motor_max)
+        c3 = lanes_rotor_command(mix[3, 0] * c.thrust + mix[3, 1] * mx + mix[3, 2] * my + mix[3, 3] * mz, veh.motor_max)
+        # First-order motor lag: ω += (ω_des − ω)/τ_m · dt.
         m0 = m0 + (c0 - m0) * veh.dt_over_tau
         m1 = m1 + (c1 - m1) * veh.dt_over_tau
         m2 = m2 + (c2 - m2) * veh.dt_over_tau
         m3 = m3 + (c3 - m3) * veh.dt_over_tau
 
-        # Rotor forces f_i = k_eta·ω_i², thrust and torques through the rows of A.
+        # Forces of the actual (lagged) rotors: f_i = k_eta·ω_i²; thrust and torques through the rows of A.
         f0 = veh.k_eta * wp.cw_mul(m0, m0)
         f1 = veh.k_eta * wp.cw_mul(m1, m1)
         f2 = veh.k_eta * wp.cw_mul(m2, m2)
@@ -550,19 +511,19 @@ def step_policy_lanes(
         ty = tqy[0] * f0 + tqy[1] * f1 + tqy[2] * f2 + tqy[3] * f3
         tz = tqz[0] * f0 + tqz[1] * f1 + tqz[2] * f2 + tqz[3] * f3
 
-        # Body-frame drag −(Σω)·K⊙(Rᵀv), then world acceleration R·F/m + g.
+        # Body-frame drag F = −(Σω_i)·K⊙(Rᵀv), then the world acceleration a = R·F/m + g.
         vbx = wp.cw_mul(r00, vx) + wp.cw_mul(r10, vy) + wp.cw_mul(r20, vz)
         vby = wp.cw_mul(r01, vx) + wp.cw_mul(r11, vy) + wp.cw_mul(r21, vz)
         vbz = wp.cw_mul(r02, vx) + wp.cw_mul(r12, vy) + wp.cw_mul(r22, vz)
         msum = m0 + m1 + m2 + m3
-        fbx = -wp.cw_mul(msum, wp.cw_mul(kdx, vbx))
-        fby = -wp.cw_mul(msum, wp.cw_mul(kdy, vby))
-        fbz = thrust - wp.cw_mul(msum, wp.cw_mul(kdz, vbz))
-        ax = wp.cw_mul(wp.cw_mul(r00, fbx) + wp.cw_mul(r01, fby) + wp.cw_mul(r02, fbz), inv_m)
-        ay = wp.cw_mul(wp.cw_mul(r10, fbx) + wp.cw_mul(r11, fby) + wp.cw_mul(r12, fbz), inv_m)
-        az = wp.cw_mul(wp.cw_mul(r20, fbx) + wp.cw_mul(r21, fby) + wp.cw_mul(r22, fbz), inv_m) - Lanes(veh.gravity)
+        fbx = -wp.cw_mul(msum, wp.cw_mul(c.drag_x, vbx))
+        fby = -wp.cw_mul(msum, wp.cw_mul(c.drag_y, vby))
+        fbz = thrust - wp.cw_mul(msum, wp.cw_mul(c.drag_z, vbz))
+        ax = wp.cw_mul(wp.cw_mul(r00, fbx) + wp.cw_mul(r01, fby) + wp.cw_mul(r02, fbz), c.inv_mass)
+        ay = wp.cw_mul(wp.cw_mul(r10, fbx) + wp.cw_mul(r11, fby) + wp.cw_mul(r12, fbz), c.inv_mass)
+        az = wp.cw_mul(wp.cw_mul(r20, fbx) + wp.cw_mul(r21, fby) + wp.cw_mul(r22, fbz), c.inv_mass) - gravity
 
-        # J·ω̇ = τ − ω × (J·ω).
+        # Euler's equation with the gyroscopic term: J·ω̇ = τ − ω × (J·ω).
         hx = jx * wx
         hy = jy * wy
         hz = jz * wz
@@ -570,8 +531,8 @@ def step_policy_lanes(
         wdy = (ty - (wp.cw_mul(wz, hx) - wp.cw_mul(wx, hz))) * veh.inv_inertia[1]
         wdz = (tz - (wp.cw_mul(wx, hy) - wp.cw_mul(wy, hx))) * veh.inv_inertia[2]
 
-        # Semi-implicit Euler.
-        sx = px
+        # Semi-implicit Euler: velocities first, then positions and attitude with the new velocities.
+        sx = px  # the start of the substep: frame contacts push out toward the side the body came from
         sy = py
         sz = pz
         vx = vx + ax * dt
@@ -584,7 +545,8 @@ def step_policy_lanes(
         wy = wy + wdy * dt
         wz = wz + wdz * dt
 
-        # q ← normalise(q + dt/2 · q ⊗ (0, ω)).
+        # Attitude: q ← normalise(q + dt/2 · q ⊗ (0, ω)), ω in the body frame. The error against the exact
+        # exponential map is O((|ω|·dt)³) per substep, below float32 resolution at these rates.
         h = 0.5 * dt
         dqw = -(wp.cw_mul(qx, wx) + wp.cw_mul(qy, wy) + wp.cw_mul(qz, wz))
         dqx = wp.cw_mul(qw, wx) + wp.cw_mul(qy, wz) - wp.cw_mul(qz, wy)
@@ -595,30 +557,22 @@ def step_policy_lanes(
         qy = qy + h * dqy
         qz = qz + h * dqz
         norm_sq = wp.cw_mul(qw, qw) + wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz)
-        n = wp.cw_div(Lanes(1.0), lanes_sqrt(norm_sq))
+        n = wp.cw_div(type(norm_sq)(1.0), lanes_sqrt(norm_sq))
         qw = wp.cw_mul(qw, n)
         qx = wp.cw_mul(qx, n)
         qy = wp.cw_mul(qy, n)
         qz = wp.cw_mul(qz, n)
-        r00 = Lanes(1.0) - 2.0 * (wp.cw_mul(qy, qy) + wp.cw_mul(qz, qz))
-        r01 = 2.0 * (wp.cw_mul(qx, qy) - wp.cw_mul(qw, qz))
-        r02 = 2.0 * (wp.cw_mul(qx, qz) + wp.cw_mul(qw, qy))
-        r10 = 2.0 * (wp.cw_mul(qx, qy) + wp.cw_mul(qw, qz))
-        r11 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qz, qz))
-        r12 = 2.0 * (wp.cw_mul(qy, qz) - wp.cw_mul(qw, qx))
-        r20 = 2.0 * (wp.cw_mul(qx, qz) - wp.cw_mul(qw, qy))
-        r21 = 2.0 * (wp.cw_mul(qy, qz) + wp.cw_mul(qw, qx))
-        r22 = Lanes(1.0) - 2.0 * (wp.cw_mul(qx, qx) + wp.cw_mul(qy, qy))
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = lanes_rotation(qw, qx, qy, qz)
 
-        # Gate frames, per lane (rare: only lanes whose broad phase found a frame within reach).
+        # Gate frames, lane by lane (rare: only lanes whose broad phase found a frame within reach).
         if any_near != 0:
-            for i in range(8):
-                if near[i] != 0:
+            for i in range(len(px)):
+                if c.near[i] != 0:
                     rot = wp.mat33(r00[i], r01[i], r02[i], r10[i], r11[i], r12[i], r20[i], r21[i], r22[i])
                     p_new, v_new, hit = collide_frames(
                         veh,
                         frames,
-                        near[i],
+                        c.near[i],
                         wp.vec3(sx[i], sy[i], sz[i]),
                         wp.vec3(px[i], py[i], pz[i]),
                         wp.vec3(vx[i], vy[i], vz[i]),
@@ -633,10 +587,10 @@ def step_policy_lanes(
                         vz[i] = v_new[2]
                         touched[i] = 1
 
-        # Ground plane: lowest point of the box at or above z = 0.
+        # Ground plane z = 0: the lowest point of the box stays at or above it. Branch-free (lanes on the
+        # ground are common): `resolve_contact` with the normal +z written out.
         ext_z = lanes_abs(r20) * half[0] + lanes_abs(r21) * half[1] + lanes_abs(r22) * half[2]
-        # Branch-free (lanes on the ground are common): `resolve_contact` with the normal +z written out.
-        for i in range(8):
+        for i in range(len(px)):
             below = pz[i] < ext_z[i]
             into = below and vz[i] < 0.0
             speed_t = wp.sqrt(vx[i] * vx[i] + vy[i] * vy[i])
@@ -649,19 +603,62 @@ def step_policy_lanes(
             pz[i] = wp.where(below, ext_z[i], pz[i])
             touched[i] = touched[i] | wp.where(below, 1, 0)
 
-    # Scatter.
-    for i in range(8):
-        e = base + i
-        if e < num_envs:
-            pos[e] = wp.vec3(px[i], py[i], pz[i])
-            quat[e, 0] = qw[i]
-            quat[e, 1] = qx[i]
-            quat[e, 2] = qy[i]
-            quat[e, 3] = qz[i]
-            lin_vel[e] = wp.vec3(vx[i], vy[i], vz[i])
-            ang_vel[e] = wp.vec3(wx[i], wy[i], wz[i])
-            motor_speeds[e] = wp.vec4(m0[i], m1[i], m2[i], m3[i])
-            rate_integral[e] = wp.vec3(ix[i], iy[i], iz[i])
-            prev_rate[e] = wp.vec3(ox[i], oy[i], oz[i])
-            contact[e] = touched[i]
-            contact_count[e] = contact_count[e] + touched[i]
+    b.px = px
+    b.py = py
+    b.pz = pz
+    b.qw = qw
+    b.qx = qx
+    b.qy = qy
+    b.qz = qz
+    b.vx = vx
+    b.vy = vy
+    b.vz = vz
+    b.wx = wx
+    b.wy = wy
+    b.wz = wz
+    b.m0 = m0
+    b.m1 = m1
+    b.m2 = m2
+    b.m3 = m3
+    b.ix = ix
+    b.iy = iy
+    b.iz = iz
+    b.ox = ox
+    b.oy = oy
+    b.oz = oz
+    b.touched = touched
+    return b
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Kernels: gather the thread's environments into lanes, step them, scatter them back.
+# ---------------------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def step_policy(veh: Vehicle, frames: Frames, inputs: EnvInputs, state: EnvState):
+    """Advance environment tid by one policy step (`veh.decimation` physics substeps): the lane physics
+    on one lane. Launch with dim = N.
+    """
+    tid = wp.tid()
+    cmd, body = load_lane(veh, frames, inputs, state, tid, 0, LaneCommands1(), LaneBody1())
+    body = lanes_policy_step(veh, frames, cmd, body)
+    store_lane(state, tid, 0, body)
+
+
+@wp.kernel
+def step_policy_lanes(veh: Vehicle, frames: Frames, inputs: EnvInputs, state: EnvState):
+    """Advance environments 8·tid … 8·tid+7 by one policy step; lanes past N repeat the last environment
+    and are not stored. Launch with dim = ⌈N/8⌉.
+    """
+    tid = wp.tid()
+    base = tid * CPU_LANES
+    num_envs = state.pos.shape[0]
+    cmd = LaneCommands8()
+    body = LaneBody8()
+    for i in range(CPU_LANES):
+        cmd, body = load_lane(veh, frames, inputs, state, wp.min(base + i, num_envs - 1), i, cmd, body)
+    body = lanes_policy_step(veh, frames, cmd, body)
+    for i in range(CPU_LANES):
+        if base + i < num_envs:
+            store_lane(state, base + i, i, body)

@@ -1,8 +1,8 @@
 """`QuadSim`: N Crazyflie quadrotors on one device, stepped by one fused Warp kernel per policy step.
 
 On CUDA the kernel runs one environment per thread (replayed as a captured CUDA graph); on the CPU an
-8-lane variant runs eight environments per thread so that the compiler can use SIMD. Both compute the same
-model operation for operation.
+8-lane variant runs eight environments per thread so that the compiler can use SIMD. Both run the same
+physics functions (`kernels.py`), so on the CPU their results are bit-equal.
 
 Model (REFERENCE §1–2), per physics substep (dt = 0.002 s, 10 per policy step):
 
@@ -208,7 +208,7 @@ class QuadSim:
         self.gate_pos = torch.as_tensor(self.track.positions, dtype=torch.float32, device=self.device)
         self.gate_rot = torch.as_tensor(self.track.rotations, dtype=torch.float32, device=self.device)
         self.gate_corners = torch.as_tensor(self.track.corners, dtype=torch.float32, device=self.device)
-        self._step_inputs = self._bind_step()
+        self._env_inputs, self._env_state = self._bind_step()
         self._use_graph = use_cuda_graph and self.device.type == "cuda"
         # On the CPU the 8-lane kernel is the fast one; the one-environment-per-thread kernel (the CUDA
         # kernel) stays available on the CPU for tests that compare the two.
@@ -234,12 +234,14 @@ class QuadSim:
             raise ValueError(f"track {self.track.name!r} has {s.count} distinct frames; at most 31 are supported")
         return s
 
-    def _bind_step(self) -> list:
+    def _bind_step(self) -> tuple[kernels.EnvInputs, kernels.EnvState]:
+        """The step kernels' `EnvInputs` and `EnvState`: Warp views (no copies) of the tensors."""
+
         def view(t: torch.Tensor, dtype=None):
             return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
         p = self.params
-        # Named views of what the task layer may write (see `warp_state`), in the kernel's argument order.
+        # Named views of what the task layer may write (see `warp_state`), named as the fields of EnvState.
         self._state_views = {
             "pos": view(self.pos, wp.vec3),
             "quat": view(self.quat),
@@ -252,18 +254,18 @@ class QuadSim:
             "contact_count": view(self.contact_count),
         }
         self._actions_view = view(self._actions, wp.vec4)
-        return [
-            self._vehicle,
-            self._frames,
-            self._actions_view,
-            view(p.thrust_to_weight),
-            view(p.inv_mass),
-            view(p.drag_coef, wp.vec3),
-            view(p.kp, wp.vec3),
-            view(p.ki, wp.vec3),
-            view(p.kd, wp.vec3),
-            *self._state_views.values(),
-        ]
+        inputs = kernels.EnvInputs()
+        inputs.actions = self._actions_view
+        inputs.thrust_to_weight = view(p.thrust_to_weight)
+        inputs.inv_mass = view(p.inv_mass)
+        inputs.drag_coef = view(p.drag_coef, wp.vec3)
+        inputs.kp = view(p.kp, wp.vec3)
+        inputs.ki = view(p.ki, wp.vec3)
+        inputs.kd = view(p.kd, wp.vec3)
+        state = kernels.EnvState()
+        for name, array in self._state_views.items():
+            setattr(state, name, array)
+        return inputs, state
 
     # ------------------------------------------------------------------ public API
     @property
@@ -339,12 +341,13 @@ class QuadSim:
         torch_stream.wait_stream(warp_stream)
 
     def _launch(self) -> None:
+        args = [self._vehicle, self._frames, self._env_inputs, self._env_state]
         if self._lanes:
             # CPU: eight environments per thread in SIMD lanes (see kernels.step_policy_lanes).
-            args = [*self._step_inputs[:2], self.num_envs, *self._step_inputs[2:]]
-            wp.launch(kernels.step_policy_lanes, dim=(self.num_envs + 7) // 8, inputs=args, device=self.wp_device)
+            dim = (self.num_envs + kernels.CPU_LANES - 1) // kernels.CPU_LANES
+            wp.launch(kernels.step_policy_lanes, dim=dim, inputs=args, device=self.wp_device)
         else:
-            wp.launch(kernels.step_policy, dim=self.num_envs, inputs=self._step_inputs, device=self.wp_device)
+            wp.launch(kernels.step_policy, dim=self.num_envs, inputs=args, device=self.wp_device)
 
     def warp_state(self) -> dict[str, wp.array]:
         """Warp views (no copies) of the state, the controller memory and the applied actions, for task

@@ -82,8 +82,11 @@ def test_cuda_matches_cpu(device, graph):
 
 
 @pytest.mark.parametrize("num_envs", [13, 64])
-def test_cpu_lane_kernel_matches_the_one_env_per_thread_kernel(num_envs):
-    """The CPU's 8-lane kernel against the kernel CUDA runs (here on the CPU), including a partial lane."""
+def test_cpu_lane_kernel_equals_the_one_env_per_thread_kernel(num_envs):
+    """The CPU's 8-lane kernel against the kernel CUDA runs (here on the CPU), including a partial lane.
+
+    Both run the same lane functions, one lane per thread or eight, so every float is the same.
+    """
     state, actions = random_flights(num_envs, seed=21)
     lanes = QuadSim(num_envs=num_envs)
     plain = QuadSim(num_envs=num_envs, cpu_lanes=False)
@@ -94,7 +97,7 @@ def test_cpu_lane_kernel_matches_the_one_env_per_thread_kernel(num_envs):
         lanes.step(a)
         plain.step(a)
     assert int(plain.contact_count.sum()) > 0
-    assert torch.equal(lanes.contact_count, plain.contact_count)
-    assert torch.allclose(lanes.pos, plain.pos, atol=2e-3)
-    assert torch.allclose(lanes.quat, plain.quat, atol=1e-3)
-    assert torch.allclose(lanes.motor_speeds, plain.motor_speeds, rtol=1e-3, atol=1.0)
+    for name in ("pos", "quat", "lin_vel", "ang_vel", "motor_speeds", "contact", "contact_count"):
+        assert torch.equal(getattr(lanes, name), getattr(plain, name)), name
+    assert torch.equal(lanes._rate_integral, plain._rate_integral)
+    assert torch.equal(lanes._prev_rate, plain._prev_rate)
