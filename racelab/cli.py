@@ -884,8 +884,8 @@ def search(
         spec, _ = load_study(study)
         if population is None and embedded and not options and slots == 1:
             budget, overrides = apply_preset(spec, preset)
-            population = default_population(preset, device or resolve(overrides, base_config(spec)).train.device,
-                                            trials or budget.trials)
+            cfg = resolve({**overrides, **({"train.device": device} if device else {})}, base_config(spec))
+            population = default_population(preset, cfg, trials or budget.trials)
         if population:
             from racelab.search.population_search import run_population_search
 

@@ -113,9 +113,8 @@ def ablation_runs(
     stdout, a line every `PROGRESS_S` s).
     """
     planned, evaluation, experiment = plan_runs(preset=preset, seeds=seeds, device=device, overrides=overrides)
-    train_device = planned[0].config["train"]["device"]
-    if population is None:
-        population = populations_by_default(preset, train_device)
+    if population is None:  # the default only where the runs would otherwise train one at a time
+        population = slots == 1 and populations_by_default(preset, RaceConfig.model_validate(planned[0].config))
     if population and slots != 1:
         raise ValueError("--slots: a population trains all its runs in one process; pass --no-population to "
                          "train them --slots at a time")

@@ -273,10 +273,10 @@ class CodeSearch:
         self.slots = slots
         # Candidates per population (0: one run at a time); by default a whole round for a cuda `full` preset.
         if population is None:  # the default only where the runs would otherwise train here, one at a time
-            population = (default_population(preset, self.base.train.device, self.spec.samples)
+            population = (default_population(preset, self.base, self.spec.samples)
                           if embedded_worker and not executor and slots == 1 else 0)
         if population < 0:
-            raise ConfigError(f"--population must be at least 1 (got {population})")
+            raise ConfigError(f"--population must be 0 (one run at a time) or more (got {population})")
         self.population = population
         if self.population and (not embedded_worker or executor or slots != 1):
             raise ConfigError("a population trains here, in one process (no --no-worker, --executor or --slots)")

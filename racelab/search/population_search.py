@@ -46,7 +46,7 @@ from racelab.search.study import (
     suggest,
 )
 from racelab.train.objective import intermediate_value, objective_value
-from racelab.train.population.members import check_members
+from racelab.train.population.members import check_members, check_varied_keys
 
 _DONE = (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED, optuna.trial.TrialState.FAIL)
 
@@ -71,6 +71,11 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
     if population < 1:
         raise ConfigError(f"--population must be at least 1 (got {population})")
     spec, preset_overrides, base, resolved = study_budget(spec, preset, trials, device)
+    try:  # before any trial is asked: what could never train as one population
+        check_members([resolved])
+        check_varied_keys(list(spec.space), "its search space")
+    except ConfigError as exc:
+        raise ConfigError(f"study {spec.name} cannot train as populations: {exc}") from None
     check_device(resolved.train.device, "train.device")
     iterations = resolved.train.iterations
     study = make_population_study(spec, store.url, iterations)

@@ -222,18 +222,19 @@ def base_config(spec: StudySpec) -> RaceConfig:
 DEFAULT_POPULATION = 16
 
 
-def populations_by_default(preset: str | None, device: str) -> bool:
-    """Whether a command trains its runs as populations unless told: for a preset named `full` on cuda, where
-    one full-budget run leaves most of the card idle.
+def populations_by_default(preset: str | None, cfg: RaceConfig) -> bool:
+    """Whether a command trains runs of `cfg` (the base with the preset) as populations unless told: for a
+    preset named `full` on cuda, where one full-budget run leaves most of the card idle, unless the runs are
+    recipes (a population trains one stage).
     """
-    return preset == "full" and device.startswith("cuda")
+    return preset == "full" and cfg.train.device.startswith("cuda") and not cfg.train.stages
 
 
-def default_population(preset: str | None, device: str, batch: int) -> int:
+def default_population(preset: str | None, cfg: RaceConfig, batch: int) -> int:
     """Members per population when the command does not say: `batch` (a round, or the trials; at most
     DEFAULT_POPULATION) where `populations_by_default`, else 0 (one run at a time).
     """
-    return min(batch, DEFAULT_POPULATION) if populations_by_default(preset, device) else 0
+    return min(batch, DEFAULT_POPULATION) if populations_by_default(preset, cfg) else 0
 
 
 def check_device(device: str, key: str = "--device") -> None:

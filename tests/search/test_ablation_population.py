@@ -17,6 +17,7 @@ import torch
 from typer.testing import CliRunner
 
 from racelab.cli import app
+from racelab.config import load_config, resolve
 from racelab.report import tables
 from racelab.report.build import build_ablation_report
 from racelab.runs import RunStore
@@ -24,6 +25,10 @@ from racelab.runs.store import INTERRUPTED
 from racelab.search.ablation_study import ablation_variants
 from racelab.search.ablations import OWNER, ablation_runs, population_folder
 from racelab.search.study import populations_by_default as population_default
+
+
+def _on(device):
+    return resolve({"train.device": device})
 
 # 8 envs, 8-step rollouts, a checkpoint every iteration; deaths from 0.1 s on end episodes within the
 # first rollouts.
@@ -50,9 +55,12 @@ def iterations(run) -> list[int]:
 
 
 def test_population_is_the_default_on_cuda_with_the_full_preset_only():
-    assert population_default("full", "cuda") and population_default("full", "cuda:1")
-    assert not population_default("full", "cpu") and not population_default("quick", "cuda")
-    assert not population_default(None, "cuda")
+    assert population_default("full", _on("cuda")) and population_default("full", _on("cuda:1"))
+    assert not population_default("full", _on("cpu")) and not population_default("quick", _on("cuda"))
+    assert not population_default(None, _on("cuda"))
+    recipe = resolve({"train.device": "cuda"}, load_config(Path(__file__).parents[2] / "experiments" / "recipes"
+                                                          / "powerloop-short.yaml"))
+    assert not population_default("full", recipe)  # a population trains one stage
 
 
 def test_a_population_trains_in_one_process_so_slots_are_refused(tmp_path):

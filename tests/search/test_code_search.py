@@ -175,10 +175,14 @@ def test_rounds_as_populations_resume_after_an_interruption(tmp_path, monkeypatc
 
 
 def test_populations_by_default_only_for_a_full_preset_on_cuda(tmp_path):
+    from racelab.config import resolve
     from racelab.search.study import default_population
 
-    assert default_population("full", "cuda", 5) == 5 and default_population("full", "cuda:1", 40) == 16
-    assert default_population("quick", "cuda", 5) == 0 and default_population("full", "cpu", 5) == 0
+    cuda, cuda1, cpu = (resolve({"train.device": d}) for d in ("cuda", "cuda:1", "cpu"))
+    assert default_population("full", cuda, 5) == 5 and default_population("full", cuda1, 40) == 16
+    assert default_population("quick", cuda, 5) == 0 and default_population("full", cpu, 5) == 0
+    recipe = resolve({"train.stages": [{"name": "a", "iterations": 2}, {"name": "b", "iterations": 1}]}, cuda)
+    assert default_population("full", recipe, 5) == 0  # a population trains one stage
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
     assert CodeSearch(tiny_study(), store=store, preset="tiny", workspace=tmp_path).population == 0
     with pytest.raises(ConfigError, match="a population trains here, in one process"):

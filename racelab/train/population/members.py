@@ -94,8 +94,9 @@ def check_members(members: Sequence[RaceConfig]) -> None:
     flats = [_flatten(m.model_dump(mode="json")) for m in members]
     for k, (member, flat) in enumerate(zip(members, flats, strict=True)):
         for key, (needed, why) in UNSUPPORTED.items():
-            if flat.get(key, _value_at(flat, key)) != needed:
-                raise ConfigError(f"{key}: {member_label(member, k)} sets {flat.get(key)!r}; a population needs "
+            value = flat.get(key, _value_at(flat, key))
+            if value != needed:
+                raise ConfigError(f"{key}: {member_label(member, k)} sets {_short(value)}; a population needs "
                                   f"{needed!r} ({why})")
     for key, why in SHARED_KEYS.items():
         values = [_value_at(f, key) for f in flats]
@@ -109,3 +110,14 @@ def check_members(members: Sequence[RaceConfig]) -> None:
 def _short(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+def check_varied_keys(keys: Sequence[str], where: str) -> None:
+    """Refuse up front dotted keys that would have to differ between members (a search space's): a key of
+    `SHARED_KEYS` (or one under or above it) or an `UNSUPPORTED` setting; the error names `where` and the key.
+    """
+    for key in keys:
+        for fixed in [*SHARED_KEYS, *UNSUPPORTED]:
+            if key == fixed or key.startswith(fixed + ".") or fixed.startswith(key + "."):
+                why = SHARED_KEYS.get(fixed) or UNSUPPORTED[fixed][1]
+                raise ConfigError(f"{where}: {key} cannot differ between the members of a population ({why})")
