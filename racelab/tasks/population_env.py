@@ -70,6 +70,7 @@ class PopulationEnv(RacingEnv):
         envs_per_member: N; member k owns environments k·N:(k+1)·N.
         member_term_names: Per member, the names of its reward terms (as a lone run names them).
         member_programs: Per member, its reward program (None: the built-in terms of its config).
+        member_errors: The members whose program raised during training, with the error.
     """
 
     def __init__(
@@ -176,6 +177,7 @@ class PopulationEnv(RacingEnv):
         """Each member's program (one load per distinct source); the base class's single program is unused."""
         loaded: dict[str, RewardProgram] = {}
         self.member_programs: list[RewardProgram | None] = []
+        self.member_errors: dict[int, str] = {}  # members whose program raised while training: the reason
         for k, m in enumerate(self.members):
             code = m.reward.code
             if code and code not in loaded:
@@ -215,15 +217,29 @@ class PopulationEnv(RacingEnv):
         return _merged_order(own)
 
     def _reward_terms(self, t: StepTransition) -> dict[str, torch.Tensor]:
-        """The built-in terms over all environments, then each program member's terms in its own rows."""
+        """The built-in terms over all environments, then each program member's terms in its own rows.
+
+        A program that raises (or changes its term names) fails its member alone, as it would fail a lone
+        run: its rows get NaN rewards, which the trainer fails the member by, with the program's error from
+        `member_errors`; the program is not called again.
+        """
         out = {name: weight * fn(t) for name, (weight, fn) in self.terms.items()}
         for k, program in enumerate(self.member_programs):
             if program is None:
                 continue
-            terms = evaluate_program(program, self.member_transition(t, k))
-            if set(terms) != set(self.member_term_names[k]):
-                raise RuntimeError(f"the reward program of member {k} changed its term names to {sorted(terms)}")
             rows = self.member_slice(k)
+            terms: dict[str, torch.Tensor] | None = None
+            if k not in self.member_errors:
+                try:
+                    terms = evaluate_program(program, self.member_transition(t, k))
+                    if set(terms) != set(self.member_term_names[k]):
+                        raise RewardCodeError(f"the reward program changed its term names to {sorted(terms)}")
+                except RewardCodeError as exc:
+                    self.member_errors[k] = f"reward program: {exc}"
+                    terms = None
+            if terms is None:
+                terms = {name: torch.full((self.envs_per_member,), torch.nan, device=self.device)
+                         for name in self.member_term_names[k]}
             for name, value in terms.items():
                 column = out.get(name)
                 if column is None:

@@ -304,9 +304,11 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         for m in live:
             result = updates[m.index]
             if result.error is not None:
-                _fail(m, it, result.error, ppo, log, prefix)
+                # a reward program that raised gave NaN rewards: its own error is the reason
+                error = env.member_errors.get(m.index, result.error)
+                _fail(m, it, error, ppo, log, prefix)
                 if on_failure is not None:
-                    on_failure(m.index, result.error)
+                    on_failure(m.index, error)
                 continue
             rows[m.index] = _row(m, it, result, extras["log"][m.index], collect, learn, t * n)
             m.metrics.append(rows[m.index])

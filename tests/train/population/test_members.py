@@ -126,3 +126,28 @@ def test_a_members_broken_program_is_refused_naming_the_member():
     members = [tiny_member("a", 0), tiny_member("b", 1, **{"env.reward.code": broken})]
     with pytest.raises(RewardCodeError, match=r"reward program of member 1: term 'x' is not finite"):
         PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
+
+
+#: Passes the checks on the start states (all at rest), then changes its term names once the drones move.
+PROGRAM_CHANGES_TERMS = """def reward_terms(s):
+    if float(s.speed.sum()) > 1e-3:
+        return {"still": s.speed * 0.0, "moving": s.speed}
+    return {"still": s.speed * 0.0}
+"""
+
+
+def test_a_program_that_fails_while_training_fails_its_member_alone(tmp_path, one_thread):
+    from racelab.train.population import train_population
+
+    members = [tiny_member("a", 0), tiny_member("bad", 1, **{"env.reward.code": PROGRAM_CHANGES_TERMS})]
+    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
+    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
+    actions = torch.full((16, 4), 0.5)
+    _, rew, _, _ = pop.step(torch.cat([actions, actions]))
+    _, r, _, _ = alone.step(actions)
+    assert torch.equal(rew[:16], r) and torch.isnan(rew[16:]).any()
+    assert pop.member_errors == {1: "reward program: the reward program changed its term names to ['moving', "
+                                    "'still']"}
+    summaries = train_population(members, [tmp_path / "a", tmp_path / "bad"], log=lambda _line: None)
+    assert "error" not in summaries[0] and summaries[1]["error"].startswith("reward program: ")
+    assert (tmp_path / "a" / "model_2.pt").is_file()
