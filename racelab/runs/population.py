@@ -55,6 +55,27 @@ def read_population_file(folder: Path) -> dict | None:
     return read_folder_record(folder, POPULATION_RECORD)
 
 
+#: The key of a member run's `origin` that names its population's training folder (an absolute path).
+FOLDER_KEY = "population_folder"
+
+
+def new_population_folder(workspace: Path, name: str) -> Path:
+    """A fresh training folder for a population called `name` under `workspace` (absolute, so that a search
+    resumed from another working directory finds it; unique, so that two stores never share one).
+    """
+    return workspace.resolve() / f"{name}-{uuid.uuid4().hex[:8]}"
+
+
+def population_folder(store: RunStore, runs: list[Run]) -> Path:
+    """The training folder of the population `runs` (member runs that name it in their origin), with its
+    record written again from the store if the process that made the runs stopped before writing it.
+    """
+    folder = Path((runs[0].origin or {})[FOLDER_KEY])
+    if read_population_file(folder) is None:
+        write_population_file(folder, store, folder.name, runs)
+    return folder
+
+
 class _Heartbeats(threading.Thread):
     """Heartbeats of every member run (with its last metrics row); a cancel request interrupts the main
     thread.

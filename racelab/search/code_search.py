@@ -45,7 +45,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore
-from racelab.runs.population import perform_population_here, resume_population, write_population_file
+from racelab.runs.population import (
+    FOLDER_KEY,
+    new_population_folder,
+    perform_population_here,
+    population_folder,
+    resume_population,
+    write_population_file,
+)
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
 from racelab.search.driver import RunDriver
@@ -283,10 +290,11 @@ class CodeSearch:
         self.workspace = workspace or Path("runs") / "populations"
         self.owner = f"study:{self.spec.name}"[:200]
         # `executor`: the embedded executor's options (racelab.runs.executors.make_executor), e.g. {"executor": "ray"}.
+        # The embedded worker performs the candidates that train alone (those of a round made one run at a
+        # time, also when the search goes on with populations); populations train in this process.
         self.driver = RunDriver(store, owner=self.owner, name=f"search:{self.spec.name}",
                                 title=f"study {self.spec.name}", slots=slots, workspace=workspace,
-                                embedded_worker=embedded_worker and not self.population, executor=executor,
-                                poll_s=poll_s)
+                                embedded_worker=embedded_worker, executor=executor, poll_s=poll_s)
         self.reported: set[int] = set()
 
     # -------------------------------------------------------------------------- making candidates
@@ -322,20 +330,15 @@ class CodeSearch:
     def _record_population(self, round_: int, pending: list[_Pending]) -> list[Candidate]:
         """Candidates that passed the checks as one population (one group; its training folder written)."""
         trial = self.store.list(study=self.spec.name, limit=1)[1]
+        folder = new_population_folder(self.workspace, f"{self.spec.name}-r{round_}")
         runs = self.store.create_population(
             members=[{"name": c.cfg.name, "config": c.cfg.model_dump(mode="json"), "seed": self.spec.train_seed,
-                      "trial": trial + j, "origin": c.origin} for j, c in enumerate(pending)],
+                      "trial": trial + j, "origin": {**c.origin, FOLDER_KEY: str(folder)}}
+                     for j, c in enumerate(pending)],
             experiment=self.spec.base, study=self.spec.name, device=self.base.train.device,
             evaluation=self.spec.evaluation.model_dump(), owner=self.owner)
-        folder = self.workspace / f"{self.spec.name}-r{round_}-g{runs[0].group_id}"
         write_population_file(folder, self.store, folder.name, runs)
         return [Candidate(r) for r in runs]
-
-    def _population_folder(self, runs: list[Run]) -> Path:
-        """The training folder of a population of candidates (where its members write, once started)."""
-        if runs[0].run_dir:
-            return Path(runs[0].run_dir).parent
-        return self.workspace / f"{self.spec.name}-r{int(runs[0].origin['round'])}-g{runs[0].group_id}"
 
     def _from_templates(self, round_: int, sample: int, parents: list[tuple[ProgramSpec, Candidate | None]],
                         tried: set[str]) -> _Pending:
@@ -424,15 +427,14 @@ class CodeSearch:
             runs = self.store.group_of(group)
             if all(r.status in FINAL and not (r.error or "").startswith(INTERRUPTED) for r in runs):
                 continue
-            folder = self._population_folder(runs)
+            folder = population_folder(self.store, runs)
             resume_population(self.store, folder)
             print(f"population {folder.name}: {len(runs)} candidates (runs {runs[0].id}–{runs[-1].id})", flush=True)
             perform_population_here(self.store, folder, log=lambda line: print(line, flush=True))
 
     def _wait(self, round_: int, have: dict[tuple[int, int], Candidate]) -> None:
         keys = [k for k in sorted(have) if k[0] == round_]
-        if self.population:
-            self._train_populations(keys, have)
+        self._train_populations(keys, have)  # whatever the mode now: a population goes on as one
 
         def settle() -> bool:
             for k in keys:

@@ -23,6 +23,7 @@ its trials, and then asks new ones.
 
 from __future__ import annotations
 
+import datetime as dt
 import statistics
 from pathlib import Path
 from typing import Any
@@ -32,13 +33,24 @@ import optuna
 from racelab.config import ConfigError, resolve
 from racelab.runs import RunStore
 from racelab.runs.population import (
+    FOLDER_KEY,
     PRUNED,
+    new_population_folder,
     perform_population_here,
+    population_folder,
     read_population_file,
     resume_population,
     write_population_file,
 )
-from racelab.search.runner import _format_row, make_study, study_budget, study_owner, write_best
+from racelab.search.runner import (
+    NO_RUNS_GRACE_S,
+    _format_row,
+    _tell,
+    make_study,
+    study_budget,
+    study_owner,
+    write_best,
+)
 from racelab.search.study import (
     StudySpec,
     check_device,
@@ -66,7 +78,7 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
                           output: Path | None = None) -> dict[str, Any]:
     """Run the study until it has `trials` finished trials, `population` trials at a time; returns the
     best trial as `racelab.search.runner.run_search` does. Training folders go to `workspace`
-    (default runs/populations/<study>-g<group>).
+    (default runs/populations; a folder per population, `<study>-<8 hex digits>`).
     """
     if population < 1:
         raise ConfigError(f"--population must be at least 1 (got {population})")
@@ -111,12 +123,13 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
             for trial, _ in asked:
                 study.tell(trial, state=optuna.trial.TrialState.FAIL)
             raise ConfigError(f"study {spec.name}: its trials cannot train as one population: {exc}") from None
+        folder = new_population_folder(workspace, spec.name)
         runs = store.create_population(
             members=[{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed,
-                      "trial": t.number} for m, t in zip(members, owners, strict=True)],
+                      "trial": t.number, "origin": {FOLDER_KEY: str(folder)}}
+                     for m, t in zip(members, owners, strict=True)],
             experiment=spec.base, study=spec.name, device=resolved.train.device.split(":")[0],
             evaluation=spec.evaluation.model_dump(), owner=owner)
-        folder = workspace / f"{spec.name}-g{runs[0].group_id}"
         write_population_file(folder, store, folder.name, runs)
         print(f"population {folder.name}: trials {', '.join(str(t.number) for t, _ in asked)} "
               f"(runs {runs[0].id}–{runs[-1].id})", flush=True)
@@ -134,13 +147,20 @@ def _interrupted_rounds(study: optuna.Study, spec: StudySpec, store: RunStore,
     if not running:
         return []
     runs, _ = store.list(study=spec.name, limit=1_000_000)
+    alone = sorted({r.trial for r in runs if r.trial in running and r.group_id is None})
+    if alone:
+        raise ConfigError(f"study {spec.name}: trial(s) {', '.join(map(str, alone))} were queued one run at a time; "
+                          "go on with `platform search` without --population first")
+    now = dt.datetime.now()  # Optuna's datetime_start is local and naive
     for number in sorted(set(running) - {r.trial for r in runs}):  # asked, but stopped before its runs were queued
-        study.tell(number, state=optuna.trial.TrialState.FAIL)
+        started = running[number].datetime_start
+        if started is None or (now - started).total_seconds() >= NO_RUNS_GRACE_S:  # else: being queued right now
+            _tell(study, number, state=optuna.trial.TrialState.FAIL)
     groups = sorted({r.group_id for r in runs if r.group_id is not None and r.trial in running})
     out = []
     for group in groups:
         members = store.group_of(group)
-        folder = Path(members[0].run_dir).parent if members[0].run_dir else workspace / f"{spec.name}-g{group}"
+        folder = population_folder(store, members)
         numbers = sorted({r.trial for r in members if r.trial in running})
         asked = [(optuna.trial.Trial(study, running[n]._trial_id), params_from_optuna(spec, running[n].params))
                  for n in numbers]
@@ -181,13 +201,13 @@ def _train_and_tell(study: optuna.Study, store: RunStore, folder: Path,
     for trial, params in asked:
         mine = [r for r in done if r.trial == trial.number]
         if trial.number in pruned or any((r.error or "").startswith(PRUNED) for r in mine):
-            study.tell(trial, state=optuna.trial.TrialState.PRUNED)
-            print(_format_row(trial.number, "pruned", None, mine, params), flush=True)
+            if _tell(study, trial, state=optuna.trial.TrialState.PRUNED):
+                print(_format_row(trial.number, "pruned", None, mine, params), flush=True)
         elif all(r.status == "succeeded" and r.results for r in mine):
             value = objective_value([r.results for r in mine])
-            study.tell(trial, values=value)
-            print(_format_row(trial.number, "complete", value, mine, params), flush=True)
+            if _tell(study, trial, values=value):
+                print(_format_row(trial.number, "complete", value, mine, params), flush=True)
         else:
-            study.tell(trial, state=optuna.trial.TrialState.FAIL)
             errors = [((r.error or "").strip().splitlines() or [""])[-1] for r in mine if r.status != "succeeded"]
-            print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)
+            if _tell(study, trial, state=optuna.trial.TrialState.FAIL):
+                print(_format_row(trial.number, "failed", None, mine, params) + f" | {errors}", flush=True)

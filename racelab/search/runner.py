@@ -242,6 +242,8 @@ def reconcile(store: RunStore, spec: StudySpec, *, now: dt.datetime | None = Non
     for number, p in open_trials(study, spec, store).items():
         if not p.run_ids and p.started is not None and (now - p.started).total_seconds() < NO_RUNS_GRACE_S:
             continue
+        if any((run := store.get(i)) is not None and run.group_id is not None for i in p.run_ids):
+            continue  # a population's trials are reported, pruned and told by the process that trains it
         settle_trial(study, number, p, store)
 
 
@@ -290,6 +292,10 @@ def run_search(
 
     # Resume: trials left RUNNING by an interrupted search are re-attached to their runs (or failed).
     pending = open_trials(study, spec, store)
+    together = sorted(n for n, p in pending.items() if any(store.get(i).group_id is not None for i in p.run_ids))
+    if together:
+        raise ConfigError(f"study {spec.name}: trial(s) {', '.join(map(str, together))} train as a population; "
+                          "go on with `platform search --population K` first")
     for p in pending.values():
         driver.requeue_orphans(store.get(rid) for rid in p.run_ids)
         again = store.requeue_interrupted(p.run_ids, owner)

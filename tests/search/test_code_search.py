@@ -152,7 +152,13 @@ def test_rounds_as_populations_resume_after_an_interruption(tmp_path, monkeypatc
     assert sorted(stopped) == [(1, 0), (1, 1), (1, 2)]
     assert all(c.run.status == "cancelled" and c.run.error.startswith("interrupted") for c in stopped.values())
     assert all((Path(c.run.run_dir) / "model_1.pt").is_file() for c in stopped.values())
+    # The folder's record is written again from the store where it is missing (a kill before it was written).
+    folder = Path(stopped[(1, 0)].run.origin["population_folder"])
+    (folder / "population.json").unlink()
     capsys.readouterr()
+    # Run again one run at a time, the stopped round still goes on as the population it is (no worker claims it).
+    search(store, tmp_path, rounds=1, samples=3, population=0)
+    assert all(c.run.status == "succeeded" for c in load_candidates(store, "reward_code").values())
     out = search(store, tmp_path, rounds=2, samples=3, population=3)
     cands = load_candidates(store, "reward_code")
     assert sorted(cands) == [(r, k) for r in (1, 2) for k in range(3)]
@@ -165,7 +171,7 @@ def test_rounds_as_populations_resume_after_an_interruption(tmp_path, monkeypatc
         assert (Path(c.run.run_dir) / "reward.py").read_text() == c.code
         assert c.run.results["reflection"]["iterations"] == 4
     resumed = capsys.readouterr().out
-    assert "population reward_code-r1-g" in resumed and "population reward_code-r2-g" in resumed
+    assert "population reward_code-r1-" in resumed and "population reward_code-r2-" in resumed
     # The resumed round went on from its checkpoints, not from the start.
     assert "resuming" in resumed and "from model_" in resumed
     for c in cands.values():

@@ -67,7 +67,7 @@ def test_a_population_search_asks_trains_prunes_and_tells_three_trials_at_once(t
             assert run.status == "succeeded" and t.value is not None and "three_lap_time_s" in run.results
             assert run.config["env"]["reward"]["scales"]["gate"] == t.params["env.reward.scales.gate"]
     assert best["best"]["trial"] in [t.number for t in study.trials] and (tmp_path / "best.yaml").is_file()
-    assert "population tiny_population-g" in capsys.readouterr().out
+    assert "population tiny_population-" in capsys.readouterr().out
 
 
 def test_an_interrupted_round_goes_on_from_its_checkpoints(tmp_path, one_thread, monkeypatch, capsys):
@@ -110,3 +110,30 @@ def test_an_interrupted_round_goes_on_from_its_checkpoints(tmp_path, one_thread,
         assert [row.split(",")[0] for row in rows] == ["0", "1", "2", "3"]
         # trained on from the checkpoint of iteration 0 (save_interval 2), not from the start
         assert json.loads((Path(run.run_dir) / "train.json").read_text())["start_iteration"] == 1
+
+
+def test_a_search_goes_on_only_in_the_mode_its_open_trials_were_queued_in(tmp_path):
+    """Trials left RUNNING as lone runs are not picked up by a population search, nor a population's trials by
+    a search one run at a time: each says which command goes on with them (nothing hangs or is lost)."""
+    from racelab.config import ConfigError
+    from racelab.search.population_search import make_population_study
+    from racelab.search.runner import run_search
+
+    (tmp_path / "base.yaml").write_text(BASE)
+    path = tmp_path / "tiny_population.yaml"
+    path.write_text(STUDY.format(base=tmp_path / "base.yaml"))
+    spec, _ = load_study(str(path))
+    store = RunStore(f"sqlite:///{tmp_path / 'runs.db'}")
+    study = make_population_study(spec, store.url, 4)
+    lone = study.ask()
+    store.create_run(name="lone", config={}, seed=0, study=spec.name, trial=lone.number, git_commit="t")
+    with pytest.raises(ConfigError, match=r"trial\(s\) 0 were queued one run at a time; go on with `platform search` "
+                                          "without --population"):
+        run_population_search(spec, store=store, population=2, workspace=tmp_path / "ws")
+    study.tell(lone, state=optuna.trial.TrialState.FAIL)
+    together = study.ask()
+    store.create_population(members=[{"name": "m", "config": {}, "seed": 0, "trial": together.number}],
+                            study=spec.name, git_commit="t")
+    with pytest.raises(ConfigError, match=r"trial\(s\) 1 train as a population; go on with `platform search "
+                                          "--population K`"):
+        run_search(spec, store=store, workspace=tmp_path / "ws", embedded_worker=False)
