@@ -142,12 +142,11 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
     trial = study.ask()
     params = suggest(trial, spec)
     try:
-        cfg = resolve({**params, **overrides}, base)
+        cfg = resolve({**params, **overrides, "name": f"{spec.name}-t{trial.number}"}, base)
         stages = store_stages(plan_recipe(cfg, origin=f"study {spec.name}, trial {trial.number}"))
     except ConfigError:
         study.tell(trial, state=optuna.trial.TrialState.FAIL)
         raise
-    cfg.name = f"{spec.name}-t{trial.number}"
     ids, last = [], []
     for k in range(spec.seeds_per_trial):
         common = {"seed": k, "experiment": spec.base, "study": spec.name, "trial": trial.number,
@@ -199,10 +198,14 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
     runs = [store.get(i) for i in p.run_ids]
     # Pruning on training progress (gates per episode) of the trial's running runs, reported once per iteration
     # seen; a pruned trial's runs that have not finished are cancelled (the queued ones at once).
+    # A recipe's stages count iterations over the whole recipe, so a later stage's progress goes on the same axis;
+    # a stage that succeeded is not an end (its next stage waits), a failed or cancelled run is.
+    final = [r for r in runs if p.result_ids is None or r.id in p.result_ids]
     live = [r for r in runs if r.status == "running" and r.progress]
     its = [int(r.progress["iteration"]) for r in live if r.progress.get("iteration") is not None]
     gates = [g for r in live if (g := r.progress.get("Episode/gates_passed")) is not None]
-    if its and gates and min(its) not in p.reported and not any(r.status in FINAL for r in runs):
+    ended = any(r.status in FINAL for r in final) or any(r.status in ("failed", "cancelled") for r in runs)
+    if its and gates and min(its) not in p.reported and not ended:
         step = min(its)
         p.trial.report(intermediate_value(sum(gates) / len(gates)), step)
         p.reported.add(step)
@@ -215,7 +218,6 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
             return "pruned"
     if not all(r.status in FINAL for r in runs) or any(_interrupted(r) for r in runs):
         return None  # an interrupted run waits for the search to resume (not a failed trial)
-    final = [r for r in runs if p.result_ids is None or r.id in p.result_ids]
     ok = [r for r in final if r.status == "succeeded" and r.results]
     if len(ok) == len(final) and all(r.status == "succeeded" for r in runs):
         value = objective_value([r.results for r in ok])

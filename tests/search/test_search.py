@@ -139,6 +139,7 @@ def test_a_study_over_a_recipe_trains_each_trial_as_its_stages(tmp_path):
     for t in study.trials:
         explore, settle = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.id)
         assert settle.parent_id == explore.id and settle.root_id == explore.id
+        assert explore.config["name"] == settle.config["name"] == f"recipe_study-t{t.number}"
         assert explore.config["train"]["iterations"] == t.params["train.stages.0.iterations"]
         assert settle.config["train"]["iterations"] == t.params["train.stages.0.iterations"] + 1
         assert settle.config["ppo"]["desired_kl"] == pytest.approx(t.params["train.stages.1.overrides.ppo.desired_kl"])
