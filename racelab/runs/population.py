@@ -33,7 +33,7 @@ from racelab.run_layout import (
 )
 from racelab.runs.executor import last_progress, run_spec, write_result, write_run_spec
 from racelab.runs.foreground import Cancelled
-from racelab.runs.store import Run, RunStore
+from racelab.runs.store import INTERRUPTED, Run, RunStore
 
 PRUNED = "cancelled: its trial was pruned"  # the error of a pruned member's run, as a search's pruned runs
 
@@ -210,8 +210,9 @@ def resume_population(store: RunStore, folder: Path) -> list[Run]:
             raise FileNotFoundError(f"--resume: run {run_id} of {folder} is not in {store.url}")
         d = Path(record["dirs"][str(run_id)])
         own_failure, pruned = (d / MEMBER_FAILURE).is_file(), (d / MEMBER_PRUNED).is_file()
-        if (run.status == "running" or (run.status == "cancelled" and not pruned)
-                or (run.status == "failed" and not own_failure)):
+        # Cancelled by an interrupted command (Ctrl-C of a search or report) goes on; cancelled on request stays.
+        interrupted = run.status == "cancelled" and not pruned and (run.error or "").startswith(INTERRUPTED)
+        if run.status == "running" or interrupted or (run.status == "failed" and not own_failure):
             store.retry(run_id)
         runs.append(store.get(run_id))
     return runs

@@ -158,12 +158,13 @@ def _start_iteration(run_dirs: Sequence[Path], resume: bool) -> tuple[int, dict[
         return 0, {}, set()
     failed = {k for k, d in enumerate(run_dirs) if (d / MEMBER_FAILURE).is_file() or (d / MEMBER_PRUNED).is_file()}
     found: dict[int, Path] = {}
-    for k, d in enumerate(run_dirs):
-        if k in failed:
-            continue
-        path = _newest_readable(d)
+    live = [k for k in range(len(run_dirs)) if k not in failed]
+    if all(_newest_readable(run_dirs[k]) is None for k in live):
+        return 0, {}, failed  # stopped before the first checkpoint (a member failed or was pruned before it)
+    for k in live:
+        path = _newest_readable(run_dirs[k])
         if path is None:
-            raise FileNotFoundError(f"--resume: no readable model_<k>.pt checkpoint in {d}")
+            raise FileNotFoundError(f"--resume: no readable model_<k>.pt checkpoint in {run_dirs[k]}")
         found[k] = path
     iterations = {k: int(p.stem.split("_")[1]) for k, p in found.items()}
     common = min(iterations.values(), default=-1)
@@ -243,6 +244,8 @@ def train_population(members: Sequence[RaceConfig], run_dirs: Sequence[str | Pat
         if cfg.env.reward.code:
             (d / REWARD_PROGRAM).write_text(cfg.env.reward.code)
         state.append(_Member(k, cfg, d, MetricsFile(d / METRICS)))
+        if k not in failed_before and not checkpoints:
+            state[k].metrics.truncate(0)  # a resume from the start: the rows of the stopped attempt go
     for k in failed_before:
         if (run_dirs[k] / MEMBER_PRUNED).is_file():
             state[k].pruned_at = int(json.loads((run_dirs[k] / MEMBER_PRUNED).read_text())["iteration"])

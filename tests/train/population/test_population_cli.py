@@ -92,3 +92,4 @@ def test_a_population_killed_by_sigkill_resumes_from_every_members_last_checkpoi
         assert (d / "model_4.pt").is_file() and (d / "policy.pt").is_file()
     assert (folder / "3-broken" / MEMBER_FAILURE).is_file() and not list((folder / "3-broken").glob("model_*.pt"))
     assert "done: population of 3" in out.stdout
+
