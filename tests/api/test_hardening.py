@@ -199,6 +199,21 @@ def test_a_study_preset_beyond_the_bounds_is_a_422(make_client):
     assert r.status_code == 422 and "RACELAB_API_MAX_ENVS" in r.text
 
 
+def test_a_recipe_studys_stages_are_held_to_the_bounds_and_counted_by_the_quota(make_client):
+    """fast_policy's trials are three-stage recipes: the settle stage's 8192 envs and the searched explore
+    length at the top of its range are what the limits see; the quota counts every stage's run."""
+    r = make_client(max_envs=5000).post("/studies/fast_policy/trials", json={"n": 1, "preset": "full"})
+    assert r.status_code == 422 and "stage 'settle'" in r.text and "RACELAB_API_MAX_ENVS" in r.text
+    r = make_client(max_iterations=2000).post("/studies/fast_policy/trials", json={"n": 1, "preset": "full"})
+    assert r.status_code == 422 and "RACELAB_API_MAX_ITERATIONS" in r.text  # 2400 + 300 + 100 at the top
+    c = make_client(max_queued_runs=4)
+    r = c.post("/studies/fast_policy/trials", json={"n": 2, "preset": "quick"})
+    assert r.status_code == 429 and "would add 6" in r.json()["detail"]
+    r = c.post("/studies/fast_policy/trials", json={"n": 1, "preset": "quick"})
+    assert r.status_code == 201, r.text
+    assert len(r.json()["trials"][0]["run_ids"]) == 3
+
+
 # ---------------------------------------------------------------- queue quota
 def test_queue_quota_on_runs(make_client):
     c = make_client(max_queued_runs=2)

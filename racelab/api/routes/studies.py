@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import optuna
 from fastapi import APIRouter, HTTPException, Path, status
 from sqlalchemy import inspect
@@ -13,6 +15,7 @@ from racelab.api.models import StudiesPublic, StudyPublic, StudySummary, TrialPu
 from racelab.config import ConfigError, resolve
 from racelab.search.runner import make_study, optuna_storage, queue_trial
 from racelab.search.study import apply_preset, available_studies, base_config, load_study, params_from_optuna
+from racelab.train.recipe import plan_recipe
 
 router = APIRouter(prefix="/studies", tags=["studies"])
 NamePath = Path(pattern=r"^[A-Za-z0-9_-]{1,64}$")
@@ -78,15 +81,38 @@ def read_study(store: StoreDep, name: str = NamePath) -> StudyPublic:
                        trials=trials, best=best)
 
 
+#: A recipe stage's own cost keys in a search space: its length, and the cost keys among its overrides.
+_STAGE_COST = re.compile(r"^train\.stages\.\d+\.(iterations|overrides\.(" + "|".join(map(re.escape, COST_KEYS)) + "))$")
+
+
 def _costliest(spec, base, overrides: dict):
-    """The trial configuration at the top of the search space's cost keys (what one trial may cost)."""
+    """The trial configuration at the top of the search space's cost keys (what one trial may cost), a
+    recipe's stage lengths and the cost keys of its stages' overrides included.
+    """
     top = {}
     for key, p in spec.space.items():
-        if key in COST_KEYS:
+        if key in COST_KEYS or _STAGE_COST.match(key):
             values = [v for v in (p.choices or [p.high]) if isinstance(v, (int, float)) and not isinstance(v, bool)]
             if values:
                 top[key] = int(max(values))
     return resolve({**top, **overrides}, base)
+
+
+def _trial_cost(top, settings) -> tuple[list, int]:
+    """The runs of one trial at the top of the space (a plain run, or a recipe's stages, each checked against
+    the limits; a LimitError names the stage) and their env steps in all.
+    """
+    stages = plan_recipe(top, origin="the study's base")
+    steps = 0
+    for stage in stages:
+        try:
+            check_config(stage.config, settings)
+        except LimitError as exc:
+            raise LimitError(exc.key, f"stage {stage.name!r}: {exc.message}" if len(stages) > 1 else exc.message) \
+                from None
+        steps += stage.config.env.num_envs * (stage.end_iteration - stage.start_iteration) \
+            * stage.config.ppo.num_steps_per_env
+    return stages, steps
 
 
 @router.post("/{name}/trials", status_code=status.HTTP_201_CREATED, response_model=TrialsQueued,
@@ -107,6 +133,7 @@ def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: 
         base = base_config(spec)
         top = _costliest(spec, base, overrides)
         check_config(top, settings)
+        stages, trial_steps = _trial_cost(top, settings)
     except ConfigError as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail=[{"loc": ["body", "preset"], "msg": str(exc), "type": "value_error"}]) from None
@@ -114,13 +141,18 @@ def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: 
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail=[{"loc": ["body", "preset"], "msg": f"the study's runs: {exc.message}",
                                      "type": "value_error"}]) from None
-    runs = body.n * spec.seeds_per_trial
+    trials = body.n * spec.seeds_per_trial  # each a run, or a recipe's stages
     with QUEUE_LOCK:
-        check_quota(store, settings, runs, runs * top.env.num_envs * top.train.iterations * top.ppo.num_steps_per_env)
+        check_quota(store, settings, trials * len(stages), trials * trial_steps)
         study = make_study(spec, store.url, resolve(overrides, base).train.iterations)
         queued = []
         for _i in range(body.n):
-            p = queue_trial(study, spec, base, overrides, store)
+            try:
+                p = queue_trial(study, spec, base, overrides, store)
+            except ConfigError as exc:  # a point of the space the configuration refuses (the trial is failed)
+                raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[
+                    {"loc": ["body", "n"], "msg": f"trial {len(queued) + 1} of {body.n}: {exc}",
+                     "type": "value_error"}]) from None
             queued.append(TrialPublic(number=p.trial.number, state="running", value=None, params=p.params,
                                       run_ids=p.run_ids))
     return TrialsQueued(study=spec.name, trials=queued)
