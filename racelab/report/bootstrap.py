@@ -80,7 +80,10 @@ def format_difference(d: Difference, spec: str = "+.2f", *, scale: float = 1.0, 
         return "—"
 
     def num(x: float) -> str:
-        return format(scale * x + 0.0, spec).replace("-", "−")  # + 0.0: no "−0.00"
+        text = format(scale * x, spec)
+        if float(text) == 0.0:  # a value that rounds to zero is shown without a sign's minus ("+0.00")
+            text = format(0.0, spec)
+        return text.replace("-", "−")
 
     interval = "—" if d.low is None or d.high is None else f"{num(d.low)}, {num(d.high)}"
     return f"{num(d.estimate)}{unit} [{interval}]"
