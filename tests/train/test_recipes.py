@@ -213,6 +213,16 @@ def test_the_curriculum_counts_over_the_whole_recipe(trained_recipe):
     assert stages == [1, 1, 2, 2, 2]
 
 
+def _newest_readable_iteration(run_dir: Path) -> int:
+    """The iteration of the newest checkpoint of `run_dir` that loads (what a resume goes on from)."""
+    for path in sorted(run_dir.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]), reverse=True):
+        try:
+            return int(torch.load(path, weights_only=False)["iter"])
+        except RuntimeError:  # written in part when the process was killed
+            continue
+    raise AssertionError(f"no readable checkpoint in {run_dir}")
+
+
 @pytest.mark.slow
 def test_a_kill_in_the_middle_of_stage_two_resumes_where_it_stopped(tmp_path):
     path = recipe_file(tmp_path, [{"name": "first", "iterations": 2}, {"name": "second", "iterations": 40}])
@@ -236,7 +246,7 @@ def test_a_kill_in_the_middle_of_stage_two_resumes_where_it_stopped(tmp_path):
     first_run, second_run = sorted(store.list()[0], key=lambda r: r.id)
     assert first_run.status == "succeeded" and second_run.status == "running"  # killed: no one said otherwise
     first_finished = first_run.finished_at
-    stopped_at = int(torch.load(latest_checkpoint(second), weights_only=False)["iter"])
+    stopped_at = _newest_readable_iteration(second)  # the kill may have cut the newest checkpoint short
     out = cli("train", "--resume", str(folder), cwd=tmp_path)
     assert out.returncode == 0, out.stdout + out.stderr
     assert "first: run" in out.stdout and "already done" in out.stdout
