@@ -5,6 +5,9 @@ description: Seven gates with a powerloop (gates 2–3) and a chicane (5 → 6 �
 # Three flying laps of a point mass with the same 0.575 N thrust limit and drag, the gate openings as
 # constraints, in a minimum-time optimisation: the only hard lower bound known for this track.
 point_mass_bound_s: 12.2
+reference_laps:
+  - {label: "another team, same course (best of 5000 randomised environments; mean 15.68 s, 97.3 % success)",
+     three_laps_s: 14.82, source: "docs/MODEL.md"}
 gates:
   - {x: 2.0,    y: 3.5,  z: 0.75, yaw: -1.5708}
   - {x: -1.5,   y: 3.5,  z: 2.00, yaw: 0.7854}

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from functools import lru_cache
+from pathlib import Path
 
 from racelab.config import EnvConfig
 from racelab.runs import Run
@@ -58,3 +59,54 @@ def bounds_note(tracks: dict[str, float | None]) -> str:
     if unknown:
         parts.append(f"no bound known for {', '.join(unknown)} (—)")
     return "; ".join(parts) + "." if parts else ""
+
+
+#: The committed policy folders whose flying laps are the hand-tuned references of a track.
+POLICIES = Path(__file__).resolve().parents[2] / "experiments" / "policies"
+
+
+def best_committed_policy(track: str, policies: Path = POLICIES) -> tuple[str, float] | None:
+    """(folder, three flying laps [s]) of the fastest committed policy of `track` (its `eval.json` flying
+    evaluation; a folder's track is its config's env.track); None where no folder flies it.
+    """
+    import json
+
+    import yaml
+
+    best = None
+    for folder in sorted(policies.glob("*/")) if policies.is_dir() else []:
+        try:
+            flying = json.loads((folder / "eval.json").read_text())["flying"]
+            config = yaml.safe_load((folder / "config.yaml").read_text()) or {}
+        except (OSError, KeyError, ValueError, TypeError):
+            continue
+        if str((config.get("env") or {}).get("track") or DEFAULT_TRACK) != track:
+            continue
+        t = flying.get("three_lap_time_s")
+        if t is not None and flying.get("success_rate") and (best is None or t < best[1]):
+            best = (f"experiments/policies/{folder.name}", float(t))
+    return best
+
+
+def reference_rows(track: str, time_s: float | None, label: str, policies: Path = POLICIES) -> list[dict]:
+    """A result's three flying laps against the track's references: the fastest committed (hand-tuned)
+    policy, the published times of the track file, and the point-mass bound; each with its ratio to the bound
+    and the result's difference to it [s].
+    """
+    try:
+        spec = load_track(track)
+    except TrackError:
+        return []
+    bound = spec.point_mass_bound_s
+    rows = [{"label": label, "time_s": time_s, "source": "this report"}]
+    if (committed := best_committed_policy(track, policies)) is not None:
+        rows.append({"label": f"best committed policy ({committed[0]})", "time_s": committed[1],
+                     "source": f"{committed[0]}/eval.json"})
+    rows += [{"label": r.label, "time_s": r.three_laps_s, "source": r.source} for r in spec.reference_laps]
+    if bound is not None:
+        rows.append({"label": "point-mass bound", "time_s": bound, "source": f"experiments/tracks ({track})"})
+    for row in rows:
+        row["ratio"] = ratio(row["time_s"], bound)
+        row["delta"] = "—" if time_s is None or row["time_s"] is None or row is rows[0] else \
+            f"{time_s - row['time_s']:+.2f}".replace("-", "−")
+    return rows

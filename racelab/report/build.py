@@ -19,7 +19,7 @@ from racelab import __version__
 from racelab.provenance import git_commit
 from racelab.report import plots, tables
 from racelab.report.bootstrap import difference_ci, format_difference
-from racelab.report.bounds import bounds_note, ratio, runs_bound
+from racelab.report.bounds import bounds_note, ratio, reference_rows, runs_bound
 from racelab.run_layout import EVAL_TRAJECTORY
 from racelab.runs import FINAL, Run, RunStore
 from racelab.runs.progress import format_duration
@@ -106,7 +106,7 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     """`reports/study-<name>.html`: optimisation history, importances, best parameters, runs."""
     import optuna
 
-    from racelab.search.runner import optuna_storage
+    from racelab.search.runner import optuna_storage, scored_run_ids, short_keys
     from racelab.search.study import load_study, params_from_optuna
 
     spec, _ = load_study(name)
@@ -115,10 +115,15 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     except KeyError:
         raise FileNotFoundError(f"study {name!r} has no trials in {store.url}; run `platform search` first") from None
     runs, _ = store.list(study=name, limit=100000)
-    per_trial = tables.per_trial(tables.runs_frame(runs))
+    # A trial of a recipe is scored by each seed's last stage: its other stages' evaluations are not its result.
+    by_trial: dict[int, list[Run]] = {}
+    for r in runs:
+        by_trial.setdefault(r.trial, []).append(r)
+    scored_ids = {i for mine in by_trial.values() for i in scored_run_ids(mine)}
+    per_trial = tables.per_trial(tables.runs_frame([r for r in runs if r.id in scored_ids]))
     trials, values, tracks = [], [], {}
     for t in study.get_trials(deepcopy=False):
-        mine = sorted((r for r in runs if r.trial == t.number), key=lambda r: r.seed)
+        mine = sorted(by_trial.get(t.number, []), key=lambda r: (r.seed, r.id))
         row = per_trial.loc[t.number] if t.number in per_trial.index else {}
         success = tables.number(row.get("success"))
         track, bound = runs_bound(mine)
@@ -153,11 +158,23 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
     best = None
     if complete:
         b = study.best_trial
+        mine = sorted(by_trial.get(b.number, []), key=lambda r: (r.seed, r.id))
+        scored = [r for r in mine if r.id in scored_ids]
+        times = [r.three_lap_time_s for r in scored if r.three_lap_time_s is not None]
+        track, _ = runs_bound(mine)
         best = {
             "number": b.number,
             "value": b.value,
             "params": params_from_optuna(spec, b.params),
-            "run_ids": sorted(r.id for r in runs if r.trial == b.number),
+            "run_ids": [r.id for r in mine],
+            # each seed's runs in order, with their recipe stage: the lineage of the trial's policies
+            "lineage": [" → ".join(f"run {r.id}" + (f" ({r.stage['name']})" if r.stage else "")
+                                   for r in mine if r.seed == seed) + f" (seed {seed})"
+                        for seed in sorted({r.seed for r in mine})],
+            "references": reference_rows(
+                track, min(times) if times else None,
+                f"best trial {b.number} ({(scored[0].evaluation or {}).get('protocol', 'flying') if scored else '—'} "
+                "evaluation)") if track else [],
         }
     html = _ENV.get_template("study.html.j2").render(
         **_common(f"Study {name}", store),
@@ -168,6 +185,7 @@ def build_study_report(store: RunStore, name: str, out: Path) -> Path:
         importance_png=importance_png,
         importance_note=note,
         param_names=list(spec.space),
+        param_labels=short_keys(list(spec.space)),
         evaluation=spec.evaluation.model_dump(),
         bounds_note=bounds_note(tracks),
     )

@@ -161,7 +161,7 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
     return _Pending(trial, ids, params, result_ids=last)
 
 
-def _result_ids(runs: list) -> list[int]:
+def scored_run_ids(runs: list) -> list[int]:
     """The runs whose results are a trial's: each seed's last recipe stage (a plain run is its own)."""
     return [r.id for r in runs if r.stage is None or int(r.stage.get("index", 0)) == int(r.stage.get("count", 1)) - 1]
 
@@ -174,7 +174,7 @@ def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[i
         mine = [r for r in runs if r.trial == t.number]
         out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), [r.id for r in mine],
                                  params_from_optuna(spec, t.params), started=t.datetime_start,
-                                 result_ids=_result_ids(mine))
+                                 result_ids=scored_run_ids(mine))
     return out
 
 

@@ -46,6 +46,16 @@ class GateGeometry(BaseModel):
     depth: float = Field(0.04, gt=0, description="Thickness of the frame along the gate normal [m].")
 
 
+class ReferenceLaps(BaseModel):
+    """A published three-lap time on a track, for reports to hold results against."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    label: str = Field(min_length=1, description="Whose time, and how it was flown.")
+    three_laps_s: float = Field(gt=0, description="Three flying laps [s].")
+    source: str = Field("", description="Where it is reported.")
+
+
 class TrackSpec(BaseModel):
     """A track file: a name, an optional description, the gate geometry and the gates in flight order."""
 
@@ -59,6 +69,10 @@ class TrackSpec(BaseModel):
         None, gt=0, description="Lower bound of three flying laps [s] for a point mass with the vehicle's "
         "thrust limit (a minimum-time optimisation through the gate openings); reports show lap times beside "
         "their ratio to it. None: not known for this track.",
+    )
+    reference_laps: list[ReferenceLaps] = Field(
+        default_factory=list, description="Published three-lap times on this track that study reports show "
+        "the best trial against.",
     )
 
 
@@ -81,6 +95,7 @@ class Track:
         frame_ids: Indices of the gates whose solid frame is distinct; a gate flown twice (e.g. powerloop
             gate 6 = gate 3 the other way) is one physical frame. Shape: (num_frames,).
         point_mass_bound_s: The point-mass lower bound of three flying laps [s]; None where not known.
+        reference_laps: Published three-lap times on the track.
     """
 
     name: str
@@ -92,6 +107,7 @@ class Track:
     geometry: GateGeometry
     frame_ids: np.ndarray
     point_mass_bound_s: float | None = None
+    reference_laps: tuple[ReferenceLaps, ...] = ()
 
     @property
     def num_gates(self) -> int:
@@ -121,6 +137,7 @@ class Track:
             geometry=spec.gate.model_copy(),
             frame_ids=_distinct_frames(pos, yaw),
             point_mass_bound_s=spec.point_mass_bound_s,
+            reference_laps=tuple(spec.reference_laps),
         )
 
     def to_gate_frame(self, gate: int, points: np.ndarray) -> np.ndarray:

@@ -101,3 +101,16 @@ def test_the_recipes_table_shows_the_ratio_of_its_tracks_bound(tmp_path, track, 
     table = markdown_table(recipe_rows(store))
     assert shown in table
     assert ("powerloop 12.2 s" in table) == (track == "powerloop")
+
+
+def test_a_result_against_the_tracks_references():
+    from racelab.report.bounds import best_committed_policy, reference_rows
+
+    assert best_committed_policy("powerloop") == ("experiments/policies/powerloop-long", pytest.approx(14.84, abs=1e-4))
+    rows = reference_rows("powerloop", 14.5, "best trial 3")
+    assert [r["label"].split(" (")[0] for r in rows] == ["best trial 3", "best committed policy", "another team, same "
+                                                         "course", "point-mass bound"]
+    assert [r["time_s"] for r in rows[2:]] == [14.82, 12.2]
+    assert [r["delta"] for r in rows] == ["—", "−0.34", "−0.32", "+2.30"]
+    assert rows[0]["ratio"] == "1.19" and rows[-1]["ratio"] == "1.00"
+    assert reference_rows("lemniscate", 9.0, "x")[1:] == []  # no committed policy, no published time, no bound
