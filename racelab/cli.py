@@ -841,7 +841,8 @@ def search(
     population: int = typer.Option(
         None, min=0, help="Train K trials (reward code: K candidates of a round) at a time as one population in "
         "this process; Optuna trials are pruned by successive halving (racelab/search/population_search.py). "
-        "Default: 16 (at most the trials or the round) for a preset named full on cuda, else 0 (one run at a time)."
+        "Default: 16 (at most the trials or the round) for a preset named full on cuda, unless the study's runs are "
+        "recipes; else 0 (one run at a time)."
     ),
 ) -> None:
     """Run or resume a study (Optuna, or a reward-code search).
