@@ -180,10 +180,12 @@ def population_folder(root: Path, group_id: int) -> Path:
 
 def _resumable(run: Run, record: dict) -> bool:
     """Whether `resume_population` queues this member again: it stopped without finishing (not succeeded,
-    and not failed by its own NaN, which stays failed).
+    not failed by its own NaN and not cancelled on request, which stay so).
     """
     if run.status == "succeeded":
         return False
+    if run.status == "cancelled":
+        return (run.error or "").startswith(INTERRUPTED)
     return run.status != "failed" or not (Path(record["dirs"][str(run.id)]) / MEMBER_FAILURE).is_file()
 
 
