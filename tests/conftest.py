@@ -9,6 +9,15 @@ def _flush_denormals():
     torch.set_flush_denormal(True)
 
 
+@pytest.fixture
+def one_thread():
+    """One intra-op thread: the tests' runs are tiny, and the machine is shared."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 def cuda_devices() -> list[str]:
     return ["cuda"] if torch.cuda.is_available() else []
 

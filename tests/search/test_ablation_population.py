@@ -13,7 +13,6 @@ import time
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
 from racelab.cli import app
@@ -35,15 +34,6 @@ def _on(device):
 TINY = {"env.num_envs": 8, "ppo.num_steps_per_env": 8, "ppo.num_mini_batches": 1, "train.iterations": 3,
         "train.save_interval": 1, "env.termination.z_min_after_s": 0.1}
 VARIANTS = [a.name for a in ablation_variants()]
-
-
-@pytest.fixture
-def one_thread():
-    """One intra-op thread: the runs are tiny, and the machine is shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def run_ids(runs: dict) -> dict[str, list[int]]:

@@ -1,8 +1,5 @@
 from __future__ import annotations
 
-import pytest
-import torch
-
 from racelab.config import RaceConfig, resolve
 
 
@@ -14,11 +11,3 @@ def tiny_member(name: str, seed: int, iterations: int = 3, **overrides) -> RaceC
             "env.termination.z_min_after_s": 0.1}
     return resolve({**base, **overrides}, RaceConfig())
 
-
-@pytest.fixture
-def one_thread():
-    """One intra-op thread: the tests' runs are tiny, and the machine is shared."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)

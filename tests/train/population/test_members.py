@@ -12,6 +12,28 @@ from racelab.train.population import check_members
 from tests.train.population.conftest import tiny_member
 
 
+def step_side_by_side(pop: PopulationEnv, alone: list[RacingEnv], steps: int = 16) -> None:
+    """Step the population and each member's lone env under the same random actions: member k's slice has
+    the lone env's observations, rewards, dones, reset kinds and episode sums at every step, and its log at
+    the end of every 8-step rollout.
+    """
+    g = torch.Generator().manual_seed(0)
+    for step in range(steps):
+        actions = [torch.rand(16, 4, generator=g) * 2 - 1 for _ in alone]
+        obs, rew, done, extras = pop.step(torch.cat(actions))
+        for k, env in enumerate(alone):
+            o, r, d, e = env.step(actions[k])
+            rows = pop.member_slice(k)
+            assert torch.equal(obs["policy"][rows], o["policy"]) and torch.equal(rew[rows], r), (step, k)
+            assert torch.equal(done[rows], d) and torch.equal(pop.reset_kind[rows], env.reset_kind), (step, k)
+            for term in env._term_names:
+                assert torch.equal(pop.episode_sums[term][rows], env.episode_sums[term]), (step, k, term)
+            if (step + 1) % 8 == 0:
+                assert extras["log"][k].keys() == e["log"].keys()
+                for name, value in e["log"].items():
+                    assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
+
+
 @pytest.mark.parametrize(("key", "value", "named"), [
     ("env.num_envs", 32, "env.num_envs"),
     ("env.termination.z_max", 4.0, "env.termination"),
@@ -49,19 +71,7 @@ def test_each_slice_of_the_population_env_steps_as_a_lone_env():
     pop = PopulationEnv([m.env for m in members], seeds=seeds, total_iterations=2, num_steps_per_env=8)
     alone = [RacingEnv(m.env, seed=s, total_iterations=2, num_steps_per_env=8)
              for m, s in zip(members, seeds, strict=True)]
-    g = torch.Generator().manual_seed(0)
-    for step in range(16):
-        actions = [torch.rand(16, 4, generator=g) * 2 - 1 for _ in alone]
-        obs, rew, done, extras = pop.step(torch.cat(actions))
-        for k, env in enumerate(alone):
-            o, r, d, e = env.step(actions[k])
-            rows = pop.member_slice(k)
-            assert torch.equal(obs["policy"][rows], o["policy"]) and torch.equal(rew[rows], r)
-            assert torch.equal(done[rows], d) and torch.equal(pop.reset_kind[rows], env.reset_kind)
-            if (step + 1) % 8 == 0:
-                assert extras["log"][k].keys() == e["log"].keys()
-                for name, value in e["log"].items():
-                    assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
+    step_side_by_side(pop, alone)
     assert torch.equal(pop.sim.params.drag_coef[16:32], alone[1].sim.params.drag_coef)
     assert "speed" in pop.member_term_names[1] and "speed" not in pop.member_term_names[0]
 
@@ -103,20 +113,7 @@ def test_members_with_their_own_reward_programs_step_as_lone_envs():
              for m, s in zip(members, seeds, strict=True)]
     assert pop.member_term_names == [env._term_names for env in alone]
     assert pop.member_term_names[2] == ["height", "rates", "time"]
-    g = torch.Generator().manual_seed(0)
-    for step in range(16):
-        actions = [torch.rand(16, 4, generator=g) * 2 - 1 for _ in alone]
-        _, rew, done, extras = pop.step(torch.cat(actions))
-        for k, env in enumerate(alone):
-            _, r, d, e = env.step(actions[k])
-            rows = pop.member_slice(k)
-            assert torch.equal(rew[rows], r) and torch.equal(done[rows], d), (step, k)
-            for term in env._term_names:
-                assert torch.equal(pop.episode_sums[term][rows], env.episode_sums[term]), (step, k, term)
-            if (step + 1) % 8 == 0:
-                assert extras["log"][k].keys() == e["log"].keys()
-                for name, value in e["log"].items():
-                    assert float(extras["log"][k][name]) == pytest.approx(float(value), rel=1e-6), name
+    step_side_by_side(pop, alone)
 
 
 def test_a_members_broken_program_is_refused_naming_the_member():
