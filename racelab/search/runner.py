@@ -89,8 +89,6 @@ class _Pending:
     reported: set[int] = field(default_factory=set)
     #: When Optuna started the trial (UTC-naive, as Optuna stores it); None for a trial asked here.
     started: dt.datetime | None = None
-    #: The runs whose results are the trial's (each seed's last stage); None: all of `run_ids`.
-    result_ids: list[int] | None = None
 
 
 def _num(value: float | None, fmt: str) -> str:
@@ -147,7 +145,7 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
     except ConfigError:
         study.tell(trial, state=optuna.trial.TrialState.FAIL)
         raise
-    ids, last = [], []
+    ids = []
     for k in range(spec.seeds_per_trial):
         common = {"seed": k, "experiment": spec.base, "study": spec.name, "trial": trial.number,
                   "device": cfg.train.device, "evaluation": spec.evaluation.model_dump(),
@@ -157,8 +155,7 @@ def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str,
         else:
             runs = [store.create_run(name=f"{cfg.name}-s{k}", config=cfg.model_dump(mode="json"), **common)]
         ids.extend(r.id for r in runs)
-        last.append(runs[-1].id)
-    return _Pending(trial, ids, params, result_ids=last)
+    return _Pending(trial, ids, params)
 
 
 def scored_run_ids(runs: list) -> list[int]:
@@ -173,8 +170,7 @@ def open_trials(study: optuna.Study, spec: StudySpec, store: RunStore) -> dict[i
     for t in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
         mine = [r for r in runs if r.trial == t.number]
         out[t.number] = _Pending(optuna.trial.Trial(study, t._trial_id), [r.id for r in mine],
-                                 params_from_optuna(spec, t.params), started=t.datetime_start,
-                                 result_ids=scored_run_ids(mine))
+                                 params_from_optuna(spec, t.params), started=t.datetime_start)
     return out
 
 
@@ -200,7 +196,8 @@ def settle_trial(study: optuna.Study, number: int, p: _Pending, store: RunStore)
     # seen; a pruned trial's runs that have not finished are cancelled (the queued ones at once).
     # A recipe's stages count iterations over the whole recipe, so a later stage's progress goes on the same axis;
     # a stage that succeeded is not an end (its next stage waits), a failed or cancelled run is.
-    final = [r for r in runs if p.result_ids is None or r.id in p.result_ids]
+    scored = scored_run_ids(runs)
+    final = [r for r in runs if r.id in scored]
     live = [r for r in runs if r.status == "running" and r.progress]
     its = [int(r.progress["iteration"]) for r in live if r.progress.get("iteration") is not None]
     gates = [g for r in live if (g := r.progress.get("Episode/gates_passed")) is not None]
