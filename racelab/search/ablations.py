@@ -9,9 +9,9 @@ reused. The others train one of two ways:
   ablations` queues them again and each goes on from its last checkpoint.
 - as one population (`population`, the default on CUDA with the `full` preset): all of them in this
   process on one device (`racelab.runs.population`), one run per member of one group of the store, in a
-  training folder `<workspace>/populations/ablations-g<group>`. Interrupted (Ctrl-C, or the process
-  killed), the next `platform report ablations` finds the population of these runs and goes on from its
-  members' checkpoints (`resume_population`) instead of queueing new runs.
+  training folder `<workspace>/populations/ablations-<id>` that each member's origin names. Interrupted
+  (Ctrl-C, or the process killed), the next `platform report ablations` finds the population of these
+  runs and goes on from its members' checkpoints (`resume_population`) instead of queueing new runs.
 
 Both ways give the same runs in the store (names, configurations, seeds, results), so a report reuses the
 runs of either.
@@ -30,8 +30,11 @@ from racelab.run_layout import MEMBER_FAILURE
 from racelab.runs import FINAL, Run, RunStore, default_workspace
 from racelab.runs.foreground import Cancelled
 from racelab.runs.population import (
+    FOLDER_KEY,
     member_dir,
+    new_population_folder,
     perform_population_here,
+    population_folder,
     read_population_file,
     resume_population,
     write_population_file,
@@ -173,11 +176,6 @@ def _train_one_by_one(store: RunStore, planned: list[Planned], todo: list[int], 
     return ids
 
 
-def population_folder(root: Path, group_id: int) -> Path:
-    """The training folder of the ablations' population `group_id` under `root` (<workspace>/populations)."""
-    return root / f"ablations-g{group_id}"
-
-
 def _resumable(run: Run, record: dict) -> bool:
     """Whether `resume_population` queues this member again: it stopped without finishing (not succeeded,
     not failed by its own NaN and not cancelled on request, which stay so).
@@ -189,7 +187,7 @@ def _resumable(run: Run, record: dict) -> bool:
     return run.status != "failed" or not (Path(record["dirs"][str(run.id)]) / MEMBER_FAILURE).is_file()
 
 
-def _earlier_populations(root: Path, planned: list[Planned], todo: list[int],
+def _earlier_populations(store: RunStore, planned: list[Planned], todo: list[int],
                          existing: list[Run]) -> dict[Path, dict[int, int]]:
     """The training folders of populations of these runs that did not finish, newest first, each with the
     planned runs it goes on with (planned index → run id).
@@ -197,9 +195,11 @@ def _earlier_populations(root: Path, planned: list[Planned], todo: list[int],
     found: dict[Path, dict[int, int]] = {}
     for k in todo:
         for run in reversed(existing):
-            if run.group_id is None or run.owner != OWNER or not planned[k].same(run):
+            if (run.group_id is None or run.owner != OWNER or FOLDER_KEY not in (run.origin or {})
+                    or not planned[k].same(run)):
                 continue
-            folder = Path(run.run_dir).parent if run.run_dir else population_folder(root, run.group_id)
+            # Its record is written again from the store if the report stopped before writing it.
+            folder = population_folder(store, store.group_of(run.group_id))
             record = read_population_file(folder)
             if record is None or record.get("group_id") != run.group_id or not _resumable(run, record):
                 continue
@@ -217,7 +217,7 @@ def _train_population(store: RunStore, planned: list[Planned], todo: list[int], 
     An earlier population goes on whole: members not planned now (a report of more seeds before) train too.
     """
     root = Path(workspace or default_workspace()) / "populations"
-    earlier = _earlier_populations(root, planned, todo, existing)
+    earlier = _earlier_populations(store, planned, todo, existing)
     ids = {k: i for held in earlier.values() for k, i in held.items()}
     fresh = [k for k in todo if k not in ids]
     if fresh:
@@ -228,11 +228,12 @@ def _train_population(store: RunStore, planned: list[Planned], todo: list[int], 
         resume_population(store, folder)
         _perform(store, folder, log=log, resumed=True)
     if fresh:
+        folder = new_population_folder(root, "ablations")
         runs = store.create_population(
-            members=[{"name": planned[k].name, "config": planned[k].config, "seed": planned[k].seed} for k in fresh],
+            members=[{"name": planned[k].name, "config": planned[k].config, "seed": planned[k].seed,
+                      "origin": {FOLDER_KEY: str(folder)}} for k in fresh],
             experiment=experiment, study="ablations", device=planned[fresh[0]].config["train"]["device"],
             evaluation=evaluation, owner=OWNER)
-        folder = population_folder(root, runs[0].group_id)
         write_population_file(folder, store, folder.name, runs)
         ids.update({k: r.id for k, r in zip(fresh, runs, strict=True)})
         _perform(store, folder, log=log, resumed=False)

@@ -20,9 +20,10 @@ from racelab.config import load_config, resolve
 from racelab.report import tables
 from racelab.report.build import build_ablation_report
 from racelab.runs import RunStore
+from racelab.runs.population import FOLDER_KEY, POPULATION_RECORD
 from racelab.runs.store import INTERRUPTED
 from racelab.search.ablation_study import ablation_variants
-from racelab.search.ablations import OWNER, ablation_runs, population_folder
+from racelab.search.ablations import OWNER, ablation_runs
 from racelab.search.study import populations_by_default as population_default
 
 
@@ -67,7 +68,8 @@ def test_the_runs_train_as_one_population_and_the_next_report_reuses_them(tmp_pa
     assert list(runs) == VARIANTS and all(len(v) == 2 for v in runs.values())
     every = [r for v in runs.values() for r in v]
     group = min(r.id for r in every)
-    folder = population_folder(tmp_path / "ws" / "populations", group)
+    folder = Path(every[0].origin[FOLDER_KEY])
+    assert folder.parent == (tmp_path / "ws" / "populations").resolve() and folder.name.startswith("ablations-")
     assert {r.group_id for r in every} == {group} and store.list(study="ablations")[1] == len(every)
     for variant, (s0, s1) in runs.items():
         for seed, run in enumerate((s0, s1)):
@@ -76,7 +78,8 @@ def test_the_runs_train_as_one_population_and_the_next_report_reuses_them(tmp_pa
             assert run.config["train"]["seed"] == seed and run.config["name"] == run.name
             assert run.evaluation == evaluation and run.three_lap_time_s == run.results.get("three_lap_time_s")
             assert run.results["train"]["population"]["members"] == len(every)
-            assert Path(run.run_dir).parent == folder.resolve() and (Path(run.run_dir) / "eval.npz").is_file()
+            assert run.origin == {FOLDER_KEY: str(folder)}
+            assert Path(run.run_dir).parent == folder and (Path(run.run_dir) / "eval.npz").is_file()
             assert iterations(run) == [0, 1, 2]
     assert runs["speed bonus"][0].config["env"]["reward"]["scales"]["speed"] == 1.0
     assert runs["projection progress"][1].config["env"]["reward"]["progress"] == "projection"
@@ -124,6 +127,31 @@ def test_an_interrupted_population_goes_on_from_its_members_checkpoints(tmp_path
     assert wall == pytest.approx(resumed + before)
 
 
+def test_a_report_stopped_before_writing_its_population_goes_on_with_the_same_runs(tmp_path, one_thread,
+                                                                                   monkeypatch):
+    import racelab.search.ablations as ablations
+
+    store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    write = ablations.write_population_file
+
+    def stopped(*args, **kwargs):
+        raise KeyboardInterrupt  # as a kill right after the runs were queued would leave them
+
+    monkeypatch.setattr(ablations, "write_population_file", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=TINY, population=True)
+    queued, total = store.list(study="ablations")
+    folder = Path(queued[0].origin[FOLDER_KEY])
+    assert {r.status for r in queued} == {"queued"} and not (folder / POPULATION_RECORD).exists()
+
+    monkeypatch.setattr(ablations, "write_population_file", write)
+    runs, _ = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=TINY,
+                            population=True)
+    every = [r for v in runs.values() for r in v]
+    assert sorted(r.id for r in every) == sorted(r.id for r in queued) and store.list(study="ablations")[1] == total
+    assert all(r.status == "succeeded" and Path(r.run_dir).parent == folder for r in every)
+
+
 @pytest.mark.slow
 def test_a_population_killed_with_sigkill_is_picked_up_by_the_next_report(tmp_path, one_thread):
     db, ws = f"sqlite:///{tmp_path / 'db.sqlite'}", tmp_path / "ws"
@@ -137,9 +165,8 @@ def test_a_population_killed_with_sigkill_is_picked_up_by_the_next_report(tmp_pa
                             env={**os.environ, "OMP_NUM_THREADS": "1"})
     store = RunStore(db)
     deadline = time.time() + 300
-    folder = population_folder(ws / "populations", 1)
     while time.time() < deadline and proc.poll() is None:
-        dirs = [d for d in folder.glob("*-ablation-*") if d.is_dir()]
+        dirs = [d for d in (ws / "populations").glob("ablations-*/*-ablation-*") if d.is_dir()]
         if len(dirs) == len(VARIANTS) and all((d / "model_2.pt").is_file() for d in dirs):
             break
         time.sleep(0.05)
