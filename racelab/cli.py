@@ -613,10 +613,12 @@ def runs_show(run_id: int = typer.Argument(...), db: str = typer.Option(None, he
 
 @runs_app.command("export")
 def runs_export(
-    ids: list[int] = typer.Argument(None, help="Run ids (with --with-lineage a stage brings its whole recipe)."),
+    ids: list[int] = typer.Argument(None, help="Run ids (with --with-lineage a stage brings its whole recipe, a "
+                                                "population's member its population)."),
     to: Path = typer.Option(..., "--to", help="The tar file to write (.tar, or .tar.gz to compress)."),
     db: str = typer.Option(None, help="Database URL (default $RACELAB_DB_URL or runs/racelab.db)."),
-    with_lineage: bool = typer.Option(True, help="Take each run's whole recipe and the runs it goes on from."),
+    with_lineage: bool = typer.Option(True, help="Take each run's whole recipe or population and the runs it "
+                                                 "goes on from."),
     all_runs: bool = typer.Option(False, "--all", help="Every run of the store."),
     study: str = typer.Option(None, help="The runs of this study."),
     checkpoints: str = typer.Option("last", help="Checkpoints of each run directory: last | all | none."),

@@ -5,36 +5,54 @@ The tar holds
     manifest.json         {"format", "kind", "exported_at", "checkpoints", "runs": [row, ...]}: every column of
                           each run's row (datetimes as ISO text), its source id, uid, parent and root, and
                           `files` (its directory's path in the tar, or null) and `folder` (the training folder
-                          the run's directory sat in, when `platform train` made one)
+                          the run's directory sat in, when `platform train` or a population made one)
     runs/<uid>/...        each run's directory: everything but the lock file and, by `checkpoints`, all, the
                           last or none of its model_<k>.pt
 Runs are identified by their uid across stores: a row without one gets one at export, written back to the
 source store, so exporting it again gives the same uid. An import adds the rows whose uid the target does not
-have yet, with new ids (parent_id and root_id remapped to them), and unpacks their directories under the
-target workspace at paths no other folder has; a run the target already holds is left as it is, so importing
-the same file twice changes nothing.
+have yet, with new ids (parent_id, root_id and group_id remapped to them), and unpacks their directories under
+the target workspace at paths no other folder has; a run the target already holds is left as it is (but for
+its links to runs of its recipe or population that come later), so importing the same file twice changes nothing.
+
+The tar comes from another machine: an import refuses, before it adds a row or a folder, a member that is not
+a plain file or folder at a relative path, a manifest over MAX_MANIFEST_BYTES, a row with a value its column
+could not hold (an error naming the file, the run and the key) and a truncated or damaged tar. A row's run_dir
+and a population member's training folder (origin's population_folder) are what the import made, never paths
+of the manifest. The rows are added in one transaction; where it fails, the folders made for it are removed.
 """
 
 from __future__ import annotations
 
 import datetime as dt
+import gzip
 import io
 import json
+import lzma
 import os
 import re
 import shutil
 import tarfile
 import tempfile
 import uuid
-from collections.abc import Iterable, Sequence
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any
 
-from sqlalchemy import DateTime, or_, select, update
+from sqlalchemy import JSON, DateTime, Float, Integer, String, or_, select, update
 
-from racelab.run_layout import LOCK, OWNER_MARKER, RECIPE_RECORD, checkpoint_iteration
-from racelab.runs.store import FOREGROUND, RunRow, RunStore, default_workspace, utcnow
+from racelab.run_layout import (
+    LOCK,
+    OWNER_MARKER,
+    POPULATION_RECORD,
+    RECIPE_RECORD,
+    checkpoint_iteration,
+    write_folder_record,
+)
+from racelab.runs.population import FOLDER_KEY
+from racelab.runs.store import FOREGROUND, STATUSES, RunRow, RunStore, default_workspace, utcnow
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -44,6 +62,11 @@ CHECKPOINTS = ("last", "all", "none")
 SKIPPED_FILES = (LOCK, OWNER_MARKER)
 _COLUMNS = [c.name for c in RunRow.__table__.columns]
 _DATETIMES = {c.name for c in RunRow.__table__.columns if isinstance(c.type, DateTime)}
+#: The largest manifest an import reads (a manifest is the rows only; the files are members of their own).
+MAX_MANIFEST_BYTES = 256 * 2**20
+#: A run's uid as a manifest may give it: it becomes part of folder names.
+_UID = re.compile(r"[0-9A-Za-z_-]{1,64}")
+_LINKS = ("parent_id", "root_id", "group_id")
 
 
 class UnsafeArchive(ValueError):
@@ -54,7 +77,8 @@ class UnsafeArchive(ValueError):
 def select_runs(store: RunStore, ids: Sequence[int] = (), *, all_runs: bool = False, study: str | None = None,
                 with_lineage: bool = True) -> list[int]:
     """The ids of the runs to export, in id order: `ids`, every run (`all_runs`) or a study's; with
-    `with_lineage`, each run's whole recipe (the runs of its root) and the runs it goes on from.
+    `with_lineage`, each run's whole recipe (the runs of its root), the runs it goes on from and the
+    members of its population (the runs of its group).
     """
     with store.session() as s:
         q = select(RunRow.id)
@@ -77,9 +101,12 @@ def select_runs(store: RunStore, ids: Sequence[int] = (), *, all_runs: bool = Fa
                 rows = s.scalars(select(RunRow).where(RunRow.id.in_(list(frontier)))).all()
                 roots = {r.root_id for r in rows if r.root_id is not None}
                 parents = {r.parent_id for r in rows if r.parent_id is not None}
+                groups = {r.group_id for r in rows if r.group_id is not None}
                 more: set[int] = set()
                 if roots:
                     more |= set(s.scalars(select(RunRow.id).where(RunRow.root_id.in_(list(roots)))).all())
+                if groups:
+                    more |= set(s.scalars(select(RunRow.id).where(RunRow.group_id.in_(list(groups)))).all())
                 if parents:
                     more |= set(s.scalars(select(RunRow.id).where(RunRow.id.in_(list(parents)))).all())
                 frontier = more - chosen
@@ -141,15 +168,17 @@ def run_files(run_dir: Path, checkpoints: str = "last") -> list[Path]:
 
 
 def _training_folder(run_dir: Path, run_id: int) -> str | None:
-    """The name of the training folder (`platform train --run-dir`, with recipe.json) a stage's directory is
-    in, where it is in one.
+    """The name of the training folder a recipe's stage or a population's member has its directory in
+    (`platform train --run-dir`, with recipe.json; a population's, with population.json), where it is in one.
     """
-    recipe = run_dir.parent / RECIPE_RECORD
-    try:
-        record = json.loads(recipe.read_text())
-    except (OSError, json.JSONDecodeError):
-        return None
-    return run_dir.parent.name if run_id in record.get("runs", []) else None
+    for name in (RECIPE_RECORD, POPULATION_RECORD):
+        try:
+            record = json.loads((run_dir.parent / name).read_text())
+        except (OSError, json.JSONDecodeError):
+            continue
+        if isinstance(record, dict) and run_id in record.get("runs", []):
+            return run_dir.parent.name
+    return None
 
 
 @dataclass
@@ -244,31 +273,127 @@ def _open(path: str | Path) -> tarfile.TarFile:
         raise ValueError(f"{path}: not a tar file of `platform runs export` ({exc})") from None
 
 
+#: What reading a truncated or damaged tar (or its compression) raises.
+_READ_ERRORS = (tarfile.TarError, EOFError, zlib.error, lzma.LZMAError, gzip.BadGzipFile)
+
+
+@contextmanager
+def _reading(path: str | Path) -> Iterator[None]:
+    try:
+        yield
+    except _READ_ERRORS as exc:
+        raise ValueError(f"{path}: a truncated or damaged tar file ({type(exc).__name__}: {exc})") from None
+
+
 def read_manifest(path: str | Path) -> dict[str, Any]:
-    """The manifest of an export file (after checking its members)."""
-    with _open(path) as tar:
+    """The manifest of an export file (after checking its members and its rows)."""
+    with _open(path) as tar, _reading(path):
         check_members(tar)
         return _manifest(tar, path)
 
 
 def _manifest(tar: tarfile.TarFile, path: str | Path) -> dict[str, Any]:
     try:
-        f = tar.extractfile(MANIFEST)
+        info = tar.getmember(MANIFEST)
     except KeyError:
-        f = None
-    if f is None:
+        info = None
+    if info is None or not info.isfile():
         raise ValueError(f"{path}: no {MANIFEST}; not a file of `platform runs export`")
-    manifest = json.loads(f.read())
+    if info.size > MAX_MANIFEST_BYTES:
+        raise ValueError(f"{path}: {MANIFEST} is {info.size} bytes; an import reads at most {MAX_MANIFEST_BYTES}")
+    try:
+        manifest = json.loads(tar.extractfile(info).read())
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"{path}: {MANIFEST} is not JSON ({exc})") from None
+    if not isinstance(manifest, dict):
+        raise ValueError(f"{path}: {MANIFEST} is not a JSON object")
     if manifest.get("kind") != KIND or manifest.get("format") != FORMAT:
         raise ValueError(f"{path}: a manifest of kind {manifest.get('kind')!r} format {manifest.get('format')!r}; "
                          f"expected {KIND!r} format {FORMAT}")
-    for record in manifest["runs"]:
-        if not record.get("uid"):
-            raise ValueError(f"{path}: run {record.get('id')} has no uid")
-        files = record.get("files")
-        if files is not None and (not re.fullmatch(r"runs/[0-9A-Za-z_-]+", files)):
-            raise UnsafeArchive(f"{path}: run {record.get('id')} names the folder {files!r}")
+    if not isinstance(manifest.get("runs"), list):
+        raise ValueError(f"{path}: {MANIFEST}: 'runs' must be a list of runs (got {_shown(manifest.get('runs'))})")
+    seen: dict[str, set] = {"id": set(), "uid": set()}
+    for k, record in enumerate(manifest["runs"]):
+        _check_record(path, k, record)
+        for key, values in seen.items():
+            if record[key] in values:
+                raise ValueError(f"{path}: {_where(k, record)}: another run of the file has the {key!r} "
+                                 f"{record[key]!r}")
+            values.add(record[key])
     return manifest
+
+
+def _shown(value: Any) -> str:
+    return "nothing" if value is None else repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
+
+
+def _where(k: int, record: Any) -> str:
+    run_id = record.get("id") if isinstance(record, dict) else None
+    return f"run {run_id} ({MANIFEST} runs[{k}])" if _is_int(run_id) else f"{MANIFEST} runs[{k}]"
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_datetime(value: Any) -> bool:
+    try:
+        dt.datetime.fromisoformat(value)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _column_check(column: Any) -> tuple[str, Callable[[Any], bool]]:
+    """What a manifest's value of `column` must be, and its test."""
+    kind = column.type
+    if isinstance(kind, Integer):
+        return "an integer", _is_int
+    if isinstance(kind, Float):
+        return "a number", lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)
+    if isinstance(kind, DateTime):
+        return "an ISO date and time", _is_datetime
+    if isinstance(kind, String):
+        if kind.length is None:
+            return "text", lambda v: isinstance(v, str)
+        return f"text of at most {kind.length} characters", lambda v: isinstance(v, str) and len(v) <= kind.length
+    if isinstance(kind, JSON):
+        return "JSON", lambda v: True
+    raise TypeError(f"no manifest check for the column {column.name} ({kind})")
+
+
+_CHECKS: dict[str, tuple[str, Callable[[Any], bool]]] = {
+    **{c.name: _column_check(c) for c in RunRow.__table__.columns},
+    "uid": ("1 to 64 letters, digits, '-' or '_'", lambda v: isinstance(v, str) and _UID.fullmatch(v) is not None),
+    "status": (f"one of {', '.join(STATUSES)}", lambda v: v in STATUSES),
+    "config": ("a JSON object", lambda v: isinstance(v, dict)),
+    "stage": ("a JSON object with an integer count", lambda v: isinstance(v, dict) and _is_int(v.get("count", 1))),
+    "files": ("the folder runs/<uid> of the tar", lambda v: isinstance(v, str)
+              and re.fullmatch(r"runs/[0-9A-Za-z_-]+", v) is not None),
+    "folder": ("a folder name", lambda v: isinstance(v, str) and len(v) <= 1000),
+}
+#: Keys a manifest's record must give a value (the others may be missing or null where their column may).
+_REQUIRED = ("id", "uid", *(c.name for c in RunRow.__table__.columns
+                            if not c.nullable and c.default is None and not c.primary_key))
+_NULLABLE = {*(c.name for c in RunRow.__table__.columns if c.nullable), "files", "folder"}
+
+
+def _check_record(path: str | Path, k: int, record: Any) -> None:
+    """A manifest's run record as an import may take it: every value of the type of its column, so that a
+    broken or crafted file is an error naming the key, not a traceback or a row no store could have made.
+    """
+    if not isinstance(record, dict):
+        raise ValueError(f"{path}: {MANIFEST} runs[{k}] must be a JSON object (got {_shown(record)})")
+    for key in _REQUIRED:
+        if record.get(key) is None:
+            what = _CHECKS[key][0]
+            raise ValueError(f"{path}: {_where(k, record)}: {key!r} must be {what} (got nothing)")
+    for key, (what, ok) in _CHECKS.items():
+        if key not in record or (record[key] is None and key in _NULLABLE):
+            continue
+        if not ok(record[key]):
+            error = UnsafeArchive if key in ("uid", "files") else ValueError  # they name folders
+            raise error(f"{path}: {_where(k, record)}: {key!r} must be {what} (got {_shown(record[key])})")
 
 
 def _safe_name(name: str) -> str:
@@ -288,10 +413,12 @@ def _free_path(parent: Path, name: str, uid: str, taken: set[Path]) -> Path:
 
 
 def _parse_row(record: dict[str, Any]) -> dict[str, Any]:
-    values = {k: record.get(k) for k in _COLUMNS if k in record and k not in ("id", "parent_id", "root_id", "group_id")}
+    values = {k: record.get(k) for k in _COLUMNS if k in record and k not in ("id", *_LINKS)}
     for k in _DATETIMES:
-        if isinstance(values.get(k), str):
-            values[k] = dt.datetime.fromisoformat(values[k])
+        if isinstance(values.get(k), str):  # the instant in UTC, as the store writes it (SQLite keeps no zone)
+            when = dt.datetime.fromisoformat(values[k])
+            values[k] = (when.replace(tzinfo=dt.timezone.utc) if when.tzinfo is None
+                         else when.astimezone(dt.timezone.utc))
     return values
 
 
@@ -307,13 +434,15 @@ class ImportSummary:
 def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | None = None) -> ImportSummary:
     """Add the runs of the export file `path` that `store` does not hold yet (by uid), their directories
     unpacked under `workspace` (default $RACELAB_WORKSPACE or ./runs) at free paths: a recipe's stages
-    together in a training folder with a recipe.json for this store, a single run in its own folder.
+    together in a training folder with a recipe.json for this store, a population's members in one with a
+    population.json, a single run in its own folder.
     """
     workspace = Path(workspace).resolve() if workspace is not None else default_workspace()
     path = Path(path)
     with _open(path) as tar:
-        members = check_members(tar)
-        manifest = _manifest(tar, path)
+        with _reading(path):
+            members = check_members(tar)
+            manifest = _manifest(tar, path)
         records = sorted(manifest["runs"], key=lambda r: r["id"])
         uids = [r["uid"] for r in records]
         with store.session() as s:
@@ -327,7 +456,8 @@ def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | No
         try:
             wanted = {r["files"] for r in new if r.get("files")}
             chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
-            tar.extractall(staging, members=chosen, filter="data")
+            with _reading(path):
+                tar.extractall(staging, members=chosen, filter="data")
             return _add_rows(store, new, skipped, staging, workspace, records)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
@@ -347,6 +477,7 @@ def _dir_name(record: dict[str, Any], new_id: int) -> str:
 def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging: Path, workspace: Path,
               records: list[dict]) -> ImportSummary:
     by_id = {r["id"]: r for r in new}
+    every = {r["id"]: r for r in records}
     taken: set[Path] = set()
     moved: list[Path] = []
     try:
@@ -364,48 +495,75 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 row.parent_id = ids.get(r["parent_id"]) if r.get("parent_id") is not None else None
                 row.root_id = ids.get(r["root_id"]) if r.get("root_id") is not None else None
                 row.group_id = ids.get(r["group_id"]) if r.get("group_id") is not None else None  # a population
-            # A run imported before without the runs it goes on from (--no-with-lineage) gets its links now.
+            # A run imported before without the runs it goes on from or its population's first member
+            # (--no-with-lineage) gets its links now.
+            joined: dict[int, RunRow] = {}  # source id → a run of the target that joins its population now
             for r in records:
-                if r["id"] in skipped and (r.get("parent_id") in rows or r.get("root_id") in rows):
+                if r["id"] in skipped and any(r.get(link) in rows for link in _LINKS):
                     held = s.get(RunRow, skipped[r["id"]])
-                    if held.parent_id is None and r.get("parent_id") in rows:
-                        held.parent_id = rows[r["parent_id"]].id
-                    if held.root_id is None and r.get("root_id") in rows:
-                        held.root_id = rows[r["root_id"]].id
-            # Where each directory goes: a recipe's stages (their training folder in the source) together.
-            folders: dict[tuple[str, int], Path] = {}
+                    for link in _LINKS:
+                        if getattr(held, link) is None and r.get(link) in rows:
+                            setattr(held, link, rows[r[link]].id)
+                            if link == "group_id":
+                                joined[r["id"]] = held
+            # Where each directory goes: a recipe's stages (their training folder in the source) together, and
+            # a population's members (where its first member is here too).
+            folders: dict[tuple[str, str, int], Path] = {}
             targets: dict[int, Path] = {}
+            placed: dict[int, tuple[str, str, int]] = {}
             for sid, row in rows.items():
                 r = by_id[sid]
                 if not r.get("files") or not (staging / r["files"]).is_dir():
                     continue
                 group = r.get("folder")
-                if group and r.get("root_id") is not None:
-                    key = (group, r["root_id"])
+                key = (("recipe", group, r["root_id"]) if group and r.get("root_id") is not None else
+                       ("population", group, r["group_id"]) if group and row.group_id is not None else None)
+                if key is not None:
                     if key not in folders:
-                        uid = by_id.get(r["root_id"], r)["uid"]
+                        uid = by_id.get(key[2], r)["uid"]
                         folders[key] = _free_path(workspace, _safe_name(group), uid, taken)
                         folders[key].mkdir(parents=True)
                         moved.append(folders[key])
-                    targets[sid] = folders[key] / _dir_name(r, row.id)
+                    targets[sid] = _free_path(folders[key], _dir_name(r, row.id), r["uid"], taken)
+                    placed[sid] = key
                 else:
                     targets[sid] = _free_path(workspace, _dir_name(r, row.id), r["uid"], taken)
                 shutil.move(str(staging / r["files"]), str(targets[sid]))
-                if not group:
+                if key is None:
                     moved.append(targets[sid])
                 row.run_dir = str(targets[sid])
                 if (row.owner or "").startswith(FOREGROUND):  # a training folder's: this machine's path
-                    row.owner = f"{FOREGROUND}{targets[sid].parent if group else targets[sid]}"[:200]
-            # A training folder that holds the whole recipe gets the recipe.json `platform train` writes;
-            # a single run's training folder is its own directory.
-            for (_, root), folder in folders.items():
-                stages = sorted(sid for sid in targets
-                                if by_id[sid].get("root_id") == root and by_id[sid].get("folder"))
-                count = max(int((by_id[sid].get("stage") or {}).get("count", 1)) for sid in stages)
-                if len(stages) == count:
-                    _write_recipe(folder, store, [(rows[sid].id, targets[sid]) for sid in stages])
+                    row.owner = f"{FOREGROUND}{targets[sid].parent if key else targets[sid]}"[:200]
+            # A population's members that name its training folder name the one here, or none where it is not
+            # here (never the source machine's path).
+            here = {key[2]: folder for key, folder in folders.items() if key[0] == "population"}
+            for sid, row in [*rows.items(), *joined.items()]:
+                r = every[sid]
+                if isinstance(r.get("origin"), dict) and FOLDER_KEY in r["origin"]:
+                    origin = {k: v for k, v in (row.origin or {}).items() if k != FOLDER_KEY}
+                    if r.get("group_id") in here:
+                        origin[FOLDER_KEY] = str(here[r["group_id"]])
+                    row.origin = origin
+            # A training folder that holds the whole recipe gets the recipe.json `platform train` writes; a
+            # population's, the population.json where every member has its directory; a single run's training
+            # folder is its own directory.
+            for key, folder in folders.items():
+                kind, _, lineage = key
+                inside = sorted(sid for sid in targets if placed.get(sid) == key)
+                if kind == "recipe":
+                    count = max(int((by_id[sid].get("stage") or {}).get("count", 1)) for sid in inside)
+                    if len(inside) == count:
+                        _write_recipe(folder, store, [(rows[sid].id, targets[sid]) for sid in inside])
+                    continue
+                group_id = ids[lineage]
+                s.flush()
+                members = s.scalars(select(RunRow).where(RunRow.group_id == group_id).order_by(RunRow.id)).all()
+                if all(m.run_dir for m in members):
+                    write_folder_record(folder, POPULATION_RECORD, {
+                        "db": store.url, "name": folder.name, "group_id": group_id, "runs": [m.id for m in members],
+                        "dirs": {str(m.id): m.run_dir for m in members}})
             for sid, target in targets.items():
-                if not by_id[sid].get("folder") and (target / RECIPE_RECORD).is_file():
+                if sid not in placed and (target / RECIPE_RECORD).is_file():
                     _write_recipe(target, store, [(rows[sid].id, target)])
             s.flush()
             result = ImportSummary(imported={sid: row.id for sid, row in rows.items()}, skipped=skipped,
