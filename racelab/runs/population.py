@@ -43,11 +43,15 @@ def member_dir(folder: Path, index: int, run: Run) -> Path:
     return folder / f"{index + 1}-{run.name}"
 
 
-def write_population_file(folder: Path, store: RunStore, name: str, runs: list[Run]) -> None:
-    """Record which runs a population folder holds (written before anything trains)."""
+def write_population_file(folder: Path, store: RunStore, name: str, runs: list[Run],
+                          dirs: dict[int, str] | None = None) -> None:
+    """Record which runs a population folder holds (written before anything trains), each run's directory
+    its `member_dir` unless `dirs` names it (runs imported from another store keep their folder names).
+    """
+    dirs = dirs or {r.id: str(member_dir(folder, k, r).resolve()) for k, r in enumerate(runs)}
     write_folder_record(folder, POPULATION_RECORD, {
         "db": store.url, "name": name, "group_id": runs[0].group_id, "runs": [r.id for r in runs],
-        "dirs": {str(r.id): str(member_dir(folder, k, r).resolve()) for k, r in enumerate(runs)}})
+        "dirs": {str(r.id): dirs[r.id] for r in runs}})
 
 
 def read_population_file(folder: Path) -> dict | None:

@@ -158,8 +158,9 @@ class RunRow(Base):
     #: Who queued the run ("study:NAME", "report:ablations", "train:<uuid>"): a command's embedded worker
     #: claims only its own runs; `platform worker` and `platform serve` claim any.
     owner: Mapped[str | None] = mapped_column(String(200), nullable=True, index=True)
-    #: Identity across databases (`platform runs export/import`): a run imported twice is imported once.
-    uid: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True)
+    #: Identity across databases (`platform runs export/import`): a run imported twice is imported once, also
+    #: by two imports at once (the second's transaction fails on the unique index and finds the rows there).
+    uid: Mapped[str | None] = mapped_column(String(64), nullable=True, index=True, unique=True)
     #: Where the run was performed: {"executor": "local" | "ray", "node": …, "node_id": …, "gpu_ids": […]} (the
     #: last attempt's). Added after the first release: older databases get the column on open.
     placement: Mapped[dict | None] = mapped_column(JSON, nullable=True)
@@ -263,6 +264,7 @@ class RunStore:
             self._configure_sqlite()
         Base.metadata.create_all(self.engine)
         self._add_missing_columns()
+        self._add_unique_uid()
         self._session = sessionmaker(self.engine, expire_on_commit=False, future=True)
 
     def _configure_sqlite(self) -> None:
@@ -292,6 +294,16 @@ class RunStore:
             except DBAPIError:
                 if col.name not in present():  # not another process opening the same database at once
                     raise
+
+    def _add_unique_uid(self) -> None:
+        """A database made when `uid` had a plain index gets the unique one (rows without a uid, NULL, do not
+        collide in SQLite or PostgreSQL).
+        """
+        table = RunRow.__tablename__
+        if any(ix.get("unique") and ix["column_names"] == ["uid"] for ix in inspect(self.engine).get_indexes(table)):
+            return
+        with self.engine.begin() as conn:
+            conn.execute(text(f"CREATE UNIQUE INDEX IF NOT EXISTS ux_{table}_uid ON {table} (uid)"))
 
     @contextmanager
     def session(self) -> Iterator[Session]:

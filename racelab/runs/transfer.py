@@ -42,6 +42,7 @@ from pathlib import Path, PurePosixPath
 from typing import Any
 
 from sqlalchemy import JSON, DateTime, Float, Integer, String, or_, select, update
+from sqlalchemy.exc import IntegrityError
 
 from racelab.run_layout import (
     LOCK,
@@ -49,10 +50,9 @@ from racelab.run_layout import (
     POPULATION_RECORD,
     RECIPE_RECORD,
     checkpoint_iteration,
-    write_folder_record,
 )
-from racelab.runs.population import FOLDER_KEY
-from racelab.runs.store import FOREGROUND, STATUSES, RunRow, RunStore, default_workspace, utcnow
+from racelab.runs.population import FOLDER_KEY, write_population_file
+from racelab.runs.store import FOREGROUND, STATUSES, Run, RunRow, RunStore, default_workspace, utcnow
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -444,23 +444,34 @@ def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | No
             members = check_members(tar)
             manifest = _manifest(tar, path)
         records = sorted(manifest["runs"], key=lambda r: r["id"])
-        uids = [r["uid"] for r in records]
-        with store.session() as s:
-            known = dict(s.execute(select(RunRow.uid, RunRow.id).where(RunRow.uid.in_(uids))).all())
-        new = [r for r in records if r["uid"] not in known]
-        skipped = {r["id"]: known[r["uid"]] for r in records if r["uid"] in known}
-        if not new:
-            return ImportSummary(imported={}, skipped=skipped, dirs={})
-        workspace.mkdir(parents=True, exist_ok=True)
-        staging = Path(tempfile.mkdtemp(prefix=".import-", dir=workspace))
         try:
-            wanted = {r["files"] for r in new if r.get("files")}
-            chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
-            with _reading(path):
-                tar.extractall(staging, members=chosen, filter="data")
-            return _add_rows(store, new, skipped, staging, workspace, records)
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
+            return _import_new(store, tar, members, records, path, workspace)
+        except IntegrityError:
+            # Another import added some of these uids between our look and our rows (the unique index refused
+            # ours, and nothing of this one was kept): this time they are known and left as they are.
+            return _import_new(store, tar, members, records, path, workspace)
+
+
+def _import_new(store: RunStore, tar: tarfile.TarFile, members: list[tarfile.TarInfo], records: list[dict],
+                path: Path, workspace: Path) -> ImportSummary:
+    """Add the rows (and unpack the directories) of the records whose uid `store` does not hold yet."""
+    uids = [r["uid"] for r in records]
+    with store.session() as s:
+        known = dict(s.execute(select(RunRow.uid, RunRow.id).where(RunRow.uid.in_(uids))).all())
+    new = [r for r in records if r["uid"] not in known]
+    skipped = {r["id"]: known[r["uid"]] for r in records if r["uid"] in known}
+    if not new:
+        return ImportSummary(imported={}, skipped=skipped, dirs={})
+    workspace.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=".import-", dir=workspace))
+    try:
+        wanted = {r["files"] for r in new if r.get("files")}
+        chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
+        with _reading(path):
+            tar.extractall(staging, members=chosen, filter="data")
+        return _add_rows(store, new, skipped, staging, workspace, records)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def _dir_name(record: dict[str, Any], new_id: int) -> str:
@@ -559,9 +570,8 @@ def _add_rows(store: RunStore, new: list[dict], skipped: dict[int, int], staging
                 s.flush()
                 members = s.scalars(select(RunRow).where(RunRow.group_id == group_id).order_by(RunRow.id)).all()
                 if all(m.run_dir for m in members):
-                    write_folder_record(folder, POPULATION_RECORD, {
-                        "db": store.url, "name": folder.name, "group_id": group_id, "runs": [m.id for m in members],
-                        "dirs": {str(m.id): m.run_dir for m in members}})
+                    write_population_file(folder, store, folder.name, [Run.of(m) for m in members],
+                                          dirs={m.id: m.run_dir for m in members})
             for sid, target in targets.items():
                 if sid not in placed and (target / RECIPE_RECORD).is_file():
                     _write_recipe(target, store, [(rows[sid].id, target)])

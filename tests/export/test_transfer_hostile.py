@@ -300,3 +300,43 @@ def test_a_member_imported_alone_joins_its_group_when_the_group_comes(tmp_path):
     assert all(r.origin == {FOLDER_KEY: str(here)} for r in group) and population_folder(target, group) == here
     record = json.loads((here / POPULATION_RECORD).read_text())  # the member that came first, where it is
     assert record["dirs"] == {str(r.id): r.run_dir for r in group} and Path(record["dirs"][str(alone)]).is_dir()
+
+
+def test_a_database_with_the_plain_uid_index_gets_the_unique_one(tmp_path):
+    import sqlite3
+
+    db = tmp_path / "old.db"
+    RunStore(f"sqlite:///{db}")
+    with sqlite3.connect(db) as conn:  # as a store made when uid had a plain index
+        names = [n for (n,) in conn.execute("SELECT name FROM sqlite_master WHERE type='index' AND sql LIKE '%uid%'")]
+        for name in names:
+            conn.execute(f"DROP INDEX {name}")
+        conn.execute("CREATE INDEX ix_racelab_runs_uid ON racelab_runs (uid)")
+    store = RunStore(f"sqlite:///{db}")
+    store.create_run(name="a", config={}, seed=0)
+    store.create_run(name="b", config={}, seed=0)  # rows of their own uid each
+    with store.session() as s:
+        uid = s.scalars(select(RunRow.uid)).first()
+    with pytest.raises(Exception, match="UNIQUE"), store.session() as s:
+        s.add(RunRow(name="c", config={}, seed=0, status="queued", uid=uid))
+
+
+def test_imports_of_one_file_at_once_add_its_runs_once(tmp_path):
+    import subprocess
+    import sys
+
+    runs = [_record(k, f"u{k}", run_dir=f"/gpu/00000{k}-run-{k}", files=f"runs/u{k}", status="succeeded")
+            for k in range(1, 9)]
+    archive = _archive(tmp_path / "runs.tar", runs, {f"runs/u{k}/metrics.csv": b"iteration\n0\n" for k in range(1, 9)})
+    db = f"sqlite:///{tmp_path / 't.db'}"
+    RunStore(db)
+    script = ("import sys; from racelab.runs import RunStore; from racelab.runs.transfer import import_runs; "
+              "print(len(import_runs(RunStore(sys.argv[1]), sys.argv[2], workspace=sys.argv[3]).imported))")
+    procs = [subprocess.Popen([sys.executable, "-c", script, db, str(archive), str(tmp_path / "ws")],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(4)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [err for _, err in outs]
+    assert sorted(int(out) for out, _ in outs) == [0, 0, 0, 8]  # one import added them, the others found them
+    rows = _rows(RunStore(db))
+    assert sorted(r.uid for r in rows) == [f"u{k}" for k in range(1, 9)]
+    assert sorted(p.name for p in (tmp_path / "ws").iterdir()) == sorted(Path(r.run_dir).name for r in rows)
