@@ -63,9 +63,11 @@ class Settings:
         reports_dir: Folder of generated HTML reports ($RACELAB_REPORTS, default ./reports).
         experiments_dir: Folder of experiment YAMLs that POST /runs may name.
         max_body_bytes: Largest request body ($RACELAB_API_MAX_BODY_BYTES); larger ones are a 413.
-        max_queued_runs / max_queued_env_steps: The queue quota: queued runs, and their env steps
-            (num_envs × iterations × num_steps_per_env summed), beyond which queueing is a 429.
-        max_run_env_steps: Budget of one run (num_envs × iterations × num_steps_per_env).
+        max_queued_runs / max_queued_env_steps: The queue quota: runs not started (queued, and recipe stages
+            waiting for theirs), and their env steps (num_envs × iterations × num_steps_per_env summed, a
+            stage's over its own iterations), beyond which queueing is a 429.
+        max_run_env_steps: Budget of one run (num_envs × iterations × num_steps_per_env); of a recipe, summed
+            over its stages (each over its own iterations).
         max_envs / max_iterations / max_steps_per_env / max_learning_epochs / max_mini_batches /
             max_hidden_size / max_hidden_layers / max_episode_length_s / max_eval_envs / max_checkpoints /
             max_evaluations: Bounds on each cost multiplier of a run queued through the API (the CLI is not

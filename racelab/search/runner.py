@@ -14,6 +14,7 @@ their runs are gone.
 from __future__ import annotations
 
 import datetime as dt
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,7 +37,7 @@ from racelab.search.study import (
 )
 from racelab.tasks.tracks import check_track
 from racelab.train.objective import intermediate_value, objective_value
-from racelab.train.recipe import is_recipe, plan_recipe, store_stages
+from racelab.train.recipe import StagePlan, is_recipe, plan_recipe, store_stages
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 
@@ -135,13 +136,19 @@ def study_owner(name: str) -> str:
 
 
 def queue_trial(study: optuna.Study, spec: StudySpec, base, overrides: dict[str, Any], store: RunStore,
-                owner: str | None = None) -> _Pending:
-    """Ask Optuna for a trial and queue its runs (one per seed), owned by `owner` (default the study's)."""
+                owner: str | None = None, check: Callable[[list[StagePlan]], None] | None = None) -> _Pending:
+    """Ask Optuna for a trial and queue its runs (one per seed), owned by `owner` (default the study's).
+    `check` sees the trial's stages (a plain run: its one stage) before any is queued; a ConfigError it raises
+    fails the trial, as one from the configuration does.
+    """
     trial = study.ask()
     params = suggest(trial, spec)
     try:
         cfg = resolve({**params, **overrides, "name": f"{spec.name}-t{trial.number}"}, base)
-        stages = store_stages(plan_recipe(cfg, origin=f"study {spec.name}, trial {trial.number}"))
+        plans = plan_recipe(cfg, origin=f"study {spec.name}, trial {trial.number}")
+        if check is not None:
+            check(plans)
+        stages = store_stages(plans)
     except ConfigError:
         study.tell(trial, state=optuna.trial.TrialState.FAIL)
         raise

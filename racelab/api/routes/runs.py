@@ -11,9 +11,9 @@ from fastapi import Path as PathParam
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
-from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_quota, env_steps
+from racelab.api.limits import QUEUE_LOCK, LimitError, check_config, check_plans, check_quota
 from racelab.api.models import MetricsPublic, RunCreate, RunPublic, RunsPublic
-from racelab.config import ConfigError, load_config, rename_legacy_overrides, resolve
+from racelab.config import ConfigError, canonical_key, load_config, rename_legacy_overrides, resolve
 from racelab.run_layout import read_metrics as read_run_metrics
 from racelab.runs import STATUSES, Run
 from racelab.tasks.tracks import available_tracks
@@ -22,6 +22,12 @@ from racelab.train.recipe import StagePlan, plan_recipe, store_stages
 router = APIRouter(prefix="/runs", tags=["runs"])
 
 _DEVICE = re.compile(r"^(cpu|cuda(:\d{1,2})?)$")
+#: A recipe stage's override: "train.stages.<i>.overrides.<key>" sets <key> of the stage's configuration.
+_STAGE_OVERRIDE = re.compile(r"^train\.stages\.\d+\.overrides\.(.+)$")
+#: Longest string an override may set (track, device and activation names are short).
+MAX_STRING = 256
+#: Integer fields hold 32-bit integers (the simulator's kernels and the seeds take no more).
+MAX_INT = 2**31 - 1
 #: Run ids are 64-bit database integers; larger numbers are a 422, not a database overflow.
 RunId = Annotated[int, PathParam(ge=1, le=2**62, description="Run id.")]
 
@@ -43,10 +49,20 @@ def _kind(value: Any) -> str:
         "a number" if isinstance(value, float) else "a string" if isinstance(value, str) else "a list or mapping"
 
 
+def _field(key: str) -> str:
+    """The configuration field an override key sets: itself, or for a recipe stage's override
+    (train.stages.<i>.overrides.<key>) the <key> it sets in the stage's configuration.
+    """
+    stage = _STAGE_OVERRIDE.match(key)
+    return canonical_key(stage.group(1)) if stage else key
+
+
 def _check_type(key: str, value: Any, base: dict) -> None:
-    """An override has the type of the field it sets: no `true` for an integer, no "8" for a number."""
+    """An override has the type of the field it sets: no `true` for an integer, no "8" for a number, no
+    integer beyond 32 bits. A recipe stage's override is checked against the field it sets in the stage.
+    """
     node: Any = base
-    for part in key.split("."):
+    for part in _field(key).split("."):
         if isinstance(node, dict) and part in node:
             node = node[part]
         elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
@@ -65,13 +81,17 @@ def _check_type(key: str, value: Any, base: dict) -> None:
         ok = isinstance(value, str)
     if not ok:
         raise unprocessable(["overrides", key], f"{key} expects {_kind(node)}, not {_kind(value)}")
+    if isinstance(node, int) and not isinstance(node, bool) and abs(value) > MAX_INT:
+        raise unprocessable(["overrides", key], f"{key} is {value:.4g}; integer fields hold 32-bit integers "
+                                                f"(at most ±{MAX_INT:,})")
 
 
-def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], list[str]]:
+def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], int, list[str]]:
     """The experiment (or recipe) with the overrides applied; only known fields of the right type within their
-    ranges, plus the API's own limits (track names only, bounded cost multipliers and budget:
-    racelab.api.limits), for every stage of a recipe; returns the configuration, its stages and one message
-    per deprecated override key (read as its new key, racelab.config.canonical_key).
+    ranges, plus the API's own limits (track names only, bounded cost multipliers and a budget over all the
+    stages: racelab.api.limits), for every stage of a recipe; returns the configuration, its stages, their
+    env steps in all and one message per deprecated override key (read as its new key,
+    racelab.config.canonical_key).
     """
     if body.recipe is not None:
         folder, name, field = settings.experiments_dir / "recipes", body.recipe, "recipe"
@@ -87,12 +107,15 @@ def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], 
     except ConfigError as exc:
         raise unprocessable(["overrides"], str(exc)) from None
     for key, value in overrides.items():
-        if key == "env.reward.code":  # the API never runs code it received
+        if _field(key) == "env.reward.code":  # the API never runs code it received (nor has a stage run it)
             raise unprocessable(["overrides", key], "reward programs cannot be submitted through the API")
         if not re.fullmatch(r"[a-z_]+(\.[a-z0-9_]+){0,5}", key):
             raise unprocessable(["overrides", key], "keys are dotted config field names, e.g. env.reward.scales.gate")
         if isinstance(value, float) and not math.isfinite(value):
             raise unprocessable(["overrides", key], "must be a finite number")
+        if isinstance(value, str) and len(value) > MAX_STRING:
+            raise unprocessable(["overrides", key], f"a string of {len(value):,} characters; at most {MAX_STRING} "
+                                                    "characters")
     try:
         base = load_config(path)
         raw = base.model_dump(mode="json")
@@ -102,10 +125,7 @@ def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], 
     except ConfigError as exc:
         key = next((k for k in overrides if k in str(exc)), None)
         raise unprocessable(["overrides", *([key] if key else [])], str(exc)) from None
-    if cfg.env.track not in available_tracks():
-        raise unprocessable(["overrides", "env.track"], f"unknown track; available: {', '.join(available_tracks())}")
-    if not _DEVICE.fullmatch(cfg.train.device):
-        raise unprocessable(["overrides", "train.device"], "must be cpu, cuda or cuda:N")
+    _check_names(cfg, ["overrides"], "")
     try:
         check_config(cfg, settings)
     except LimitError as exc:
@@ -116,13 +136,22 @@ def validated_config(body: RunCreate, settings) -> tuple[dict, list[StagePlan], 
     except ConfigError as exc:
         raise unprocessable([field], str(exc)) from None
     for plan in plans:
-        if plan.config is cfg:  # a plain run is its own one stage, checked above
-            continue
-        try:
-            check_config(plan.config, settings)
-        except LimitError as exc:
-            raise unprocessable([field], f"stage {plan.name!r}: {exc.message}") from None
-    return cfg.model_dump(mode="json"), plans, deprecations
+        if plan.config is not cfg:  # a plain run is its own one stage, checked above
+            _check_names(plan.config, [field], f"stage {plan.name!r}: ")
+    try:
+        steps = check_plans(plans, settings)
+    except LimitError as exc:
+        raise unprocessable(["overrides", exc.key] if len(plans) == 1 else [field], exc.message) from None
+    return cfg.model_dump(mode="json"), plans, steps, deprecations
+
+
+def _check_names(cfg, loc: list[Any], stage: str) -> None:
+    """The names a configuration gives the worker: a track of the track folders (never a path), a device."""
+    if cfg.env.track not in available_tracks():
+        raise unprocessable([*loc, "env.track"], f"{stage}env.track: unknown track; available: "
+                                                 f"{', '.join(available_tracks())}")
+    if not _DEVICE.fullmatch(cfg.train.device):
+        raise unprocessable([*loc, "train.device"], f"{stage}train.device: must be cpu, cuda or cuda:N")
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=RunPublic,
@@ -134,13 +163,11 @@ def create_run(body: RunCreate, response: Response, store: StoreDep, settings: S
     not a known field of the right type within its range and the API's limits; 429: the queue quota is
     reached. An override under a deprecated key is read as its new key; a Warning header names both.
     """
-    config, plans, deprecations = validated_config(body, settings)
+    config, plans, steps, deprecations = validated_config(body, settings)
     for message in deprecations:  # HTTP's Warning field (RFC 7234 §5.5), 299: a persistent warning
         response.headers.append("Warning", f'299 racelab "{message}"')
     device = config["train"]["device"].split(":")[0]
     if body.recipe is not None:
-        steps = sum(p.config.env.num_envs * (p.end_iteration - p.start_iteration) * p.config.ppo.num_steps_per_env
-                    for p in plans)
         with QUEUE_LOCK:
             check_quota(store, settings, len(plans), steps)
             runs = store.create_recipe(
@@ -151,7 +178,7 @@ def create_run(body: RunCreate, response: Response, store: StoreDep, settings: S
             )
         return to_public(runs[0], store.children_of(runs[0].id))
     with QUEUE_LOCK:
-        check_quota(store, settings, 1, env_steps(config))
+        check_quota(store, settings, 1, steps)
         run = store.create_run(
             name=body.name or f"{body.experiment}-s{body.seed}",
             config=config,

@@ -10,7 +10,7 @@ from sqlalchemy import inspect
 
 from racelab.api.deps import SettingsDep, StoreDep, TokenDep
 from racelab.api.errors import READ_ERRORS, WRITE_ERRORS, responses
-from racelab.api.limits import COST_KEYS, QUEUE_LOCK, LimitError, check_config, check_quota
+from racelab.api.limits import COST_KEYS, QUEUE_LOCK, LimitError, check_config, check_plans, check_quota
 from racelab.api.models import StudiesPublic, StudyPublic, StudySummary, TrialPublic, TrialsCreate, TrialsQueued
 from racelab.config import ConfigError, resolve
 from racelab.search.runner import make_study, optuna_storage, queue_trial
@@ -87,32 +87,17 @@ _STAGE_COST = re.compile(r"^train\.stages\.\d+\.(iterations|overrides\.(" + "|".
 
 def _costliest(spec, base, overrides: dict):
     """The trial configuration at the top of the search space's cost keys (what one trial may cost), a
-    recipe's stage lengths and the cost keys of its stages' overrides included.
+    recipe's stage lengths and the cost keys of its stages' overrides included; an optional parameter's
+    `off_value` is one of the values it may take.
     """
     top = {}
     for key, p in spec.space.items():
         if key in COST_KEYS or _STAGE_COST.match(key):
-            values = [v for v in (p.choices or [p.high]) if isinstance(v, (int, float)) and not isinstance(v, bool)]
+            values = [v for v in [*(p.choices or [p.high]), *([p.off_value] if p.optional else [])]
+                      if isinstance(v, (int, float)) and not isinstance(v, bool)]
             if values:
                 top[key] = int(max(values))
     return resolve({**top, **overrides}, base)
-
-
-def _trial_cost(top, settings) -> tuple[list, int]:
-    """The runs of one trial at the top of the space (a plain run, or a recipe's stages, each checked against
-    the limits; a LimitError names the stage) and their env steps in all.
-    """
-    stages = plan_recipe(top, origin="the study's base")
-    steps = 0
-    for stage in stages:
-        try:
-            check_config(stage.config, settings)
-        except LimitError as exc:
-            raise LimitError(exc.key, f"stage {stage.name!r}: {exc.message}" if len(stages) > 1 else exc.message) \
-                from None
-        steps += stage.config.env.num_envs * (stage.end_iteration - stage.start_iteration) \
-            * stage.config.ppo.num_steps_per_env
-    return stages, steps
 
 
 @router.post("/{name}/trials", status_code=status.HTTP_201_CREATED, response_model=TrialsQueued,
@@ -120,8 +105,9 @@ def _trial_cost(top, settings) -> tuple[list, int]:
 def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: TokenDep,
                  name: str = NamePath) -> TrialsQueued:
     """Ask the study for `n` more trials and queue their runs; workers perform them, the server tells
-    Optuna the results as they finish. 404: unknown study or preset; 422: the preset's runs are beyond the
-    API's limits; 429: the queue quota is reached.
+    Optuna the results as they finish. 404: unknown study or preset; 422: the preset's runs, or the runs of a
+    trial's point of the space (that trial is failed), are beyond the API's limits; 429: the queue quota is
+    reached.
     """
     spec = _spec(name)
     if body.preset is not None and body.preset not in spec.presets:
@@ -133,7 +119,9 @@ def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: 
         base = base_config(spec)
         top = _costliest(spec, base, overrides)
         check_config(top, settings)
-        stages, trial_steps = _trial_cost(top, settings)
+        # the runs of one trial's seed at the top of the space: a plain run, or a recipe's stages
+        stages = plan_recipe(top, origin="the study's base")
+        trial_steps = check_plans(stages, settings)
     except ConfigError as exc:
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail=[{"loc": ["body", "preset"], "msg": str(exc), "type": "value_error"}]) from None
@@ -141,6 +129,13 @@ def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: 
         raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT,
                             detail=[{"loc": ["body", "preset"], "msg": f"the study's runs: {exc.message}",
                                      "type": "value_error"}]) from None
+
+    def within_limits(plans) -> None:  # a trial's own point of the space, every key the bounds name
+        try:
+            check_plans(plans, settings)
+        except LimitError as exc:
+            raise ConfigError(f"the study's runs: {exc.message}") from None
+
     trials = body.n * spec.seeds_per_trial  # each a run, or a recipe's stages
     with QUEUE_LOCK:
         check_quota(store, settings, trials * len(stages), trials * trial_steps)
@@ -148,8 +143,8 @@ def queue_trials(body: TrialsCreate, store: StoreDep, settings: SettingsDep, _: 
         queued = []
         for _i in range(body.n):
             try:
-                p = queue_trial(study, spec, base, overrides, store)
-            except ConfigError as exc:  # a point of the space the configuration refuses (the trial is failed)
+                p = queue_trial(study, spec, base, overrides, store, check=within_limits)
+            except ConfigError as exc:  # a point of the space the configuration or the bounds refuse (failed)
                 raise HTTPException(status_code=status.HTTP_422_UNPROCESSABLE_CONTENT, detail=[
                     {"loc": ["body", "n"], "msg": f"trial {len(queued) + 1} of {body.n}: {exc}",
                      "type": "value_error"}]) from None
