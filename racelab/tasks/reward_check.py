@@ -5,12 +5,15 @@ A reward module defines one function `reward_terms(s)` returning a dict of named
 unless it uses only: the parameter `s` and its whitelisted fields, local variables, numeric constants,
 short strings as dict keys and subscripts, arithmetic, comparisons, conditional expressions, subscripts,
 dict/tuple literals, and calls of whitelisted `torch.*`, `math.*` functions, tensor methods and a few
-builtins. No imports, no loops or comprehensions (so no Python-level loops over environments), no
-attribute names with a leading underscore, no other global names, bounded size and nesting.
+builtins, with whitelisted keywords (`KEYWORDS`: no `device=`, `dtype=`, `requires_grad=`, …). No imports, no
+loops or comprehensions, and `min`/`max` only of two or more values, without `key=` (so no Python-level
+loops over environments), no attribute names with a leading underscore, no other global names, bounded
+size and nesting.
 
 A program may only compute and return: it cannot write anything. Assignments bind plain local names only
 (no subscript or attribute targets), augmented assignment (`x += …`, in place on a tensor) is refused, and
-so are the `out=` keyword and every in-place method (names ending in `_`: `add_`, `copy_`, …). Nor may it
+so are the `out=` keyword (and `torch.norm`'s fifth positional parameter, which is `out`) and every
+in-place method (names ending in `_`: `add_`, `copy_`, …). Nor may it
 build things whose cost is not bounded by its size: powers need a literal exponent of at most
 `MAX_EXPONENT` (no towers), strings and tuples may not be repeated or concatenated, integer literals are
 bounded, and no allocator taking a size is whitelisted (only `zeros_like`/`ones_like`). Every rejection is
@@ -36,6 +39,11 @@ MATH_NAMES = frozenset({"pi", "e", "sqrt", "exp", "log", "tanh", "cos", "sin"})
 TENSOR_METHODS = frozenset({"clamp", "norm", "sum", "abs", "float", "pow", "mean", "sqrt", "square", "unsqueeze",
                             "squeeze", "tanh", "exp"})
 BUILTINS = frozenset({"abs", "min", "max", "float"})
+#: Keyword arguments a call may name: dimensions, bounds, norms and the tensor functions' own parameter
+#: names. Nothing that picks a device, a dtype, autograd or an output buffer.
+KEYWORDS = frozenset({"dim", "keepdim", "min", "max", "p", "exponent", "input", "other", "condition"})
+#: Positional arguments torch.norm takes before its fifth, `out`: (input, p, dim, keepdim).
+NORM_ARGS = 4
 ENTRY = "reward_terms"
 MAX_CHARS = 20_000
 MAX_LINES = 200
@@ -315,17 +323,26 @@ def _check_node(node: ast.AST, local_names: set[str], checker: _Checker) -> None
             raise fail(node, "`**` unpacking of keyword arguments is not allowed")
         if node.arg == "out":
             raise fail(node, "the `out=` keyword is not allowed: reward code may only compute and return values")
+        if node.arg not in KEYWORDS:
+            raise fail(node, f"the keyword {node.arg}= is not allowed; keywords: {', '.join(sorted(KEYWORDS))}")
     if isinstance(node, ast.Call):
         f = node.func
         if isinstance(f, ast.Name):
             if f.id not in BUILTINS:
                 raise fail(node, f"name {f.id!r} is not allowed (calls: torch.*, math.*, tensor methods, "
                                  f"{', '.join(sorted(BUILTINS))})")
+            if f.id in ("min", "max") and (len(node.args) < 2 or node.keywords):
+                raise fail(node, f"{f.id}() takes two or more values and no keywords (of one argument it loops "
+                                 f"over its elements in Python; use torch.{f.id}imum or a tensor reduction)")
         elif not isinstance(f, ast.Attribute):
             _check_node(f, local_names, checker)  # the callee's own reason (a lambda, …) first
             raise fail(node, "only torch.*, math.*, tensor methods and abs/min/max/float may be called")
         elif isinstance(f.value, ast.Name) and f.value.id == "torch" and f.attr == "where" and len(node.args) != 3:
             raise fail(node, "torch.where takes exactly (condition, x, y)")
+        elif isinstance(f.value, ast.Name) and f.value.id == "torch" and f.attr == "norm" \
+                and len(node.args) > NORM_ARGS:
+            raise fail(node, "torch.norm takes at most (input, p, dim, keepdim) positionally: its fifth "
+                             "parameter is `out`, a write; reward code may only compute and return values")
     if isinstance(node, ast.BinOp):
         if isinstance(node.op, ast.Pow):
             if isinstance(node.left, ast.BinOp) and isinstance(node.left.op, ast.Pow):
