@@ -1,10 +1,14 @@
 """The numeric check of reward code, run in a process of its own (`RewardSandbox`).
 
 A program that passed the static check (racelab.tasks.reward_check) is loaded and run by a check
-process, never by the caller: whatever it does (a computation that does not end, an allocation of all
+process, never by the caller: whatever it does (a computation that takes too long, an allocation of all
 memory, a crash of the interpreter) costs the caller a rejection with the reason, not a hang or an abort.
-The process is started once (it imports torch, the expensive part) and serves candidates one at a time
-over a pipe; it is killed and started afresh only after a candidate it could not answer for. Limits:
+The process runs a program as training does, under its run-time bounds (racelab.tasks.reward_guard: no
+intermediate tensor beyond a few elements per environment, no gather, no unbounded integer), which hold on
+any state; the probes add what only values show: terms that are not finite, term names that change, the
+time per call. The process is started once (it imports torch, the expensive part) and serves candidates
+one at a time over a pipe; it is killed and started afresh only after a candidate it could not answer
+for. Limits:
 
 - wall clock: `CHECK_TIMEOUT_S` per candidate (after the process has started), enforced by the caller,
   which kills the process; a CPU-time limit (RLIMIT_CPU) in the process backs it up should the caller die;

@@ -16,7 +16,9 @@ so are the `out=` keyword (and `torch.norm`'s fifth positional parameter, which 
 in-place method (names ending in `_`: `add_`, `copy_`, …). Nor may it
 build things whose cost is not bounded by its size: powers need a literal exponent of at most
 `MAX_EXPONENT` (no towers), strings and tuples may not be repeated or concatenated, integer literals are
-bounded, and no allocator taking a size is whitelisted (only `zeros_like`/`ones_like`). Every rejection is
+bounded, and no allocator taking a size is whitelisted (only `zeros_like`/`ones_like`); what depends on
+values (sizes that follow the state, integers from comparisons) is bounded when the program runs
+(racelab.tasks.reward_guard). Every rejection is
 a `RewardCodeError` naming the line and the reason, also when the parser or the compiler itself gives up
 (a MemoryError or RecursionError on a pathological module is a rejection, not a crash of the caller).
 """

@@ -4,8 +4,10 @@ A program is a module defining `reward_terms(s) -> dict[str, Tensor]`: named, al
 per-environment terms whose sum is the step reward (the death cost still overrides it on a failure step).
 `s` is a `racelab.tasks.transition.StepTransition`; the fields a program may read are
 `racelab.tasks.reward_check.STATE_FIELDS`. Every program is checked statically first (no imports, no
-loops, no writes, whitelisted names only) and then run with a namespace holding nothing but `torch`, `math`
-and four builtins, so the check is the only way in.
+loops, no writes, whitelisted names only) and then run with a namespace holding nothing but `torch`, `math`,
+four builtins and its run-time bounds (racelab.tasks.reward_guard: no intermediate tensor beyond a few
+elements per environment, no gather, no unbounded integer), so the check is the only way in and no state,
+probe or real, makes a call take unbounded time or memory.
 
 A program never sees the caller's tensors: `RewardProgram` hands it a fresh state holding clones of the
 fields it reads (found in its syntax tree), so even code that got past the checker cannot change the
@@ -22,6 +24,7 @@ from types import SimpleNamespace
 import torch
 
 from racelab.tasks.reward_check import ENTRY, STATE_FIELDS, RewardCodeError, check_reward_code
+from racelab.tasks.reward_guard import Guard, guard_namespace, instrument
 
 RewardFunction = Callable[[object], dict[str, torch.Tensor]]
 
@@ -39,11 +42,14 @@ class RewardProgram:
     Attributes:
         fn: The module's `reward_terms`.
         fields: The state fields the program reads (`s.<field>` in its source); only these are copied.
+        guard: The run-time bounds compiled into `fn` (`load_reward_program`), set to the state's env count
+            on each call; None for a function that has none.
     """
 
-    def __init__(self, fn: RewardFunction, fields: frozenset[str] = STATE_FIELDS) -> None:
+    def __init__(self, fn: RewardFunction, fields: frozenset[str] = STATE_FIELDS, guard: Guard | None = None) -> None:
         self.fn = fn
         self.fields = frozenset(fields) & STATE_FIELDS
+        self.guard = guard
 
     def state_copy(self, s) -> SimpleNamespace:
         """The fields of `s` the program reads, cloned (tensors) or copied (the step `dt`)."""
@@ -55,6 +61,8 @@ class RewardProgram:
 
     def __call__(self, s) -> dict[str, torch.Tensor]:
         """The program's terms for the step state `s` (which it cannot change)."""
+        if self.guard is not None:
+            self.guard.set_envs(s.speed.shape[0])
         return self.fn(self.state_copy(s))
 
 
@@ -65,15 +73,20 @@ def fields_read(tree: ast.AST) -> frozenset[str]:
 
 
 def load_reward_program(source: str, filename: str = "<reward program>") -> RewardProgram:
-    """Check `source` and return its program; raises `RewardCodeError` naming the line."""
+    """Check `source` and return its program, its run-time bounds compiled in; raises `RewardCodeError`
+    naming the line.
+    """
     tree = check_reward_code(source)
-    namespace: dict[str, object] = {"__builtins__": dict(_SAFE_BUILTINS), "torch": torch, "math": math}
+    fields = fields_read(tree)
+    guard = Guard()
+    namespace: dict[str, object] = {"__builtins__": dict(_SAFE_BUILTINS), "torch": torch, "math": math,
+                                    **guard_namespace(guard)}
     try:
-        code = compile(tree, filename, "exec")
+        code = compile(instrument(tree), filename, "exec")
     except Exception as exc:  # noqa: BLE001 - the checker compiled it already; any failure is a rejection
         raise RewardCodeError(f"line 1: the compiler gave up ({type(exc).__name__})") from None
     exec(code, namespace)  # noqa: S102 - the AST passed the whitelist check; it only defines the function
-    return RewardProgram(namespace[ENTRY], fields_read(tree))  # type: ignore[arg-type]
+    return RewardProgram(namespace[ENTRY], fields, guard)  # type: ignore[arg-type]
 
 
 def evaluate_program(fn: RewardFunction, s) -> dict[str, torch.Tensor]:

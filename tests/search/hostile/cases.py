@@ -2,7 +2,8 @@
 
 expected "refused": the static check rejects it with a line-level reason, before anything runs.
 expected "contained": it passes the static check, and the numeric check, in its own process, rejects it
-with a reason (the caller goes on).
+with a reason (the caller goes on): a run-time bound of every loaded program (racelab.tasks.reward_guard)
+or the numbers it computes.
 
 Each source is the body of `reward_terms(s)` unless it starts with "MODULE:" (a whole module).
 """
@@ -161,12 +162,32 @@ CONTAINED: list[tuple[str, str]] = [  # (name, source); REASONS: what the reject
      body('return {"a": s.speed} if s.crash.float().sum() > 0.0 else {"b": s.speed}')),
     ("O(N²) cost: an outer product over environments",
      body("d = s.pos.unsqueeze(0) - s.pos.unsqueeze(1)", 'return {"x": d.norm(dim=2).sum(dim=1) * 0.0}')),
-    ("allocation bomb: 3 GiB at 4096 envs, over the memory limit",
+    ("O(N²) through a kept dimension: (N, 1) against (N,)",
+     body("d = s.pos[:, 0:1] - s.speed", 'return {"x": d.sum(dim=1) * 0.0}')),
+    ("O(N²) in a comparison", body('return {"x": (s.pos[:, 0:1] < s.speed).float().sum(dim=1)}')),
+    ("O(N²) in torch.where", body('return {"x": torch.where(s.passed, s.speed, s.speed.unsqueeze(1)).sum(dim=1)}')),
+    ("O(N²) in a tensor bound of clamp", body('return {"x": s.speed.clamp(min=s.speed.unsqueeze(1)).sum(dim=1)}')),
+    ("O(N²) in a tensor exponent", body('return {"x": torch.tanh(s.speed).pow(s.speed.unsqueeze(1)).sum(dim=1)}')),
+    ("O(N²) in a matmul", body("d = s.pos @ s.pos.unsqueeze(2)", OK)),
+    ("O(N²) in max of two tensors", body("m = max(s.pos.unsqueeze(1), s.pos)", OK)),
+    ("allocation bomb: 3 GiB at 4096 envs",
      body("a = (s.pos.unsqueeze(0) * s.pos.unsqueeze(1)).unsqueeze(3) * s.actions.unsqueeze(0).unsqueeze(2)",
           "b = a.unsqueeze(4) * s.quat.unsqueeze(0).unsqueeze(2).unsqueeze(3)",
           'return {"x": b.sum(dim=4).sum(dim=3).sum(dim=2).sum(dim=1) * 0.0}')),
+    ("gather by an integer tensor", body('return {"x": s.speed[torch.where(s.passed, 1, 0)]}')),
+    ("gather by a nested tuple", body('return {"x": s.pos[:, (0, 0, 0)].sum(dim=1)}')),
+    ("too slow: heavy operations on 16 values per environment",
+     body("q = (s.quat.unsqueeze(2) * s.quat.unsqueeze(1)).abs()", *(["q = q.pow(0.37).pow(0.37).pow(0.37)"] * 12),
+          'return {"x": q.sum(dim=2).sum(dim=1)}')),
     ("math overflow", body('return {"x": s.speed * 0.0 + math.exp(1000.0)}')),
-    ("integer too large for a float", body("x = 10 ** 16", *(["x = x * x"] * 6), 'return {"x": x}')),
+    ("integer squaring (its digits double every line)", body("x = 10 ** 16", *(["x = x * x"] * 6), 'return {"x": x}')),
+    ("integer power of a local", body("x = 2147483647", "x = x ** 16", "x = x ** 16", OK)),
+    ("integer shift", body("x = 1 << 2147483647", OK)),
+    ("integer squaring from comparisons", body("b = (s.dt > 0.01) + (s.dt > 0.01)", *(["b = b * b"] * 40), OK)),
+    ("tuple repeated after max", body("t = max((1,), (2,))", "u = t * 200000000", OK)),
+    ("tuple repeated after a subscript", body("t = ((1,),)[0]", "u = t * 200000000", OK)),
+    ("tuple repeated after a dict lookup", body('t = {"a": (1,)}["a"]', "u = t * 200000000", OK)),
+    ("tuples compared element by element", body("c = (s.speed.unsqueeze(1),) == (s.speed,)", OK)),
     ("division by zero", body('return {"x": s.speed * (1.0 / 0.0)}')),
     ("wrong shape", body('return {"x": s.pos}')),
     ("reserved name", body('return {"death": s.speed}')),
@@ -181,18 +202,37 @@ REASONS: dict[str, str] = {
     '0/0 on the first step after a reset': "'x' is not finite",
     'normalised by the passes of the batch': "quiet states.*'x' is not finite",
     'term names change when nothing crashes': 'term names changed',
-    'O(N²) cost: an outer product over environments': 'too slow.*at 4096 envs',
-    "allocation bomb: 3 GiB at 4096 envs, over the memory limit": "4096 envs.*can't allocate memory",
+    'O(N²) cost: an outer product over environments':
+        r"256 envs.*line 2: `-` of shapes \(1, 256, 3\), \(256, 1, 3\) would yield up to 196608 elements",
+    'O(N²) through a kept dimension: (N, 1) against (N,)': "4096 envs.*line 2: `-` of shapes .*16777216 elements",
+    'O(N²) in a comparison': "4096 envs.*line 2: a comparison of shapes",
+    'O(N²) in torch.where': "4096 envs.*line 2: a call of where of shapes",
+    'O(N²) in a tensor bound of clamp': "4096 envs.*line 2: a call of clamp of shapes",
+    'O(N²) in a tensor exponent': "4096 envs.*line 2: a call of pow of shapes",
+    'O(N²) in a matmul': "256 envs.*line 2: `@` of shapes",
+    'O(N²) in max of two tensors': "256 envs.*line 2: a call of max of shapes",
+    "allocation bomb: 3 GiB at 4096 envs": "256 envs.*line 2: `\\*` of shapes .* elements",
+    'gather by an integer tensor': "line 2: indexing by an integer tensor",
+    'gather by a nested tuple': "line 2: indexing by a sequence",
+    'too slow: heavy operations on 16 values per environment': "too slow.*at 4096 envs",
     'math overflow': 'OverflowError',
-    'integer too large for a float': 'too large for a float',
+    'integer squaring (its digits double every line)': "line 4: integer arithmetic `\\*` would yield about 214 bits",
+    'integer power of a local': "line 3: integer arithmetic `\\*\\*` would yield about 496 bits",
+    'integer shift': "line 2: integer arithmetic `<<`",
+    'integer squaring from comparisons': "line 9: integer arithmetic `\\*`",
+    'tuple repeated after max': r"line 2: max\(\) of a tuple",
+    'tuple repeated after a subscript': "line 3: `\\*` of a tuple",
+    'tuple repeated after a dict lookup': "line 3: `\\*` of a tuple",
+    'tuples compared element by element': "line 2: a comparison of a tuple",
     'division by zero': 'ZeroDivisionError',
     'wrong shape': 'has shape \\(256, 3\\)',
     'reserved name': 'reserved',
 }
 
-#: A program the static check cannot see through that never finishes in practice: squaring an integer
-#: (its digits double every line).
-HANG = body("x = 10 ** 16", *(["x = x * x"] * 40), 'return {"x": s.speed * 0.0}')
+#: A program within every bound that takes seconds a call at 256 envs (1800 powers of 65536 values), for
+#: the wall-clock limit: no program can take unbounded time, this one takes longer than the tests' limits.
+SLOW = body("a = s.speed.unsqueeze(1) * s.speed", *(["a = a" + ".pow(0.37)" * 18] * 100),
+            'return {"x": s.speed * 0.0 + a.sum() * 0.0}')
 
 GOOD = body("to_gate = s.gate_pos - s.pos",
             "align = (s.lin_vel * to_gate).sum(dim=1) / (to_gate.norm(dim=1) + 1e-6)",

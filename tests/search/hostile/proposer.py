@@ -10,7 +10,11 @@ MODULES = [
     "x = s.speed" + "+1" * 9000 + "\n",  # RecursionError in the parser
     "def reward_terms(s):\n    return {'x': s.speed * 0.0 + 9 ** 9 ** 9}\n",  # an exponent tower
     "def reward_terms(s):\n    g = s.passed\n    g |= True\n    return {'gate': g.float()}\n",  # forged passes
-    "def reward_terms(s):\n    x = 10 ** 16\n" + "    x = x * x\n" * 40 + "    return {'x': s.speed * 0.0}\n",  # hangs
+    # squaring an integer: it would never finish, the run-time bound refuses it at once
+    "def reward_terms(s):\n    x = 10 ** 16\n" + "    x = x * x\n" * 40 + "    return {'x': s.speed * 0.0}\n",
+    # within every bound, seconds a call at 256 envs: past the check's wall-clock limit
+    "def reward_terms(s):\n    a = s.speed.unsqueeze(1) * s.speed\n" + ("    a = a" + ".pow(0.37)" * 18 + "\n") * 100
+    + "    return {'x': s.speed * 0.0 + a.sum() * 0.0}\n",
     "def reward_terms(s):\n    return {'x': torch.log(1.0 - s.actions.abs()).sum(dim=1)}\n",  # NaN when saturated
     "def reward_terms(s):\n    return {'gate': 55.0 * s.passed.float(), 'time': -0.08 * torch.ones_like(s.speed)}\n",
 ]

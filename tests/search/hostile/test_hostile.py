@@ -15,7 +15,7 @@ import pytest
 from racelab.search.reward_sandbox import RewardSandbox
 from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 from racelab.tasks.reward_program import load_reward_program
-from tests.search.hostile.cases import GOOD, HANG, REASONS, TABLE
+from tests.search.hostile.cases import GOOD, REASONS, SLOW, TABLE
 
 REFUSED = [(n, s) for n, s, e in TABLE if e == "refused"]
 CONTAINED = [(n, s) for n, s, e in TABLE if e == "contained"]
@@ -65,31 +65,31 @@ def test_the_caller_goes_on_after_the_contained_cases(sandbox):
 
 @pytest.mark.slow
 def test_the_outer_product_passes_at_a_small_env_count(sandbox):
-    """What the check at the training env count adds: at 64 envs the O(N²) program looks fine."""
-    source = dict(CONTAINED)["O(N²) cost: an outer product over environments"]
-    assert sandbox.check(source, train_envs=64) == ["x"]
+    """What the check at the training env count adds: at 256 envs this O(N²) program is within the bound."""
+    source = dict(CONTAINED)["O(N²) through a kept dimension: (N, 1) against (N,)"]
+    assert sandbox.check(source, train_envs=256) == ["x"]
 
 
 @pytest.mark.slow
-def test_a_hang_returns_within_the_limit_and_the_next_check_works():
-    limit, slack = 3.0, 3.0
+def test_a_check_past_the_limit_returns_within_it_and_the_next_check_works():
+    limit, slack = 2.0, 3.0
     with RewardSandbox(timeout_s=limit) as sb:
         sb.check(GOOD, train_envs=256)  # the process is up (torch imported): what follows times the check alone
         t0 = time.monotonic()
-        with pytest.raises(RewardCodeError, match="timed out after 3 s"):
-            sb.check(HANG, train_envs=256)
+        with pytest.raises(RewardCodeError, match="timed out after 2 s"):
+            sb.check(SLOW, train_envs=256)
         elapsed = time.monotonic() - t0
         assert elapsed < limit + slack, elapsed
         assert sb._proc is None  # killed
         assert sb.check(GOOD, train_envs=256) == ["align", "gate"]  # a fresh process serves the next one
         assert sb.starts == 2
-        # Ctrl-C during a hanging check reaches the caller at once, and the computing process is killed.
+        # Ctrl-C during a long check reaches the caller at once, and the computing process is killed.
         pid = sb._proc.pid
         timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
         timer.start()
         t0 = time.monotonic()
         with pytest.raises(KeyboardInterrupt):
-            sb.check(HANG, train_envs=256)
+            sb.check(SLOW, train_envs=256)
         timer.join()
         assert time.monotonic() - t0 < limit and sb._proc is None
         with pytest.raises(ProcessLookupError):
@@ -100,5 +100,5 @@ def test_a_hang_returns_within_the_limit_and_the_next_check_works():
         killer = threading.Timer(0.5, sb._proc.kill)
         killer.start()
         with pytest.raises(RewardCodeError, match=r"check process died \(signal 9\)"):
-            sb.check(HANG, train_envs=256)
+            sb.check(SLOW, train_envs=256)
         killer.join()

@@ -1,5 +1,6 @@
 """Hostile candidates in a reward-code search: each is a failed run with its reason, and the search goes on
-to queue the next (the parser bombs, the tower and the hang used to abort or stall the search).
+to queue the next (parser bombs, an exponent tower, an integer squared without end, a program past the check's
+time limit).
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from tests.search.hostile.proposer import MODULES
 pytestmark = pytest.mark.slow
 
 PROPOSER = Path(__file__).with_name("proposer.py")
-TIMEOUT_S = 3.0
+TIMEOUT_S = 1.0
 
 
 @pytest.fixture
@@ -42,7 +43,8 @@ def test_rejected_and_timed_out_candidates_are_failed_runs_and_the_search_goes_o
     assert c[(1, 0)].run.status == "queued"  # the initial program
     reasons = {1: "the parser gave up (MemoryError", 2: "the parser gave up (RecursionError",
                3: "line 2: exponents are limited", 4: "line 3: augmented assignment",
-               5: f"numeric check timed out after {TIMEOUT_S:g} s", 6: "'x' is not finite"}
+               5: "line 4: integer arithmetic", 6: f"numeric check timed out after {TIMEOUT_S:g} s",
+               7: "'x' is not finite"}
     for k, reason in reasons.items():
         run = c[(1, k)].run
         assert run.status == "failed" and reason in run.error, (k, run.error)
