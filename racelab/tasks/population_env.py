@@ -8,7 +8,8 @@ parameter arrays filled from each member's `EnvConfig`:
   task kernels per environment; `clip_tight_pair_progress`, `speed_scale` on the torch side) and the
   death cost `scales.death`, one value per environment;
 - the reward program (`reward.code`): a member with one has its own program, called on its own slice of
-  the step (a `StepTransition` of N rows, as a lone run calls it), its terms its own;
+  the step (a `StepTransition` of N rows, as a lone run calls it), its terms its own; a program that fails
+  (on the start states or later) fails its member alone, with the program's error (`member_errors`);
 - the curriculum: the reset kernel reads its knobs (U, p0, mid-loop share, ϑ_max) per environment;
 - domain randomisation: each member's slice is drawn by its own CPU generator from its own ranges;
 - the Warp RNG state of each environment: member k's N states are the ones a lone `RacingEnv` of N
@@ -61,6 +62,10 @@ def _merged_order(lists: Sequence[Sequence[str]]) -> list[str]:
     return out
 
 
+#: The one reward column of a member whose program failed on the start states (its rewards are NaN).
+FAILED_PROGRAM_TERM = "failed_program"
+
+
 class PopulationEnv(RacingEnv):
     """K members' racing tasks in one set of K·N environments (see the module docstring).
 
@@ -70,7 +75,8 @@ class PopulationEnv(RacingEnv):
         envs_per_member: N; member k owns environments k·N:(k+1)·N.
         member_term_names: Per member, the names of its reward terms (as a lone run names them).
         member_programs: Per member, its reward program (None: the built-in terms of its config).
-        member_errors: The members whose program raised during training, with the error.
+        member_errors: The members whose program failed (on the start states or while training), with the
+            error; their rows get NaN rewards, which the trainer fails them by.
     """
 
     def __init__(
@@ -177,7 +183,7 @@ class PopulationEnv(RacingEnv):
         """Each member's program (one load per distinct source); the base class's single program is unused."""
         loaded: dict[str, RewardProgram] = {}
         self.member_programs: list[RewardProgram | None] = []
-        self.member_errors: dict[int, str] = {}  # members whose program raised while training: the reason
+        self.member_errors: dict[int, str] = {}  # members whose program failed: the reason
         for k, m in enumerate(self.members):
             code = m.reward.code
             if code and code not in loaded:
@@ -201,7 +207,9 @@ class PopulationEnv(RacingEnv):
 
     def _start_term_names(self) -> list[str]:
         """Every member's term names (`member_term_names`: a program's after its numeric check on the
-        member's start states, else its built-in terms), merged into the columns of the episode sums.
+        member's start states, else its built-in terms), merged into the columns of the episode sums. A
+        program that fails that check fails its member alone (`member_errors`; one column,
+        `FAILED_PROGRAM_TERM`, of NaN rewards), where a lone run of it fails on construction.
         """
         t = self._transition() if self.reads_state else None
         own = []
@@ -212,7 +220,8 @@ class PopulationEnv(RacingEnv):
             try:
                 own.append(list(check_finite(program, self.member_transition(t, k))))
             except RewardCodeError as exc:
-                raise RewardCodeError(f"the reward program of member {k}: {exc}") from None
+                self.member_errors[k] = f"reward program, on the start states: {exc}"
+                own.append([FAILED_PROGRAM_TERM])
         self.member_term_names = own
         return _merged_order(own)
 

@@ -111,3 +111,18 @@ def test_once_the_drones_move_a_member_fails_alone_with_the_reason(name):
     assert list(pop.member_errors) == [1]
     assert pop.member_errors[1].startswith("reward program: reward_terms raised RewardLimitError: ")
     assert re.search(reason, pop.member_errors[1]), pop.member_errors[1]
+
+
+def test_a_program_that_fails_on_a_populations_start_states_fails_its_member_alone(tmp_path, one_thread):
+    """It passed the numeric check; on a track's start states its term is not finite: its member fails with
+    the reason and the others train, as in training (a search's round goes on, not just its one candidate)."""
+    from racelab.train.population import train_population
+
+    bad = behind(ON_A_TRACK, "x = x / 0.0")
+    members = [tiny_member("a", 0), tiny_member("bad", 1, **{"env.reward.code": bad})]
+    failures = []
+    summaries = train_population(members, [tmp_path / "a", tmp_path / "bad"], log=lambda _line: None,
+                                 on_failure=lambda k, error: failures.append((k, error)))
+    assert "error" not in summaries[0] and (tmp_path / "a" / "model_2.pt").is_file()
+    reason = "reward program, on the start states: term 'x' is not finite in 16 of 16 states"
+    assert summaries[1]["error"] == reason and failures == [(1, reason)]

@@ -116,13 +116,22 @@ def test_members_with_their_own_reward_programs_step_as_lone_envs():
     step_side_by_side(pop, alone)
 
 
-def test_a_members_broken_program_is_refused_naming_the_member():
+def test_a_members_program_that_fails_on_the_start_states_fails_that_member_alone():
+    """A lone run of it fails on construction; in a population its rows get NaN rewards, with the reason."""
     from racelab.tasks.reward_check import RewardCodeError
 
     broken = "def reward_terms(s):\n    return {'x': s.pos.sum(dim=1) / 0.0}\n"
     members = [tiny_member("a", 0), tiny_member("b", 1, **{"env.reward.code": broken})]
-    with pytest.raises(RewardCodeError, match=r"reward program of member 1: term 'x' is not finite"):
-        PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
+    with pytest.raises(RewardCodeError, match=r"term 'x' is not finite in 16 of 16 states"):
+        RacingEnv(members[1].env, seed=1, total_iterations=2, num_steps_per_env=8)
+    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
+    assert pop.member_errors == {1: "reward program, on the start states: term 'x' is not finite in 16 of 16 "
+                                    "states"}
+    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
+    actions = torch.full((16, 4), 0.5)
+    _, rew, _, _ = pop.step(torch.cat([actions, actions]))
+    _, r, _, _ = alone.step(actions)
+    assert torch.equal(rew[:16], r) and torch.isnan(rew[16:]).all()
 
 
 #: Passes the checks on the start states (all at rest), then changes its term names once the drones move.
