@@ -103,7 +103,9 @@ def evaluate_program(fn: RewardFunction, s) -> dict[str, torch.Tensor]:
     out = {}
     for name, value in terms.items():
         if not isinstance(name, str) or not name.isidentifier() or len(name) > 32:
-            raise RewardCodeError(f"term name {name!r}: use a Python identifier of at most 32 characters")
+            # a key that is no string is named by its type: printed, a tuple of tensors runs to megabytes
+            shown = repr(name[:40]) if isinstance(name, str) else f"of type {type(name).__name__}"
+            raise RewardCodeError(f"term name {shown}: use a Python identifier of at most 32 characters")
         if name == "death":
             raise RewardCodeError("term name 'death' is reserved for the death cost")
         if isinstance(value, int | float):

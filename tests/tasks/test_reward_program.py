@@ -72,6 +72,14 @@ def test_bad_return_values_are_explained(body, why):
         make_env(f"def reward_terms(s):\n    return {body}\n")
 
 
+def test_a_term_name_that_is_no_string_is_named_by_its_type_not_printed():
+    """A tuple of 2200 position tensors as a key: printed, its reason would be 27 MB of tensors."""
+    key = "(" + ", ".join(["s.pos"] * 2200) + ",)"
+    with pytest.raises(RewardCodeError) as info:
+        make_env(f"def reward_terms(s):\n    return {{{key}: s.speed}}\n")
+    assert str(info.value) == "term name of type tuple: use a Python identifier of at most 32 characters"
+
+
 def test_the_start_check_sees_the_real_start_states():
     """Gate-frame positions and speeds of the start states reach the check (not zero-filled buffers)."""
     env = make_env('def reward_terms(s):\n    return {"inv": 0.001 / s.gate_local[:, 0]}\n')
