@@ -16,8 +16,8 @@ for. Limits:
   (RLIMIT_AS), so an allocation bomb fails there with a MemoryError;
 - time per call: at the training env count, a program may take at most `MAX_SLOWDOWN` times the seed
   reward's time per call (both measured in the process, on the CPU with one thread, best of a few calls),
-  so a program whose cost grows faster than the number of environments (an outer product over
-  environments: fine at a few hundred states, out of memory at thousands) is refused before training.
+  so a program that costs too much on the probes' path (many heavy operations on the up to 16 values per
+  environment an intermediate may hold) is refused before training.
 
 Every term must be finite and the term names the same on every batch of `probe_states`: at the small
 batch `SMALL_BATCH` and at the training env count, each of the kinds "mixed" (random states of a track's
@@ -46,8 +46,8 @@ from racelab.tasks.reward_check import RewardCodeError, check_reward_code
 #: A program may take at most this many times the seed reward's time per call, at the training env count.
 #: On the CPU at thousands of environments the cost of a call is mostly per-operation overhead: a program
 #: with one term of every template family (about ten times the seed's operations) measures 15–30×, so the
-#: limit leaves it room on a loaded machine; one whose cost grows with the square of the environments (an
-#: outer product over them) measures thousands of times the seed at 4096.
+#: limit leaves it room on a loaded machine; three dozen powers of a (N, 4, 4) tensor measure hundreds of
+#: times the seed at 4096 (an outer product over the environments is refused by the run-time bounds first).
 MAX_SLOWDOWN = 100.0
 #: Wall-clock seconds one candidate's numeric check may take (after the check process has started).
 CHECK_TIMEOUT_S = 60.0
