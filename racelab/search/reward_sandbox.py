@@ -17,7 +17,8 @@ for. Limits:
 - time per call: at the training env count, a program may take at most `MAX_SLOWDOWN` times the seed
   reward's time per call (both measured in the process, on the CPU with one thread, best of a few calls),
   so a program that costs too much on the probes' path (many heavy operations on the up to 16 values per
-  environment an intermediate may hold) is refused before training.
+  environment an intermediate may hold) is refused before training; in training the task holds every
+  call to the same limit on its own states (racelab.tasks.reward_program.call_time_limit_s).
 
 Every term must be finite and the term names the same on every batch of `probe_states`: at the small
 batch `SMALL_BATCH` and at the training env count, each of the kinds "mixed" (random states of a track's
@@ -42,13 +43,8 @@ from pathlib import Path
 from typing import Any
 
 from racelab.tasks.reward_check import RewardCodeError, check_reward_code
+from racelab.tasks.reward_program import MAX_SLOWDOWN, SEED_REWARD
 
-#: A program may take at most this many times the seed reward's time per call, at the training env count.
-#: On the CPU at thousands of environments the cost of a call is mostly per-operation overhead: a program
-#: with one term of every template family (about ten times the seed's operations) measures 15–30×, so the
-#: limit leaves it room on a loaded machine; three dozen powers of a (N, 4, 4) tensor measure hundreds of
-#: times the seed at 4096 (an outer product over the environments is refused by the run-time bounds first).
-MAX_SLOWDOWN = 100.0
 #: Wall-clock seconds one candidate's numeric check may take (after the check process has started).
 CHECK_TIMEOUT_S = 60.0
 #: Seconds the check process may take to start (importing torch on a loaded machine).
@@ -64,15 +60,6 @@ DEFAULT_TRAIN_ENVS = 4096
 TIMING_REPEATS = 5
 #: The kinds of probe batches (see the module docstring).
 PROBE_KINDS = ("mixed", "quiet", "eventful")
-
-#: The seed's reward (table I) as a program: the yardstick of the time-per-call limit.
-SEED_REWARD = '''def reward_terms(s):
-    prog = torch.clamp(s.progress_delta, -1.0, 1.0)
-    prog = torch.where(s.tight_pair, prog.clamp(min=0.0), prog)
-    prog = torch.where(s.passed, torch.zeros_like(prog), prog)
-    return {"progress": 15.0 * prog, "gate": 55.0 * s.passed.float(), "time": -0.08 * torch.ones_like(s.speed)}
-'''
-
 
 class SandboxError(RuntimeError):
     """The check process could not be started (no candidate's fault); the message says why."""

@@ -44,7 +44,13 @@ from racelab.tasks.racing_env import (
     weighted_terms,
 )
 from racelab.tasks.reward_check import RewardCodeError
-from racelab.tasks.reward_program import RewardProgram, check_finite, evaluate_program, load_reward_program
+from racelab.tasks.reward_program import (
+    RewardProgram,
+    call_time_limit_s,
+    check_finite,
+    evaluate_program,
+    load_reward_program,
+)
 from racelab.tasks.transition import StepTransition
 
 
@@ -222,6 +228,9 @@ class PopulationEnv(RacingEnv):
             except RewardCodeError as exc:
                 self.member_errors[k] = f"reward program, on the start states: {exc}"
                 own.append([FAILED_PROGRAM_TERM])
+                continue
+            if program.time_limit_s is None:  # one limit per program: its members' slices are of one size
+                program.time_limit_s = call_time_limit_s(self.member_transition(t, k))
         self.member_term_names = own
         return _merged_order(own)
 

@@ -24,7 +24,7 @@ from racelab.config import EnvConfig, RandomizationConfig, RewardConfig
 from racelab.reward_terms import SUMMED_TERMS, log_key
 from racelab.sim import QuadSim
 from racelab.tasks import task_kernels
-from racelab.tasks.reward_program import check_finite, evaluate_program, load_reward_program
+from racelab.tasks.reward_program import call_time_limit_s, check_finite, evaluate_program, load_reward_program
 from racelab.tasks.transition import StepTransition
 
 try:  # rsl-rl-lib's abstract base; the env works without it (evaluation of an exported policy)
@@ -379,7 +379,10 @@ class RacingEnv(RacingTaskBase, VecEnv):
         on the start states) or the built-in terms' ("none" when every built-in scale is 0, see `_reward_terms`).
         """
         if self.reward_program is not None:
-            return list(check_finite(self.reward_program, self._transition()))
+            t = self._transition()
+            names = list(check_finite(self.reward_program, t))
+            self.reward_program.time_limit_s = call_time_limit_s(t)  # from here on each call is timed
+            return names
         return list(self.terms) or ["none"]
 
     def _term_params(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

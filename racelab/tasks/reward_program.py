@@ -12,23 +12,49 @@ probe or real, makes a call take unbounded time or memory.
 A program never sees the caller's tensors: `RewardProgram` hands it a fresh state holding clones of the
 fields it reads (found in its syntax tree), so even code that got past the checker cannot change the
 simulator or the task's buffers; lap times, gate passes, crashes and deaths come only from the task kernels.
+
+In training a program's calls are timed as the numeric check times them: on the start states the task
+measures the seed reward (`SEED_REWARD`) and a program whose calls then take more than `MAX_SLOWDOWN`
+times that (and at least `MIN_CALL_LIMIT_S`) `SLOW_CALLS` times in a row fails with the times, so a program
+that is fast on the check's probe states and slow on a track's cannot stall a run or a population.
 """
 
 from __future__ import annotations
 
 import ast
+import functools
 import math
+import time
 from collections.abc import Callable
 from types import SimpleNamespace
 
 import torch
 
 from racelab.tasks.reward_check import ENTRY, STATE_FIELDS, RewardCodeError, check_reward_code
-from racelab.tasks.reward_guard import Guard, guard_namespace, instrument
+from racelab.tasks.reward_guard import Guard, RewardLimitError, guard_namespace, instrument
 
 RewardFunction = Callable[[object], dict[str, torch.Tensor]]
 
 _SAFE_BUILTINS = {"abs": abs, "min": min, "max": max, "float": float}
+
+#: The seed's reward (table I) as a program: the yardstick of the time a program may take per call.
+SEED_REWARD = '''def reward_terms(s):
+    prog = torch.clamp(s.progress_delta, -1.0, 1.0)
+    prog = torch.where(s.tight_pair, prog.clamp(min=0.0), prog)
+    prog = torch.where(s.passed, torch.zeros_like(prog), prog)
+    return {"progress": 15.0 * prog, "gate": 55.0 * s.passed.float(), "time": -0.08 * torch.ones_like(s.speed)}
+'''
+#: A program may take at most this many times the seed reward's time per call, at the training env count.
+#: On the CPU at thousands of environments the cost of a call is mostly per-operation overhead: a program
+#: with one term of every template family (about ten times the seed's operations) measures 15–30×, so the
+#: limit leaves it room on a loaded machine; three dozen powers of a (N, 4, 4) tensor measure hundreds of
+#: times the seed at 4096 (an outer product over the environments is refused by the run-time bounds first).
+MAX_SLOWDOWN = 100.0
+#: The least time per call a program is allowed in training [s]: below it a machine's hiccup (a collection
+#: of garbage, another process) is as large as the program's own time.
+MIN_CALL_LIMIT_S = 0.02
+#: Calls in a row over the limit after which a program fails in training (one slow call is the machine's).
+SLOW_CALLS = 3
 
 
 class RewardProgram:
@@ -50,6 +76,8 @@ class RewardProgram:
         self.fn = fn
         self.fields = frozenset(fields) & STATE_FIELDS
         self.guard = guard
+        self.time_limit_s: float | None = None  # set by the task (`call_time_limit_s`); None: not timed
+        self._slow_calls = 0
 
     def state_copy(self, s) -> SimpleNamespace:
         """The fields of `s` the program reads, cloned (tensors) or copied (the step `dt`)."""
@@ -63,7 +91,18 @@ class RewardProgram:
         """The program's terms for the step state `s` (which it cannot change)."""
         if self.guard is not None:
             self.guard.set_envs(s.speed.shape[0])
-        return self.fn(self.state_copy(s))
+        if self.time_limit_s is None:
+            return self.fn(self.state_copy(s))
+        start = time.perf_counter()
+        terms = self.fn(self.state_copy(s))
+        elapsed = time.perf_counter() - start
+        self._slow_calls = self._slow_calls + 1 if elapsed > self.time_limit_s else 0
+        if self._slow_calls >= SLOW_CALLS:
+            raise RewardLimitError(
+                f"too slow in training: {SLOW_CALLS} calls in a row over {self.time_limit_s * 1e3:.3g} ms (the last "
+                f"{elapsed * 1e3:.3g} ms at {s.speed.shape[0]} envs; at most {MAX_SLOWDOWN:.0f}× the seed reward's "
+                f"time on the start states, and at least {MIN_CALL_LIMIT_S * 1e3:.0f} ms)")
+        return terms
 
 
 def fields_read(tree: ast.AST) -> frozenset[str]:
@@ -135,3 +174,23 @@ def check_finite(fn: RewardFunction, s) -> dict[str, torch.Tensor]:
         if bool(bad.any()):
             raise RewardCodeError(f"term {name!r} is not finite in {int(bad.sum())} of {num_envs} states")
     return terms
+
+
+@functools.cache
+def seed_program() -> RewardProgram:
+    """The seed's reward as a loaded program (`SEED_REWARD`)."""
+    return load_reward_program(SEED_REWARD, "<seed reward>")
+
+
+def call_time_limit_s(s, repeats: int = 3) -> float:
+    """The time a program may take per call in training on states like `s`: `MAX_SLOWDOWN` times the seed
+    reward's best of `repeats` calls on them (after one untimed call), and at least `MIN_CALL_LIMIT_S`.
+    """
+    seed = seed_program()
+    seed(s)
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        seed(s)
+        best = min(best, time.perf_counter() - start)
+    return max(MAX_SLOWDOWN * best, MIN_CALL_LIMIT_S)

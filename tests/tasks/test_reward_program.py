@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 
@@ -104,3 +106,61 @@ def test_all_builtin_scales_zero_gives_zero_reward():
     env = RacingEnv(cfg, total_iterations=100)
     _, reward, dones, _ = env.step(torch.zeros(4, 4))
     assert torch.all(reward[~dones] == 0.0)
+
+
+def test_a_program_fails_after_its_calls_run_over_the_limit_so_many_times_in_a_row():
+    """One slow call is the machine's hiccup: only `SLOW_CALLS` in a row fail the program."""
+    import time
+
+    from racelab.tasks.reward_guard import RewardLimitError
+    from racelab.tasks.reward_program import SLOW_CALLS, RewardProgram
+
+    pauses = iter([0.03, 0.03, 0.0, *[0.03] * SLOW_CALLS])
+
+    def terms(s):
+        time.sleep(next(pauses))
+        return {"x": s.speed}
+
+    program = RewardProgram(terms, frozenset({"speed"}))
+    program.time_limit_s = 0.02
+    state = SimpleNamespace(speed=torch.zeros(4))
+    for _ in range(2 + 1 + SLOW_CALLS - 1):
+        program(state)
+    with pytest.raises(RewardLimitError, match=f"too slow in training: {SLOW_CALLS} calls in a row over 20 ms"):
+        program(state)
+
+
+def test_in_training_each_call_is_held_to_the_seed_rewards_time_times_the_check_s_factor():
+    from racelab.tasks.reward_guard import RewardLimitError
+    from racelab.tasks.reward_program import MIN_CALL_LIMIT_S, SLOW_CALLS
+
+    env = make_env(BUILTIN_AS_PROGRAM)
+    assert env.reward_program.time_limit_s >= MIN_CALL_LIMIT_S  # set on the start states
+    assert make_env(None).reward_program is None
+    env.reward_program.time_limit_s = 1e-9  # every call over it
+    actions = torch.zeros(8, 4)
+    for _ in range(SLOW_CALLS - 1):
+        env.step(actions)
+    with pytest.raises(RewardCodeError, match="too slow in training"):
+        env.step(actions)
+    assert issubclass(RewardLimitError, RewardCodeError)
+
+
+def test_a_population_member_whose_program_is_too_slow_fails_alone():
+    from racelab.tasks.population_env import PopulationEnv
+    from racelab.tasks.reward_program import SLOW_CALLS
+    from tests.train.population.conftest import tiny_member
+
+    members = [tiny_member("a", 0), tiny_member("slow", 1, **{"env.reward.code": BUILTIN_AS_PROGRAM})]
+    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
+    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
+    assert pop.member_programs[0] is None and pop.member_programs[1].time_limit_s is not None
+    pop.member_programs[1].time_limit_s = 1e-9
+    actions = torch.full((16, 4), 0.5)
+    for step in range(SLOW_CALLS):
+        _, rew, _, _ = pop.step(torch.cat([actions, actions]))
+        _, r, _, _ = alone.step(actions)
+        assert torch.equal(rew[:16], r)
+        assert (1 in pop.member_errors) is (step == SLOW_CALLS - 1)
+    assert torch.isnan(rew[16:]).all()
+    assert pop.member_errors[1].startswith("reward program: reward_terms raised RewardLimitError: too slow in training")
