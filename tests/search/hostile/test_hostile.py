@@ -83,17 +83,21 @@ def test_a_check_past_the_limit_returns_within_it_and_the_next_check_works():
         assert sb._proc is None  # killed
         assert sb.check(GOOD, train_envs=256) == ["align", "gate"]  # a fresh process serves the next one
         assert sb.starts == 2
-        # Ctrl-C during a long check reaches the caller at once, and the computing process is killed.
-        pid = sb._proc.pid
-        timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
-        timer.start()
-        t0 = time.monotonic()
-        with pytest.raises(KeyboardInterrupt):
-            sb.check(SLOW, train_envs=256)
-        timer.join()
-        assert time.monotonic() - t0 < limit and sb._proc is None
-        with pytest.raises(ProcessLookupError):
-            os.kill(pid, 0)
+        # Ctrl-C during a long check reaches the caller at once, and the computing process is killed: with a
+        # limit of 10 s, a Ctrl-C at 1.5 s (the static check here, which precedes the computation, takes a
+        # fraction of that even on a loaded machine) lands in the computation and returns long before it.
+        with RewardSandbox(timeout_s=10.0) as patient:
+            patient.check(GOOD, train_envs=256)
+            pid = patient._proc.pid
+            timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT))
+            timer.start()
+            t0 = time.monotonic()
+            with pytest.raises(KeyboardInterrupt):
+                patient.check(SLOW, train_envs=256)
+            timer.join()
+            assert time.monotonic() - t0 < 1.5 + slack and patient._proc is None
+            with pytest.raises(ProcessLookupError):
+                os.kill(pid, 0)
         # A check process that dies under a program (a crash of the interpreter, the kernel's OOM killer)
         # is a rejection naming the signal.
         sb.check(GOOD, train_envs=256)
