@@ -41,6 +41,12 @@ from rsl_rl.modules.distribution import GaussianDistribution
 from rsl_rl.storage import RolloutStorage
 from tensordict import TensorDict
 
+#: Why a run fails when its rollout held NaN observations or non-finite rewards (rsl-rl's words for NaN).
+NAN_OBSERVATIONS = ("The observations returned by the environment contain NaN values. This usually indicates a "
+                    "bug in the environment's step() or reset() function.")
+NAN_REWARDS = ("The rewards returned by the environment contain NaN or infinite values. This usually indicates a "
+               "bug in the environment's reward computation.")
+
 
 class SyncFreeGaussianDistribution(GaussianDistribution):
     """rsl-rl's Gaussian action distribution, sampled without torch.normal's host-side `std >= 0` check."""
@@ -155,10 +161,12 @@ class SyncFreePPO(PPO):
         return False
 
     def process_env_step(self, obs, rewards, dones, extras) -> None:
-        """rsl-rl's step bookkeeping, plus the on-device NaN flags of the observations and rewards."""
+        """rsl-rl's step bookkeeping, plus the on-device flags of NaN observations and non-finite rewards (an
+        infinite reward makes every return and loss after it NaN).
+        """
         for tensor in obs.values():
             self._nan_in[0] |= torch.isnan(tensor).any()
-        self._nan_in[1] |= torch.isnan(rewards).any()
+        self._nan_in[1] |= ~torch.isfinite(rewards).all()
         super().process_env_step(obs, rewards, dones, extras)
 
     def _adapt_learning_rate(self, kl_mean: torch.Tensor) -> None:
@@ -261,11 +269,9 @@ class SyncFreePPO(PPO):
         self._nan_in.zero_()
         self.storage.clear()
         if host[4]:
-            raise ValueError("The observations returned by the environment contain NaN values. This usually "
-                             "indicates a bug in the environment's step() or reset() function.")
+            raise ValueError(NAN_OBSERVATIONS)
         if host[5]:
-            raise ValueError("The rewards returned by the environment contain NaN values. This usually indicates "
-                             "a bug in the environment's reward computation.")
+            raise ValueError(NAN_REWARDS)
         self.learning_rate = float(host[3])
         if self._held_updates > 0:
             self._held_updates -= 1

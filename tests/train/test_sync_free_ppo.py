@@ -83,15 +83,17 @@ def _tiny_parts():
     return obs, actor, critic, storage
 
 
-def test_nan_from_the_environment_is_reported(tmp_path):
-    """The NaN check is deferred to the end of the rollout but still raises, naming what held the NaN."""
+@pytest.mark.parametrize("bad", [torch.nan, torch.inf, -torch.inf])
+def test_nan_from_the_environment_is_reported(tmp_path, bad):
+    """The check is deferred to the end of the rollout but still raises, naming what held the NaN (or the
+    infinite reward, which would make every return and loss after it NaN)."""
     obs, actor, critic, storage = _tiny_parts()
     alg = SyncFreePPO(actor, critic, storage, num_mini_batches=1, num_learning_epochs=1)
     for step in range(2):
         alg.act(obs)
         rewards = torch.zeros(4)
         if step == 1:
-            rewards[2] = torch.nan
+            rewards[2] = bad
         alg.process_env_step(obs, rewards, torch.zeros(4), {})
     alg.compute_returns(obs)
     with pytest.raises(ValueError, match="rewards returned by the environment contain NaN"):

@@ -17,7 +17,7 @@ summation order when batched (the advantage normalisation over the whole rollout
   SyncFreePPO lists them), each group's learning rate a view of the (K,) learning-rate tensor that the
   adaptive rule updates on the device. A fused Adam updates each element independently, so grouping the
   members changes none of their numbers.
-- A failed or pruned member (NaN observations or rewards, non-finite losses; a search's pruning):
+- A failed or pruned member (NaN observations, non-finite rewards or losses; a search's pruning):
   `stop(k)` removes its group from the optimiser and its loss from the sum; it stops learning and its
   rollout actions are zero from then on. The other members go on unchanged.
 - CUDA: with `capture=True` on a CUDA device the mini-batch step (gather, forward, losses, backward,
@@ -40,12 +40,7 @@ from torch.distributions import Normal, kl_divergence
 
 from racelab.config import PPOConfig
 from racelab.train.population.batched_policy import BatchedMLPModels, sample
-
-#: Reasons a member fails, in the order of the flags `update` reads back (a lone run's messages).
-NAN_OBSERVATIONS = ("The observations returned by the environment contain NaN values. This usually indicates a "
-                    "bug in the environment's step() or reset() function.")
-NAN_REWARDS = ("The rewards returned by the environment contain NaN values. This usually indicates a bug in the "
-               "environment's reward computation.")
+from racelab.train.ppo import NAN_OBSERVATIONS, NAN_REWARDS  # a member fails with a lone run's reasons
 
 
 @dataclass
@@ -171,12 +166,14 @@ class BatchedPPO:
         return actions.reshape(-1, actions.shape[-1])
 
     def process_env_step(self, obs: TensorDict, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
-        """Record rewards and dones, bootstrapping time-outs (r += γ·V), and flag NaN per member."""
+        """Record rewards and dones, bootstrapping time-outs (r += γ·V), and flag NaN observations and
+        non-finite rewards per member.
+        """
         k, n, s = self.num_members, self.num_envs, self.step
         for tensor in obs.values():
             self._nan[:, 0] |= torch.isnan(tensor.view(k, n, -1)).flatten(1).any(dim=1)
         r = rewards.view(k, n)
-        self._nan[:, 1] |= torch.isnan(r).any(dim=1)
+        self._nan[:, 1] |= ~torch.isfinite(r).all(dim=1)
         r = r.clone()
         if "time_outs" in extras:
             r += self.gamma[:, None] * torch.squeeze(self.values[:, s] * extras["time_outs"].view(k, n, 1), -1)

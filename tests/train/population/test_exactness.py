@@ -114,9 +114,10 @@ def test_members_with_other_hyperparameters_diverge(runs):
     assert len(lines) == 3 and all("base" in line and "tuned" in line and "other" in line for line in lines)
 
 
-def test_a_member_that_produces_nan_fails_alone(runs, tmp_path, one_thread):
+@pytest.mark.parametrize("bad", [float("nan"), float("-inf")])
+def test_a_member_that_produces_nan_fails_alone(runs, tmp_path, one_thread, bad):
     root, members, _, _ = runs
-    broken = tiny_member("broken", 1, **{"env.reward.scales.time": float("nan")})
+    broken = tiny_member("broken", 1, **{"env.reward.scales.time": bad})
     lines: list[str] = []
     summaries = train_population([members[0], broken], [tmp_path / "base", tmp_path / "broken"], log=lines.append)
     assert summaries[1]["error"] == NAN_REWARDS and summaries[1]["failed_at"] == 0
