@@ -147,20 +147,14 @@ def test_in_training_each_call_is_held_to_the_seed_rewards_time_times_the_check_
 
 
 def test_a_population_member_whose_program_is_too_slow_fails_alone():
-    from racelab.tasks.population_env import PopulationEnv
     from racelab.tasks.reward_program import SLOW_CALLS
-    from tests.train.population.conftest import tiny_member
+    from tests.train.population.conftest import beside_a_good_member
 
-    members = [tiny_member("a", 0), tiny_member("slow", 1, **{"env.reward.code": BUILTIN_AS_PROGRAM})]
-    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
-    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
+    _, pop, step = beside_a_good_member(**{"env.reward.code": BUILTIN_AS_PROGRAM})
     assert pop.member_programs[0] is None and pop.member_programs[1].time_limit_s is not None
     pop.member_programs[1].time_limit_s = 1e-9
-    actions = torch.full((16, 4), 0.5)
-    for step in range(SLOW_CALLS):
-        _, rew, _, _ = pop.step(torch.cat([actions, actions]))
-        _, r, _, _ = alone.step(actions)
-        assert torch.equal(rew[:16], r)
-        assert (1 in pop.member_errors) is (step == SLOW_CALLS - 1)
-    assert torch.isnan(rew[16:]).all()
+    for k in range(SLOW_CALLS):
+        rew = step()
+        assert (1 in pop.member_errors) is (k == SLOW_CALLS - 1)
+    assert torch.isnan(rew).all()
     assert pop.member_errors[1].startswith("reward program: reward_terms raised RewardLimitError: too slow in training")

@@ -20,10 +20,9 @@ import torch
 from racelab.config import EnvConfig
 from racelab.search.reward_sandbox import RewardSandbox, probe_states
 from racelab.tasks import RacingEnv
-from racelab.tasks.population_env import PopulationEnv
 from racelab.tasks.reward_check import RewardCodeError
 from racelab.tasks.reward_program import evaluate_program, load_reward_program
-from tests.train.population.conftest import tiny_member
+from tests.train.population.conftest import beside_a_good_member, tiny_member
 
 
 def behind(test: str, *payload: str) -> str:
@@ -101,13 +100,8 @@ def test_the_bounds_hold_on_any_state_at_the_training_env_count(name):
 @pytest.mark.parametrize("name", [n for n in PAYLOADS if n != "integer squared without end"])
 def test_once_the_drones_move_a_member_fails_alone_with_the_reason(name):
     payload, reason = PAYLOADS[name]
-    members = [tiny_member("a", 0), tiny_member("bad", 1, **{"env.reward.code": behind(MOVING, *payload)})]
-    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
-    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
-    actions = torch.full((16, 4), 0.5)
-    _, rew, _, _ = pop.step(torch.cat([actions, actions]))
-    _, r, _, _ = alone.step(actions)
-    assert torch.equal(rew[:16], r) and torch.isnan(rew[16:]).any()
+    _, pop, step = beside_a_good_member(**{"env.reward.code": behind(MOVING, *payload)})
+    assert torch.isnan(step()).any()
     assert list(pop.member_errors) == [1]
     assert pop.member_errors[1].startswith("reward program: reward_terms raised RewardLimitError: ")
     assert re.search(reason, pop.member_errors[1]), pop.member_errors[1]

@@ -9,7 +9,7 @@ from racelab.config import ConfigError
 from racelab.tasks import RacingEnv
 from racelab.tasks.population_env import PopulationEnv
 from racelab.train.population import check_members
-from tests.train.population.conftest import tiny_member
+from tests.train.population.conftest import beside_a_good_member, tiny_member
 
 
 def step_side_by_side(pop: PopulationEnv, alone: list[RacingEnv], steps: int = 16) -> None:
@@ -145,13 +145,8 @@ PROGRAM_CHANGES_TERMS = """def reward_terms(s):
 def test_a_program_that_fails_while_training_fails_its_member_alone(tmp_path, one_thread):
     from racelab.train.population import train_population
 
-    members = [tiny_member("a", 0), tiny_member("bad", 1, **{"env.reward.code": PROGRAM_CHANGES_TERMS})]
-    pop = PopulationEnv([m.env for m in members], seeds=[0, 1], total_iterations=2, num_steps_per_env=8)
-    alone = RacingEnv(members[0].env, seed=0, total_iterations=2, num_steps_per_env=8)
-    actions = torch.full((16, 4), 0.5)
-    _, rew, _, _ = pop.step(torch.cat([actions, actions]))
-    _, r, _, _ = alone.step(actions)
-    assert torch.equal(rew[:16], r) and torch.isnan(rew[16:]).any()
+    members, pop, step = beside_a_good_member(**{"env.reward.code": PROGRAM_CHANGES_TERMS})
+    assert torch.isnan(step()).any()
     assert pop.member_errors == {1: "reward program: the reward program changed its term names to ['moving', "
                                     "'still']"}
     summaries = train_population(members, [tmp_path / "a", tmp_path / "bad"], log=lambda _line: None)
