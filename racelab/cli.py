@@ -669,6 +669,9 @@ def runs_import(
         typer.echo(f"run {source} -> {target}" + (f" in {done.dirs[target]}" if target in done.dirs else ""))
     if done.skipped:
         typer.echo(f"already here (same uid): {', '.join(f'{a} (as {b})' for a, b in done.skipped.items())}")
+    for source, (target, here, there) in done.behind.items():
+        typer.echo(f"run {source} is {there} in the file but {here} here (as {target}): not updated, an import never "
+                   f"overwrites; to take the file's, `platform runs delete {target} --files` and import again")
     typer.echo(f"imported {len(done.imported)} run(s), skipped {len(done.skipped)}")
 
 

@@ -37,7 +37,7 @@ import uuid
 import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path, PurePosixPath
 from typing import Any
 
@@ -52,7 +52,7 @@ from racelab.run_layout import (
     checkpoint_iteration,
 )
 from racelab.runs.population import FOLDER_KEY, write_population_file
-from racelab.runs.store import FOREGROUND, STATUSES, Run, RunRow, RunStore, default_workspace, utcnow
+from racelab.runs.store import FINAL, FOREGROUND, STATUSES, Run, RunRow, RunStore, default_workspace, utcnow
 
 MANIFEST = "manifest.json"
 FORMAT = 1
@@ -419,16 +419,32 @@ def _parse_row(record: dict[str, Any]) -> dict[str, Any]:
             when = dt.datetime.fromisoformat(values[k])
             values[k] = (when.replace(tzinfo=dt.timezone.utc) if when.tzinfo is None
                          else when.astimezone(dt.timezone.utc))
+    if values.get("status") == "running":
+        # Its training goes on where it was exported; here no worker holds it, so it must not look running
+        # (nor be requeued by the stale-heartbeat rule and trained a second time).
+        where = values.get("host") or values.get("worker") or "another machine"
+        values.update(status="cancelled", finished_at=utcnow(), cancel_requested=0,
+                      error=f"{EXPORTED_RUNNING} on {where}; its results come with an export taken after it "
+                            "finished")
     return values
+
+
+#: The error of a run imported from an export taken while it trained (it arrives cancelled).
+EXPORTED_RUNNING = "cancelled: exported while it trained"
 
 
 @dataclass
 class ImportSummary:
-    """What an import added: source id → target id of the new rows, and the uids the target had already."""
+    """What an import added: source id → target id of the new rows, and the uids the target had already;
+    `behind`: of those, the runs the target holds unfinished (queued, or cancelled as `EXPORTED_RUNNING`) that
+    the file has finished, source id → (target id, status here, status in the file). An import never
+    overwrites: they stay as they are here.
+    """
 
     imported: dict[int, int]
     skipped: dict[int, int]
     dirs: dict[int, str]
+    behind: dict[int, tuple[int, str, str]] = field(default_factory=dict)
 
 
 def import_runs(store: RunStore, path: str | Path, *, workspace: str | Path | None = None) -> ImportSummary:
@@ -457,11 +473,17 @@ def _import_new(store: RunStore, tar: tarfile.TarFile, members: list[tarfile.Tar
     """Add the rows (and unpack the directories) of the records whose uid `store` does not hold yet."""
     uids = [r["uid"] for r in records]
     with store.session() as s:
-        known = dict(s.execute(select(RunRow.uid, RunRow.id).where(RunRow.uid.in_(uids))).all())
+        held = {uid: (run_id, status, error or "") for uid, run_id, status, error in s.execute(
+            select(RunRow.uid, RunRow.id, RunRow.status, RunRow.error).where(RunRow.uid.in_(uids))).all()}
+    known = {uid: run_id for uid, (run_id, _, _) in held.items()}
     new = [r for r in records if r["uid"] not in known]
     skipped = {r["id"]: known[r["uid"]] for r in records if r["uid"] in known}
+    behind = {r["id"]: (run_id, status, r["status"]) for r in records if r["uid"] in held
+              for run_id, status, error in [held[r["uid"]]]
+              if r.get("status") in FINAL and (status not in FINAL or error.startswith(EXPORTED_RUNNING))
+              and r.get("error", "") != error}
     if not new:
-        return ImportSummary(imported={}, skipped=skipped, dirs={})
+        return ImportSummary(imported={}, skipped=skipped, dirs={}, behind=behind)
     workspace.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=".import-", dir=workspace))
     try:
@@ -469,7 +491,7 @@ def _import_new(store: RunStore, tar: tarfile.TarFile, members: list[tarfile.Tar
         chosen = [m for m in members if "/".join(m.name.split("/")[:2]) in wanted]
         with _reading(path):
             tar.extractall(staging, members=chosen, filter="data")
-        return _add_rows(store, new, skipped, staging, workspace, records)
+        return replace(_add_rows(store, new, skipped, staging, workspace, records), behind=behind)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
 

@@ -19,7 +19,14 @@ from racelab.run_layout import POPULATION_RECORD
 from racelab.runs import RunStore
 from racelab.runs.population import FOLDER_KEY, member_dir, population_folder, write_population_file
 from racelab.runs.store import RunRow
-from racelab.runs.transfer import MANIFEST, UnsafeArchive, export_runs, import_runs, read_manifest
+from racelab.runs.transfer import (
+    EXPORTED_RUNNING,
+    MANIFEST,
+    UnsafeArchive,
+    export_runs,
+    import_runs,
+    read_manifest,
+)
 
 from .conftest import cli
 
@@ -340,3 +347,31 @@ def test_imports_of_one_file_at_once_add_its_runs_once(tmp_path):
     rows = _rows(RunStore(db))
     assert sorted(r.uid for r in rows) == [f"u{k}" for k in range(1, 9)]
     assert sorted(p.name for p in (tmp_path / "ws").iterdir()) == sorted(Path(r.run_dir).name for r in rows)
+
+
+def test_a_run_imported_while_it_trained_is_named_when_a_later_file_has_it_finished(tmp_path):
+    """An import never overwrites: the finished run of a later export is not taken, and the import says so
+    and how to take it; after `runs delete --files` the same file brings it."""
+    db, ws = f"sqlite:///{tmp_path / 't.db'}", str(tmp_path / "ws")
+    running = _archive(tmp_path / "early.tar", [_record(7, "u7", run_dir="/gpu/000007-r", files="runs/u7",
+                                                        status="running")], {"runs/u7/metrics.csv": b"iteration\n0\n"})
+    finished = _archive(tmp_path / "late.tar", [_record(7, "u7", run_dir="/gpu/000007-r", files="runs/u7",
+                                                        status="succeeded", three_lap_time_s=15.0)],
+                        {"runs/u7/metrics.csv": b"iteration\n0\n1\n"})
+    assert cli("runs", "import", str(running), "--db", db, "--workspace", ws).exit_code == 0
+    (held,) = _rows(RunStore(db))
+    # No worker here trains it (its training goes on where it was exported), so it is not left running.
+    assert held.status == "cancelled" and held.error.startswith(f"{EXPORTED_RUNNING} on ")
+    assert RunStore(db).reap_stale(timeout_s=0.0) == []
+    out = cli("runs", "import", str(finished), "--db", db, "--workspace", ws)
+    assert out.exit_code == 0
+    assert f"run 7 is succeeded in the file but cancelled here (as {held.id}): not updated" in out.output
+    assert f"platform runs delete {held.id} --files" in out.output
+    assert [(r.status, r.three_lap_time_s) for r in _rows(RunStore(db))] == [("cancelled", None)]
+    assert "not updated" not in cli("runs", "import", str(running), "--db", db, "--workspace", ws).output
+
+    assert cli("runs", "delete", str(held.id), "--files", "--db", db).exit_code == 0
+    assert cli("runs", "import", str(finished), "--db", db, "--workspace", ws).exit_code == 0
+    (taken,) = _rows(RunStore(db))
+    assert (taken.status, taken.three_lap_time_s) == ("succeeded", 15.0)
+    assert (Path(taken.run_dir) / "metrics.csv").read_text() == "iteration\n0\n1\n"
