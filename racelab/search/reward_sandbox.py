@@ -43,7 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from racelab.tasks.reward_check import RewardCodeError, check_reward_code
-from racelab.tasks.reward_program import MAX_SLOWDOWN, SEED_REWARD
+from racelab.tasks.reward_program import MAX_SLOWDOWN, SEED_REWARD, best_call_time
 
 #: Wall-clock seconds one candidate's numeric check may take (after the check process has started).
 CHECK_TIMEOUT_S = 60.0
@@ -332,17 +332,6 @@ def _limit_cpu(seconds: float) -> None:
     resource.setrlimit(resource.RLIMIT_CPU, (limit, hard))
 
 
-def _best_time(fn, s, repeats: int) -> float:
-    from racelab.tasks.reward_program import evaluate_program
-
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        evaluate_program(fn, s)
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
 def check_numerics(fn, seed_fn, *, train_envs: int, max_slowdown: float = MAX_SLOWDOWN) -> dict[str, Any]:
     """The numeric check of a loaded program (in the check process): finite, the same term names on every
     probe batch, and within `max_slowdown` × the seed's time per call at `train_envs`. Returns the term
@@ -369,11 +358,11 @@ def check_numerics(fn, seed_fn, *, train_envs: int, max_slowdown: float = MAX_SL
     # The time per call at the training env count before its other batches: a program whose cost explodes
     # there is refused after one call.
     s = probe_states(train_envs)
-    _best_time(seed_fn, s, 1)  # warm-up
-    seed_t = _best_time(seed_fn, s, TIMING_REPEATS)
+    best_call_time(seed_fn, s, 1)  # warm-up
+    seed_t = best_call_time(seed_fn, s, TIMING_REPEATS)
     try:
-        first = _best_time(fn, s, 1)  # also the warm-up; a very slow program is refused on it alone
-        t = first if first > 10 * max_slowdown * seed_t else min(first, _best_time(fn, s, TIMING_REPEATS))
+        first = best_call_time(fn, s, 1)  # also the warm-up; a very slow program is refused on it alone
+        t = first if first > 10 * max_slowdown * seed_t else min(first, best_call_time(fn, s, TIMING_REPEATS))
     except RewardCodeError as exc:
         raise RewardCodeError(f"numeric check (mixed states, {train_envs} envs): {exc}") from None
     if t > max_slowdown * seed_t:

@@ -182,15 +182,20 @@ def seed_program() -> RewardProgram:
     return load_reward_program(SEED_REWARD, "<seed reward>")
 
 
+def best_call_time(fn: RewardFunction, s, repeats: int) -> float:
+    """The shortest of `repeats` timed calls of `fn` on `s` (each through `evaluate_program`) [s]."""
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        evaluate_program(fn, s)
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def call_time_limit_s(s, repeats: int = 3) -> float:
     """The time a program may take per call in training on states like `s`: `MAX_SLOWDOWN` times the seed
     reward's best of `repeats` calls on them (after one untimed call), and at least `MIN_CALL_LIMIT_S`.
     """
     seed = seed_program()
-    seed(s)
-    best = math.inf
-    for _ in range(repeats):
-        start = time.perf_counter()
-        seed(s)
-        best = min(best, time.perf_counter() - start)
-    return max(MAX_SLOWDOWN * best, MIN_CALL_LIMIT_S)
+    best_call_time(seed, s, 1)  # warm-up
+    return max(MAX_SLOWDOWN * best_call_time(seed, s, repeats), MIN_CALL_LIMIT_S)
