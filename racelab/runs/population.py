@@ -21,6 +21,7 @@ import traceback
 import uuid
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from racelab.config import RaceConfig
 from racelab.run_layout import (
@@ -68,6 +69,19 @@ def new_population_folder(workspace: Path, name: str) -> Path:
     resumed from another working directory finds it; unique, so that two stores never share one).
     """
     return workspace.resolve() / f"{name}-{uuid.uuid4().hex[:8]}"
+
+
+def queue_population(store: RunStore, workspace: Path, name: str, members: list[dict],
+                     **queue: Any) -> tuple[Path, list[Run]]:
+    """Queue a population called `name` (`RunStore.create_population` of `members` with `queue`'s experiment,
+    study, device, evaluation and owner) in a fresh training folder under `workspace` that every member's
+    origin names (`FOLDER_KEY`), its record written; returns the folder and the member runs.
+    """
+    folder = new_population_folder(workspace, name)
+    runs = store.create_population(
+        members=[{**m, "origin": {**(m.get("origin") or {}), FOLDER_KEY: str(folder)}} for m in members], **queue)
+    write_population_file(folder, store, folder.name, runs)
+    return folder, runs
 
 
 def population_folder(store: RunStore, runs: list[Run]) -> Path:

@@ -32,12 +32,11 @@ from racelab.runs.foreground import Cancelled
 from racelab.runs.population import (
     FOLDER_KEY,
     member_dir,
-    new_population_folder,
     perform_population_here,
     population_folder,
+    queue_population,
     read_population_file,
     resume_population,
-    write_population_file,
 )
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
@@ -228,13 +227,11 @@ def _train_population(store: RunStore, planned: list[Planned], todo: list[int], 
         resume_population(store, folder)
         _perform(store, folder, log=log, resumed=True)
     if fresh:
-        folder = new_population_folder(root, "ablations")
-        runs = store.create_population(
-            members=[{"name": planned[k].name, "config": planned[k].config, "seed": planned[k].seed,
-                      "origin": {FOLDER_KEY: str(folder)}} for k in fresh],
+        folder, runs = queue_population(
+            store, root, "ablations",
+            [{"name": planned[k].name, "config": planned[k].config, "seed": planned[k].seed} for k in fresh],
             experiment=experiment, study="ablations", device=planned[fresh[0]].config["train"]["device"],
             evaluation=evaluation, owner=OWNER)
-        write_population_file(folder, store, folder.name, runs)
         ids.update({k: r.id for k, r in zip(fresh, runs, strict=True)})
         _perform(store, folder, log=log, resumed=False)
     return ids

@@ -46,12 +46,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from racelab.config import ConfigError, RaceConfig, dump_config, resolve
 from racelab.runs import FINAL, Run, RunStore
 from racelab.runs.population import (
-    FOLDER_KEY,
-    new_population_folder,
     perform_population_here,
     population_folder,
+    queue_population,
     resume_population,
-    write_population_file,
 )
 from racelab.runs.progress import RunProgress, batch_eta_s, format_duration
 from racelab.runs.store import INTERRUPTED
@@ -330,14 +328,12 @@ class CodeSearch:
     def _record_population(self, round_: int, pending: list[_Pending]) -> list[Candidate]:
         """Candidates that passed the checks as one population (one group; its training folder written)."""
         trial = self.store.list(study=self.spec.name, limit=1)[1]
-        folder = new_population_folder(self.workspace, f"{self.spec.name}-r{round_}")
-        runs = self.store.create_population(
-            members=[{"name": c.cfg.name, "config": c.cfg.model_dump(mode="json"), "seed": self.spec.train_seed,
-                      "trial": trial + j, "origin": {**c.origin, FOLDER_KEY: str(folder)}}
-                     for j, c in enumerate(pending)],
+        _, runs = queue_population(
+            self.store, self.workspace, f"{self.spec.name}-r{round_}",
+            [{"name": c.cfg.name, "config": c.cfg.model_dump(mode="json"), "seed": self.spec.train_seed,
+              "trial": trial + j, "origin": c.origin} for j, c in enumerate(pending)],
             experiment=self.spec.base, study=self.spec.name, device=self.base.train.device,
             evaluation=self.spec.evaluation.model_dump(), owner=self.owner)
-        write_population_file(folder, self.store, folder.name, runs)
         return [Candidate(r) for r in runs]
 
     def _from_templates(self, round_: int, sample: int, parents: list[tuple[ProgramSpec, Candidate | None]],

@@ -33,14 +33,12 @@ import optuna
 from racelab.config import ConfigError, resolve
 from racelab.runs import RunStore
 from racelab.runs.population import (
-    FOLDER_KEY,
     PRUNED,
-    new_population_folder,
     perform_population_here,
     population_folder,
+    queue_population,
     read_population_file,
     resume_population,
-    write_population_file,
 )
 from racelab.search.runner import (
     NO_RUNS_GRACE_S,
@@ -123,14 +121,12 @@ def run_population_search(spec: StudySpec, *, store: RunStore, population: int, 
             for trial, _ in asked:
                 study.tell(trial, state=optuna.trial.TrialState.FAIL)
             raise ConfigError(f"study {spec.name}: its trials cannot train as one population: {exc}") from None
-        folder = new_population_folder(workspace, spec.name)
-        runs = store.create_population(
-            members=[{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed,
-                      "trial": t.number, "origin": {FOLDER_KEY: str(folder)}}
-                     for m, t in zip(members, owners, strict=True)],
+        folder, runs = queue_population(
+            store, workspace, spec.name,
+            [{"name": m.name, "config": m.model_dump(mode="json"), "seed": m.train.seed, "trial": t.number}
+             for m, t in zip(members, owners, strict=True)],
             experiment=spec.base, study=spec.name, device=resolved.train.device.split(":")[0],
             evaluation=spec.evaluation.model_dump(), owner=owner)
-        write_population_file(folder, store, folder.name, runs)
         print(f"population {folder.name}: trials {', '.join(str(t.number) for t, _ in asked)} "
               f"(runs {runs[0].id}–{runs[-1].id})", flush=True)
         _train_and_tell(study, store, folder, asked, iterations)

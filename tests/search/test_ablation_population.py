@@ -129,22 +129,22 @@ def test_an_interrupted_population_goes_on_from_its_members_checkpoints(tmp_path
 
 def test_a_report_stopped_before_writing_its_population_goes_on_with_the_same_runs(tmp_path, one_thread,
                                                                                    monkeypatch):
-    import racelab.search.ablations as ablations
+    import racelab.runs.population as population
 
     store = RunStore(f"sqlite:///{tmp_path / 'db.sqlite'}")
-    write = ablations.write_population_file
+    write = population.write_population_file
 
     def stopped(*args, **kwargs):
         raise KeyboardInterrupt  # as a kill right after the runs were queued would leave them
 
-    monkeypatch.setattr(ablations, "write_population_file", stopped)
+    monkeypatch.setattr(population, "write_population_file", stopped)
     with pytest.raises(KeyboardInterrupt):
         ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=TINY, population=True)
     queued, total = store.list(study="ablations")
     folder = Path(queued[0].origin[FOLDER_KEY])
     assert {r.status for r in queued} == {"queued"} and not (folder / POPULATION_RECORD).exists()
 
-    monkeypatch.setattr(ablations, "write_population_file", write)
+    monkeypatch.setattr(population, "write_population_file", write)
     runs, _ = ablation_runs(store, preset="quick", seeds=1, workspace=tmp_path / "ws", overrides=TINY,
                             population=True)
     every = [r for v in runs.values() for r in v]
