@@ -218,7 +218,7 @@ def _newest_readable_iteration(run_dir: Path) -> int:
     for path in sorted(run_dir.glob("model_*.pt"), key=lambda p: int(p.stem.split("_")[1]), reverse=True):
         try:
             return int(torch.load(path, weights_only=False)["iter"])
-        except RuntimeError:  # written in part when the process was killed
+        except Exception:  # noqa: BLE001 - written in part when the process was killed (RuntimeError, EOFError, …)
             continue
     raise AssertionError(f"no readable checkpoint in {run_dir}")
 
